@@ -1,0 +1,63 @@
+"""Config dataclasses: TOML, flag overrides, clear errors naming the field."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from pvp4real.common import config as c
+
+
+def test_defaults_are_documented_and_valid() -> None:
+    for cls in (c.ActorConfig, c.LearnerConfig, c.TeleopConfig):
+        c.validate(cls())
+        for f in dataclasses.fields(cls):
+            assert f.metadata.get("doc"), f"{cls.__name__}.{f.name} has no doc"
+
+
+def test_toml_then_flags_override(tmp_path: Path) -> None:
+    toml = tmp_path / "actor.toml"
+    toml.write_text('robot = "coco1"\nrate_hz = 10\nconnect = ["tcp/10.0.0.2:7447"]\nmulticast_scouting = true\n')
+    cfg = c.parse(c.ActorConfig, ["--config", str(toml), "--rate-hz", "2.5", "--no-multicast-scouting"])
+    assert cfg.robot == "coco1" and cfg.rate_hz == 2.5 and cfg.connect == ["tcp/10.0.0.2:7447"]
+    assert cfg.multicast_scouting is False
+
+
+def test_list_flags_take_commas() -> None:
+    cfg = c.parse(c.LearnerConfig, ["--listen", "tcp/0.0.0.0:7447,tcp/[::]:7447"])
+    assert cfg.listen == ["tcp/0.0.0.0:7447", "tcp/[::]:7447"]
+
+
+@pytest.mark.parametrize(
+    ("toml", "message"),
+    [
+        ('rate_hz = "fast"', "rate_hz: expected float"),
+        ('multicast_scouting = "True"', "multicast_scouting: expected true or false"),
+        ("rate_hz = 1000", r"rate_hz: must be in \[0.5, 100\]"),
+        ('task = "dance"', "task: must be one of 'nav', 'follow'"),
+        ("robto = 1", "robto: unknown option"),
+        ('mode = "client"', "connect: a client needs"),
+        ("seed = 1.5", "seed: expected int"),
+    ],
+)
+def test_bad_values_name_the_field(tmp_path: Path, toml: str, message: str) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(toml + "\n")
+    with pytest.raises(c.ConfigError, match=message):
+        c.parse(c.ActorConfig, ["--config", str(path)])
+
+
+def test_config_written_as_toml_loads_back(tmp_path: Path) -> None:
+    cfg = c.parse(c.TeleopConfig, ["--device", "gamepad", "--connect", "tcp/127.0.0.1:7447", "--dry-run"])
+    path = tmp_path / "teleop.toml"
+    path.write_text(c.to_toml(cfg))
+    assert c.parse(c.TeleopConfig, ["--config", str(path)]) == cfg
+
+
+def test_parse_or_exit_prints_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        c.parse_or_exit(c.ActorConfig, ["--rate-hz", "nope"], prog="pvp4real actor")
+    assert exit_info.value.code == 2
+    assert "pvp4real actor: config error: rate_hz: expected float" in capsys.readouterr().err

@@ -1,0 +1,144 @@
+"""Fuzzing the decoder: whatever arrives, it returns a valid message or raises DecodeError.
+
+Each message type gets >= 2,000 examples: random bytes, and valid messages with fields removed,
+retyped, resized, NaN/inf injected, huge lengths, truncated or bit-flipped. Allocation is measured
+with tracemalloc and must stay proportional to the input, never to what the input claims.
+"""
+
+from __future__ import annotations
+
+import math
+import tracemalloc
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from pvp4real.common import protocol as p
+from tests.messages import examples
+
+EXAMPLES_PER_TYPE = 2000
+FUZZ = settings(max_examples=EXAMPLES_PER_TYPE, deadline=None, suppress_health_check=list(HealthCheck),
+                derandomize=True)
+
+junk_values = st.one_of(
+    st.none(), st.booleans(), st.integers(-(2**63), 2**64 - 1), st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=300), st.binary(max_size=64), st.lists(st.integers(-(2**63), 2**63 - 1), max_size=5),
+    st.dictionaries(st.text(max_size=5), st.integers(-(2**63), 2**63 - 1), max_size=3),
+    st.just({"dtype": "float32", "shape": [2**40], "data": b"\0" * 8}),
+    st.just({"dtype": "float32", "shape": [-1, 2], "data": b""}),
+    st.just({"dtype": "object", "shape": [2], "data": b"\0" * 16}),
+)
+
+
+def _mutate_array(arr: dict, draw: st.DrawFn) -> dict:
+    arr = dict(arr)
+    what = draw(st.sampled_from(["shape", "data", "dtype", "nan", "drop"]))
+    if what == "shape":
+        arr["shape"] = draw(st.lists(st.integers(-3, 2**40), max_size=4))
+    elif what == "data":
+        arr["data"] = draw(st.binary(max_size=2 * len(arr["data"]) + 8))
+    elif what == "dtype":
+        arr["dtype"] = draw(st.sampled_from(["float64", "int8", "<f4", "", "uint8", "float16"]))
+    elif what == "nan" and arr["dtype"] in ("float32", "float64") and arr["data"] \
+            and len(arr["data"]) % np.dtype(arr["dtype"]).itemsize == 0:
+        bad = np.frombuffer(arr["data"], arr["dtype"]).copy()
+        bad[draw(st.integers(0, bad.size - 1))] = draw(st.sampled_from([np.nan, np.inf, -np.inf]))
+        arr["data"] = bad.tobytes()
+    else:
+        arr.pop(draw(st.sampled_from(sorted(arr))))
+    return arr
+
+
+@st.composite
+def mutated(draw: st.DrawFn, name: str) -> bytes:
+    """A valid message with one or more fields removed, retyped, resized or poisoned, then re-packed."""
+    obj = msgpack.unpackb(BASES[name], raw=False)
+    for _ in range(draw(st.integers(1, 3))):
+        key = draw(st.sampled_from(sorted(obj)))
+        how = draw(st.sampled_from(["remove", "retype", "array", "nan", "long"]))
+        if how == "remove":
+            obj.pop(key)
+        elif how == "array" and isinstance(obj[key], dict) and "dtype" in obj[key]:
+            obj[key] = _mutate_array(obj[key], draw)
+        elif how == "array" and key == "params" and isinstance(obj[key], dict) and obj[key] \
+                and all(isinstance(v, dict) and "dtype" in v for v in obj[key].values()):
+            name = draw(st.sampled_from(sorted(obj[key])))
+            obj[key] = {**obj[key], name: _mutate_array(obj[key][name], draw)}
+        elif how == "nan":
+            obj[key] = draw(st.sampled_from([math.nan, math.inf, -math.inf]))
+        elif how == "long":
+            obj[key] = draw(st.sampled_from(["x" * 5000, b"\xff" * 5000, list(range(2000))]))
+        else:
+            obj[key] = draw(junk_values)
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+@st.composite
+def damaged(draw: st.DrawFn, name: str) -> bytes:
+    """Valid bytes truncated, bit-flipped or given a huge length header."""
+    data = bytearray(BASES[name])
+    how = draw(st.sampled_from(["truncate", "flip", "huge_bin", "prefix"]))
+    if how == "truncate":
+        return bytes(data[: draw(st.integers(0, len(data) - 1))])
+    if how == "flip":
+        for _ in range(draw(st.integers(1, 8))):
+            data[draw(st.integers(0, len(data) - 1))] ^= 1 << draw(st.integers(0, 7))
+        return bytes(data)
+    if how == "huge_bin":
+        return b"\xc6\xff\xff\xff\xf0" + bytes(data[:64])  # bin32 claiming ~4 GB
+    return draw(st.binary(min_size=1, max_size=8)) + bytes(data)
+
+
+def payloads(name: str) -> st.SearchStrategy[bytes]:
+    return st.one_of(st.binary(max_size=512), mutated(name), damaged(name))
+
+
+def decode_within_budget(data: bytes, cls: type[p.Message]) -> None:
+    tracemalloc.start()
+    try:
+        try:
+            msg = p.decode(data, cls)
+        except p.DecodeError as exc:
+            assert str(exc)
+            msg = None
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    # proportional to what arrived: raw bytes, their unpacked copy, decoded arrays/images
+    assert peak <= 4 * len(data) + 200_000, (peak, len(data))
+    assert peak <= cls.MAX_BYTES + 200_000
+    if msg is not None:
+        assert isinstance(msg, cls)
+        assert p.decode(p.encode(msg), cls) is not None  # what is accepted is valid again
+
+
+BASES = {name: p.encode(msg) for name, msg in examples().items()}
+TYPES = {"Step": p.Step, "StepBox": p.Step, "Takeover": p.Takeover, "Weights": p.Weights,
+         "Status": p.Status, "SimState": p.SimState}
+
+
+@pytest.mark.parametrize("name", ["Step", "Takeover", "Weights", "Status", "SimState"])
+def test_decoder_raises_only_decode_error(name: str) -> None:
+    cls = TYPES[name]
+    seen: set[bytes] = set()
+
+    @FUZZ
+    @given(payloads(name))
+    def run(data: bytes) -> None:
+        seen.add(data)
+        decode_within_budget(data, cls)
+
+    run()
+    assert len(seen) >= EXAMPLES_PER_TYPE * 0.9, f"only {len(seen)} distinct payloads"
+
+
+def test_box_step_fuzz() -> None:
+    @settings(max_examples=500, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
+    @given(payloads("StepBox"))
+    def run(data: bytes) -> None:
+        decode_within_budget(data, p.Step)
+
+    run()
