@@ -1,0 +1,1 @@
+"""Perception on the robot: person detection and tracking for the following task."""
