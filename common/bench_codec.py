@@ -1,0 +1,97 @@
+"""`pvp4real bench codec`: bytes on the wire and encode/decode time of every message type.
+
+The RGB-D Step is measured on frames rendered by the fake world along a driven episode (not a blank
+image), since JPEG and PNG sizes depend on what the picture holds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from pvp4real.common import protocol as p
+from pvp4real.common.sim import make_sim
+
+
+def rgbd_steps(count: int, seed: int, jpeg_quality: int) -> list[bytes]:
+    """Encoded Steps of a nav episode driven by the expert (reset when it ends)."""
+    sim = make_sim("nav", seed=seed)
+    frame, out = sim.reset(seed=seed), []
+    for index in range(count):
+        action = sim.expert_action()
+        msg = p.Step(robot="bench", t=time.monotonic(), seq=index, episode=f"bench-{seed}", index=index,
+                     a_n=action, a_h=None, weights_version=1, tick_ms=1.0, rgb=frame["rgb"], depth=frame["depth"])
+        out.append(p.encode(msg, jpeg_quality=jpeg_quality))
+        frame = sim.step(action)
+        if sim.outcome is not None:
+            frame = sim.reset(seed=seed + index + 1)
+    return out
+
+
+def _median_us(fn: Callable[[], object], repeat: int) -> float:
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e6)
+
+
+def _small_messages() -> dict[str, p.Message]:
+    zeros2 = np.zeros(2, np.float32)
+    return {
+        "Takeover": p.Takeover(robot="r0", t=1.0, seq=1, engaged=True, a_h=zeros2, device="gamepad"),
+        "Status": p.Status(robot="r0", t=1.0, seq=1, mode="agent", weights_version=3, steps=10),
+        "SimState": p.SimState(robot="r0", t=1.0, seq=1, task="nav", pose=np.zeros(3), twist=np.zeros(2),
+                               a_n=zeros2, expert_action=zeros2, obstacles=np.zeros((8, 3)), people=np.zeros((3, 4))),
+    }
+
+
+def _row(sizes: list[int], msg: p.Message, data: bytes, jpeg_quality: int, repeat: int) -> dict[str, float]:
+    cls = type(msg)
+    return {
+        "bytes_mean": float(np.mean(sizes)), "bytes_p95": float(np.percentile(sizes, 95)),
+        "bytes_max": float(np.max(sizes)),
+        "encode_us": _median_us(lambda: p.encode(msg, jpeg_quality), repeat),
+        "decode_us": _median_us(lambda: p.decode(data, cls), repeat),
+    }
+
+
+def measure(count: int, seed: int, jpeg_quality: int, repeat: int) -> dict[str, dict[str, float]]:
+    steps = rgbd_steps(count, seed, jpeg_quality)
+    middle = steps[len(steps) // 2]
+    results = {"Step (RGB-D)": _row([len(b) for b in steps], p.decode(middle, p.Step), middle, jpeg_quality, repeat)}
+    for name, msg in _small_messages().items():
+        data = p.encode(msg)
+        results[name] = _row([len(data)], msg, data, jpeg_quality, repeat)
+    results["Step (RGB-D)"]["naive_stack_bytes"] = float(2 * 84 * 84 * 20 * 4)  # float32 (s, s') stacks
+    return results
+
+
+def print_table(results: dict[str, dict[str, float]]) -> None:
+    print(f"{'message':<14} {'mean B':>9} {'p95 B':>9} {'max B':>9} {'encode us':>10} {'decode us':>10}")
+    for name, r in results.items():
+        print(f"{name:<14} {r['bytes_mean']:>9.0f} {r['bytes_p95']:>9.0f} {r['bytes_max']:>9.0f} "
+              f"{r['encode_us']:>10.0f} {r['decode_us']:>10.0f}")
+
+
+def cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="pvp4real bench codec", description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=300, help="RGB-D Steps rendered and encoded")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the fake world")
+    parser.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of the RGB frame")
+    parser.add_argument("--repeat", type=int, default=200, help="timing repetitions per message type")
+    parser.add_argument("--json", type=Path, default=None, help="write the figures to this file")
+    args = parser.parse_args(argv)
+    results = measure(args.steps, args.seed, args.jpeg_quality, args.repeat)
+    print_table(results)
+    if args.json:
+        args.json.write_text(json.dumps({"jpeg_quality": args.jpeg_quality, "steps": args.steps, "results": results},
+                                        indent=2))
+    return 0
+
