@@ -1,0 +1,150 @@
+"""PVP4Real as a stable-baselines3 algorithm: a `TD3` subclass (design §5, paper §III).
+
+Two ways to use it:
+- `PVP4Real("MlpPolicy" | "CnnPolicy", env).learn(n)` on a Gymnasium env whose `info` carries
+  `takeover` (bool), `raw_action` (the applied action) and optionally `takeover_start`; the novice
+  action is the one the model passed to `env.step`. No reward is used.
+- the feed API of the learner service: `PVP4Real.from_spaces(obs_space, act_space)`,
+  `add_transition(...)`, `train(gradient_steps)`, `export_policy()`.
+
+`train()` keeps SB3's TD3 order: no-grad target, critic step, delayed actor step, Polyak update.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, ClassVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import TD3
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
+from stable_baselines3.common.type_aliases import GymEnv
+from stable_baselines3.common.utils import configure_logger, polyak_update
+from stable_baselines3.common.vec_env import VecTransposeImage
+
+from pvp4real.common.policy_net import build_policy
+from pvp4real.learner import losses
+from pvp4real.learner.buffers import HumanNoviceBuffers
+from pvp4real.learner.networks import default_policy_kwargs, policy_spec, twin_q
+
+
+class PVP4Real(TD3):
+    """TD3 with two buffers, the proxy-value critic loss and the masked BC policy loss.
+
+    Paper defaults: N = 1024, lr 1e-4, B = `proxy_value` = 1, λ_BC = `bc_weight` = 1, γ = 0.99,
+    τ = 0.05, no exploration noise (the human is the exploration), training from the first step.
+    `buffer_size` is the capacity of each of D_h and D_n.
+    """
+
+    LOG_KEYS: ClassVar[tuple[str, ...]] = ("critic_td_loss", "critic_proxy_loss", "q_human", "q_novice")
+
+    def __init__(self, policy: str | type, env: GymEnv | str | None, variant: str = "pvp4real",
+                 learning_rate: float = 1e-4, buffer_size: int = 100_000, learning_starts: int = 0,
+                 batch_size: int = 1024, tau: float = 0.05, gamma: float = 0.99, proxy_value: float = 1.0,
+                 bc_weight: float = 1.0, replay_buffer_class: type | None = None, _init_setup_model: bool = True,
+                 **kwargs: Any) -> None:
+        self.variant = losses.check_variant(variant)
+        self.proxy_value = float(proxy_value)
+        self.bc_weight = float(bc_weight)
+        super().__init__(policy, env, learning_rate=learning_rate, buffer_size=buffer_size,
+                         learning_starts=learning_starts, batch_size=batch_size, tau=tau, gamma=gamma,
+                         replay_buffer_class=replay_buffer_class or HumanNoviceBuffers, _init_setup_model=False,
+                         **kwargs)
+        if _init_setup_model:
+            self._setup_model()
+
+    @classmethod
+    def from_spaces(cls, observation_space: spaces.Space, action_space: spaces.Box, policy: str | None = None,
+                    **kwargs: Any) -> PVP4Real:
+        """A model with no env, fed by `add_transition`; channel-last image spaces are accepted as is."""
+        if is_image_space(observation_space) and not is_image_space_channels_first(observation_space):
+            observation_space = VecTransposeImage.transpose_space(observation_space)  # what SB3 does to envs
+        policy = policy or ("CnnPolicy" if is_image_space(observation_space) else "MlpPolicy")
+        model = cls(policy, None, _init_setup_model=False, **kwargs)
+        model.observation_space, model.action_space, model.n_envs = observation_space, action_space, 1
+        model._setup_model()
+        return model
+
+    def _setup_model(self) -> None:
+        # The paper's networks unless the caller chose others (idempotent: saved kwargs already hold them).
+        self.policy_kwargs = {**default_policy_kwargs(self.observation_space), **self.policy_kwargs}
+        super()._setup_model()
+        if not hasattr(self, "_logger"):  # fed or loaded models train without learn(), which sets one up
+            self.set_logger(configure_logger(self.verbose, self.tensorboard_log, "PVP4Real"))
+
+    # ---------------------------------------------------------------- training
+    def train(self, gradient_steps: int = 1, batch_size: int | None = None) -> None:
+        """`gradient_steps` PVP4Real updates on balanced batches; a no-op while both buffers are empty."""
+        if self.replay_buffer is None or self.replay_buffer.size() == 0 or gradient_steps <= 0:
+            return
+        start = time.perf_counter()
+        self.policy.set_training_mode(True)
+        self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
+        critic_parts, actor_parts = [], []
+        for _ in range(gradient_steps):
+            self._n_updates += 1
+            batch = self.replay_buffer.sample(batch_size or self.batch_size)
+            critic_parts.append(self._critic_step(batch))
+            if self._n_updates % self.policy_delay == 0:
+                actor_parts.append(self._actor_step(batch))
+                self._polyak_update()
+        self._log_train(critic_parts, actor_parts, gradient_steps / (time.perf_counter() - start))
+
+    def _critic_step(self, batch: losses.TransitionBatch) -> th.Tensor:
+        with th.no_grad():
+            target = losses.td_target(batch, self.actor_target, self.critic_target, self.gamma,
+                                      self.target_policy_noise, self.target_noise_clip)
+        rows = batch.intervened_rows
+        q_applied, q_novice = twin_q(self.critic, batch.observations, batch.actions, rows, batch.novice_actions[rows])
+        loss, parts = losses.critic_loss(batch, q_applied, q_novice, target, self.proxy_value)
+        self.critic.optimizer.zero_grad()
+        loss.backward()
+        self.critic.optimizer.step()
+        return th.stack(parts)
+
+    def _actor_step(self, batch: losses.TransitionBatch) -> th.Tensor:
+        actions = self.actor(batch.observations)
+        q1 = None if self.variant == "bc" else self.critic.q1_forward(batch.observations, actions)
+        loss, parts = losses.actor_loss(batch, actions, q1, self.bc_weight, self.variant)
+        self.actor.optimizer.zero_grad()
+        loss.backward()
+        self.actor.optimizer.step()
+        return th.stack(parts)
+
+    def _polyak_update(self) -> None:
+        polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+        polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+        polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
+        polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
+
+    def _log_train(self, critic_parts: list[th.Tensor], actor_parts: list[th.Tensor], updates_per_s: float) -> None:
+        # One device sync per train() call, not one per logged number per update.
+        critic = th.stack(critic_parts).mean(0).tolist()
+        for key, value in zip(self.LOG_KEYS, critic, strict=True):
+            self.logger.record(f"train/{key}", value)
+        self.logger.record("train/critic_loss", critic[0] + critic[1])
+        if actor_parts:
+            q_term, bc_term = th.stack(actor_parts).mean(0).tolist()
+            self.logger.record("train/actor_q_loss", q_term)
+            self.logger.record("train/actor_bc_loss", bc_term)
+        self.logger.record("train/buffer_human", self.replay_buffer.human.size())
+        self.logger.record("train/buffer_novice", self.replay_buffer.novice.size())
+        self.logger.record("train/updates_per_s", updates_per_s)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    # ---------------------------------------------------------------- feed API
+    def add_transition(self, obs: np.ndarray, next_obs: np.ndarray, a_n: np.ndarray, a_h: np.ndarray | None,
+                       intervened: bool, takeover_start: bool = False, done: bool = False,
+                       timeout: bool = False) -> None:
+        """One transition `(s, a_n, a_h, I, s')` as the actor built it (channel-last uint8 images are fine)."""
+        self.replay_buffer.add_transition(obs, next_obs, a_n, a_h, intervened, takeover_start, done, timeout)
+        self.num_timesteps += 1
+
+    def export_policy(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """`(spec, {name: float32 array})` of the actor, for `common.policy_net.build_policy`/`load_params`."""
+        spec = policy_spec(self.actor, self.observation_space, int(np.prod(self.action_space.shape)))
+        state = self.actor.state_dict()
+        names = build_policy(spec).state_dict().keys()
+        return spec, {name: state[name].detach().cpu().numpy().astype(np.float32, copy=True) for name in names}
