@@ -1,0 +1,261 @@
+"""The takeover client: an input device turned into Takeover messages (design §1, §3, §4).
+
+Every change of the device's state is published at once (an engage must not wait for the next
+resend); between changes the newest state is re-sent at `cfg.rate_hz` (>= 20 Hz), so the actor's
+freshness deadline holds while the person keeps the deadman down. A device that is gone or silent
+reports `connected=False`, which is always sent as `engaged=False`: never a stale engage. On exit one
+last released Takeover goes out before the liveliness token is withdrawn.
+
+In-process use (tests, the demo): `run_client(cfg, session, device, stop_event)`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol, TextIO
+
+import numpy as np
+import zenoh
+
+from pvp4real.common import topics, transport
+from pvp4real.common.config import TeleopConfig
+from pvp4real.common.protocol import DecodeError, Status, Takeover, decode, encode
+from pvp4real.teleop.device import DeviceInput, DeviceUnavailableError, InputDevice, make_device
+
+DEVICE_MODULES = ("gamepad", "joystick", "keyboard", "simulated")
+DISPLAY_PERIOD_S = 0.1
+
+
+def load_devices() -> None:
+    """Imports the device modules so each registers itself (a module not written yet is skipped)."""
+    for name in DEVICE_MODULES:
+        module = f"pvp4real.teleop.{name}"
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name != module:
+                raise
+
+
+class TakeoverSink(Protocol):
+    """Where Takeover messages go: the Zenoh publisher, or the terminal in a dry run."""
+
+    def send(self, msg: Takeover, changed: bool) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class ZenohSink:
+    """Publishes on `pvp4real/robot/<id>/takeover` with the Takeover QoS (REAL_TIME, express, DROP)."""
+
+    def __init__(self, session: zenoh.Session, robot: str) -> None:
+        self.publisher = transport.declare_publisher(session, topics.takeover(robot), transport.TAKEOVER)
+
+    def send(self, msg: Takeover, changed: bool) -> None:
+        self.publisher.put(encode(msg))
+
+    def close(self) -> None:
+        self.publisher.undeclare()
+
+
+class PrintSink:
+    """`--dry-run`: prints every change, and the re-sent state once a second, instead of publishing."""
+
+    def __init__(self, out: TextIO | None = None, repeat_s: float = 1.0) -> None:
+        self.out = out or sys.stdout
+        self.repeat_s = repeat_s
+        self.resent = 0
+        self.last_print = -math.inf
+
+    def send(self, msg: Takeover, changed: bool) -> None:
+        now = time.monotonic()
+        if not changed:
+            self.resent += 1
+            if now - self.last_print < self.repeat_s:
+                return
+        self.last_print = now
+        note = "change" if changed else f"re-sent x{self.resent}"
+        self.resent = 0
+        self.out.write(f"would send {format_takeover(msg)}  ({note})\n")
+        self.out.flush()
+
+    def close(self) -> None:
+        pass
+
+
+def format_takeover(msg: Takeover) -> str:
+    return (f"seq={msg.seq} engaged={msg.engaged!s:5} a_h=({msg.a_h[0]:+.3f}, {msg.a_h[1]:+.3f}) "
+            f"estop={msg.estop!s:5} device={msg.device}")
+
+
+@dataclass
+class RobotView:
+    """What the client knows of the robot: the newest Status and when it arrived (local clock)."""
+
+    status: Status | None = None
+    received_at: float = -math.inf
+    bad: int = 0
+    one_way_min: float = math.inf  # min(arrival - sender stamp): clock offset + best-case delay
+    jitter_s: float = 0.0  # this Status's delay above the best case seen (no clock comparison needed)
+
+    def age(self, now: float) -> float:
+        return now - self.received_at
+
+    def take(self, payload: bytes, now: float) -> None:
+        try:
+            status = decode(payload, Status)
+        except DecodeError:
+            self.bad += 1
+            return
+        self.status, self.received_at = status, now
+        self.one_way_min = min(self.one_way_min, now - status.t)
+        self.jitter_s = (now - status.t) - self.one_way_min
+
+
+@dataclass
+class ClientStats:
+    """Counters of one client run (for tests, the bench and the display)."""
+
+    sent: int = 0
+    changes: int = 0
+    last: Takeover | None = None
+    send_times: list[float] = field(default_factory=list)
+    keep_send_times: bool = False
+
+
+def takeover_of(state: DeviceInput, cfg: TeleopConfig, seq: int) -> Takeover:
+    """The message for a device state: engaged only while connected and not e-stopped; a_h clamped."""
+    engaged = bool(state.engaged and state.connected and not state.estop)
+    action = np.nan_to_num(np.asarray(state.action, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    a_h = np.clip(action, -1.0, 1.0).astype(np.float32) if engaged else np.zeros(2, np.float32)
+    return Takeover(robot=cfg.robot, t=time.monotonic(), seq=seq, engaged=engaged, a_h=a_h,
+                    device=cfg.device, estop=bool(state.estop))
+
+
+def same_intent(a: Takeover | None, b: Takeover) -> bool:
+    return (a is not None and a.engaged == b.engaged and a.estop == b.estop
+            and bool(np.array_equal(a.a_h, b.a_h)))
+
+
+class Client:
+    """One takeover client: device in, Takeover messages out, Status in for the display."""
+
+    def __init__(self, cfg: TeleopConfig, session: zenoh.Session | None, device: InputDevice,
+                 sink: TakeoverSink, display: Any = None) -> None:
+        self.cfg, self.session, self.device, self.sink, self.display = cfg, session, device, sink, display
+        self.period = 1.0 / cfg.rate_hz
+        self.stats = ClientStats()
+        self.robot = RobotView()
+        self.state = DeviceInput(connected=False, detail="not polled yet")
+        self._status_sub: Any = None
+        self._next_send = -math.inf
+        self._next_display = -math.inf
+
+    def open(self) -> None:
+        if self.session is not None:
+            self._status_sub = self.session.declare_subscriber(
+                topics.status(self.cfg.robot), zenoh.handlers.RingChannel(1))
+
+    def step(self) -> None:
+        """One iteration: wait for input (at most until the next resend), publish, refresh the display."""
+        timeout = max(0.0, min(self._next_send, self._next_display) - time.monotonic())
+        self.state = self.device.poll(timeout)
+        now = time.monotonic()
+        msg = takeover_of(self.state, self.cfg, self.stats.sent)
+        changed = not same_intent(self.stats.last, msg)
+        if changed or now >= self._next_send:
+            self.publish(msg, changed)
+        self._take_status(now)
+        if self.display is not None and now >= self._next_display:
+            self._next_display = now + DISPLAY_PERIOD_S
+            self.display.update(self.state, self.stats.last, self.robot, now)
+
+    def publish(self, msg: Takeover, changed: bool) -> None:
+        self.sink.send(msg, changed)
+        self.stats.sent += 1
+        self.stats.changes += int(changed)
+        self.stats.last = msg
+        self._next_send = msg.t + self.period
+        if self.stats.keep_send_times:
+            self.stats.send_times.append(msg.t)
+
+    def _take_status(self, now: float) -> None:
+        if self._status_sub is None:
+            return
+        sample = self._status_sub.try_recv()
+        if sample is not None:
+            self.robot.take(sample.payload.to_bytes(), now)
+
+    def release(self) -> None:
+        """The last word on exit: released, so the actor never holds a stale engage."""
+        estop = self.stats.last.estop if self.stats.last is not None else False
+        self.publish(takeover_of(DeviceInput(connected=False, estop=estop), self.cfg, self.stats.sent), True)
+
+    def close(self) -> None:
+        if self._status_sub is not None:
+            self._status_sub.undeclare()
+        self.sink.close()
+
+
+def run_client(cfg: TeleopConfig, session: zenoh.Session | None, device: InputDevice,
+               stop_event: threading.Event, display: Any = None, sink: TakeoverSink | None = None) -> ClientStats:
+    """Runs the client until `stop_event` is set: connects and closes `device`, declares the publisher
+    and the liveliness token `pvp4real/robot/<id>/alive/teleop` (both withdrawn on return).
+
+    With `session=None` (dry run) nothing goes on the network and messages are printed."""
+    if sink is None:
+        sink = PrintSink() if session is None or cfg.dry_run else ZenohSink(session, cfg.robot)
+    token = transport.declare_token(session, topics.robot_alive(cfg.robot, "teleop")) if session else None
+    client = Client(cfg, session, device, sink, display)
+    device.connect()
+    try:
+        client.open()
+        while not stop_event.is_set():
+            client.step()
+    finally:
+        try:
+            client.release()
+        finally:
+            device.close()
+            client.close()
+            if token is not None:
+                token.undeclare()
+            if display is not None:
+                display.close()
+    return client.stats
+
+
+def _needs_session(cfg: TeleopConfig) -> bool:
+    # the simulated human reads SimState from the network even when its output is only printed
+    return not cfg.dry_run or cfg.device == "simulated"
+
+
+def _run(cfg: TeleopConfig, session: zenoh.Session | None, stop: threading.Event) -> ClientStats:
+    from pvp4real.teleop.display import TerminalDisplay
+
+    device = make_device(cfg, session)
+    display = None if cfg.dry_run else TerminalDisplay(cfg)
+    return run_client(cfg, session, device, stop, display=display)
+
+
+def main(cfg: TeleopConfig) -> int:
+    """`pvp4real teleop`: runs until Ctrl-C (or the device asks to quit); 2 if the device cannot start."""
+    load_devices()
+    stop = threading.Event()
+    try:
+        if _needs_session(cfg):
+            with transport.open_session(cfg) as session:
+                _run(cfg, session, stop)
+        else:
+            _run(cfg, None, stop)
+    except DeviceUnavailableError as exc:
+        print(f"pvp4real teleop: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\npvp4real teleop: stopped (released)", file=sys.stderr)
+    return 0

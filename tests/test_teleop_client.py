@@ -1,0 +1,128 @@
+"""The takeover client over real Zenoh sessions: immediate changes, re-send rate, release, liveliness."""
+
+from __future__ import annotations
+
+import io
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from pvp4real.common import topics, transport
+from pvp4real.common.config import TeleopConfig
+from pvp4real.teleop.client import PrintSink
+from tests.teleop_helpers import WAIT_S, ClientThread, ScriptedDevice, TakeoverInbox
+
+
+def teleop_cfg(**kwargs) -> TeleopConfig:
+    return TeleopConfig(robot="r0", device="scripted", **kwargs)
+
+
+def start(sessions, hub, **kwargs):
+    listener = sessions(listen=[hub])
+    inbox = TakeoverInbox(listener)
+    device = ScriptedDevice()
+    teleop_session = sessions(connect=[hub])
+    client = ClientThread(teleop_cfg(**kwargs), teleop_session, device)
+    assert device.connected.wait(WAIT_S)
+    inbox.wait_for(lambda m: not m.engaged)  # the link is up: the resend of the initial state arrives
+    return listener, inbox, device, client
+
+
+def test_an_engage_is_published_at_once_with_the_person_action(sessions, hub) -> None:
+    _, inbox, device, client = start(sessions, hub)
+    device.push(engaged=True, action=(0.5, -0.25))
+    msg = inbox.wait_for(lambda m: m.engaged)
+    np.testing.assert_allclose(msg.a_h, [0.5, -0.25])
+    assert msg.device == "scripted" and msg.robot == "r0" and not msg.estop
+    device.push(engaged=False, action=(0.5, -0.25))
+    msg = inbox.wait_for(lambda m: not m.engaged)
+    np.testing.assert_allclose(msg.a_h, [0.0, 0.0])  # released: the person's action no longer counts
+    stats = client.stop()
+    assert stats.changes >= 3
+
+
+def test_the_state_is_resent_at_the_configured_rate_while_nothing_changes(sessions, hub) -> None:
+    _, inbox, device, client = start(sessions, hub, rate_hz=40.0)
+    device.push(engaged=True, action=(0.1, 0.0))
+    inbox.wait_for(lambda m: m.engaged)
+    arrivals = [inbox.messages.get(timeout=WAIT_S)[0] for _ in range(41)]
+    client.stop()
+    gaps = np.diff(arrivals)
+    # the resend period is 25 ms; a loaded CI box delays some, so check the median, not the tail
+    assert 0.015 < float(np.median(gaps)) < 0.05, gaps
+
+
+def test_seq_rises_and_actions_are_clamped_into_range(sessions, hub) -> None:
+    _, inbox, device, client = start(sessions, hub)
+    device.push(engaged=True, action=(3.0, float("nan")))
+    msg = inbox.wait_for(lambda m: m.engaged)
+    np.testing.assert_allclose(msg.a_h, [1.0, 0.0])
+    later = inbox.next()
+    assert later.seq > msg.seq
+    client.stop()
+
+
+def test_a_disconnected_device_is_sent_released_even_if_it_claims_engaged(sessions, hub) -> None:
+    _, inbox, device, client = start(sessions, hub)
+    device.push(engaged=True, action=(0.3, 0.3))
+    inbox.wait_for(lambda m: m.engaged)
+    device.push(engaged=True, action=(0.3, 0.3), connected=False)
+    inbox.wait_for(lambda m: not m.engaged)
+    for _ in range(5):
+        assert not inbox.next().engaged
+    client.stop()
+
+
+def test_an_estop_is_sent_not_engaged(sessions, hub) -> None:
+    _, inbox, device, client = start(sessions, hub)
+    device.push(engaged=True, action=(0.3, 0.3), estop=True)
+    msg = inbox.wait_for(lambda m: m.estop)
+    assert not msg.engaged
+    client.stop()
+
+
+def test_stopping_sends_released_and_withdraws_the_liveliness_token(sessions, hub) -> None:
+    listener, inbox, device, client = start(sessions, hub)
+    watch = transport.LivelinessWatch(listener, topics.robot_alive("*", "teleop"))
+    key = topics.robot_alive("r0", "teleop")
+    assert watch.wait(lambda alive: key in alive, WAIT_S)
+    device.push(engaged=True, action=(0.2, 0.0))
+    inbox.wait_for(lambda m: m.engaged)
+    client.stop()
+    assert device.closed.is_set()
+    assert watch.wait(lambda alive: key not in alive, WAIT_S)
+    time.sleep(0.1)  # whatever is still in flight has arrived: the last word is "released"
+    last = None
+    while not inbox.messages.empty():
+        last = inbox.messages.get()[1]
+    assert last is not None and not last.engaged
+    watch.close()
+
+
+def test_a_dry_run_prints_instead_of_publishing() -> None:
+    out = io.StringIO()
+    device = ScriptedDevice()
+    client = ClientThread(teleop_cfg(dry_run=True), None, device, sink=PrintSink(out, repeat_s=0.05))
+    device.push(engaged=True, action=(0.5, 0.0))
+    time.sleep(0.3)
+    client.stop()
+    text = out.getvalue()
+    assert "engaged=True" in text and "a_h=(+0.500, +0.000)" in text and "(change)" in text
+    assert "re-sent" in text
+
+
+def test_the_teleop_never_imports_the_actor_or_the_learner() -> None:
+    code = (
+        "import sys\n"
+        "import pvp4real.teleop.main, pvp4real.teleop.client, pvp4real.teleop.display\n"
+        "from pvp4real.teleop.client import load_devices\n"
+        "load_devices()\n"
+        "import pvp4real.teleop.bench\n"
+        "bad = sorted(m for m in sys.modules if m.startswith(('pvp4real.actor', 'pvp4real.learner',"
+        " 'stable_baselines3')))\n"
+        "print(','.join(bad))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "", out.stdout
