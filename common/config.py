@@ -231,6 +231,70 @@ def parse_or_exit(cls: type[T], argv: Sequence[str] | None = None, prog: str | N
 
 
 @dataclasses.dataclass
+class CameraConfig:
+    """A camera on the robot (`[camera]`): where frames come from for drivers without their own images."""
+
+    kind: Literal["none", "opencv", "realsense"] = option("none", "none, opencv (VideoCapture) or realsense (D435i)")
+    device: str = option("0", "opencv: device index or path/URL; realsense: serial number (empty: the first one)")
+    width: int = option(1280, "capture width (the paper: 1280x720 at 30 fps)")
+    height: int = option(720, "capture height")
+    fps: int = option(30, "capture rate")
+    detector: str = option("hog", "follow task: person detector turning frames into the box")
+    detect_width: int = option(640, "follow task: frames are resized to this width before detection")
+
+    def validate(self) -> None:
+        if self.width < 16 or self.height < 16 or self.fps < 1:
+            raise ConfigError(f"camera: width/height >= 16 and fps >= 1, got {self.width}x{self.height}@{self.fps}")
+        if self.detect_width < 64:
+            raise ConfigError(f"camera.detect_width: must be >= 64, got {self.detect_width}")
+
+
+TWIST_HASH = "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a"
+
+
+@dataclasses.dataclass
+class Ros2Config:
+    """ROS 2 over Zenoh (`[ros2]`), no ROS install: zenoh-bridge-ros2dds or rmw_zenoh on the robot."""
+
+    flavor: Literal["bridge", "rmw_zenoh"] = option("bridge", "bridge: zenoh-bridge-ros2dds keys; rmw_zenoh: its keys")
+    namespace: str = option("", "ROS namespace of the robot's topics, e.g. robot1 (empty: none)")
+    domain_id: int = option(0, "rmw_zenoh only: ROS_DOMAIN_ID, the first chunk of every key")
+    cmd_vel: str = option("cmd_vel", "geometry_msgs/Twist topic the robot obeys")
+    image: str = option("camera/color/image_raw/compressed", "colour image topic")
+    image_type: Literal["CompressedImage", "Image"] = option("CompressedImage", "message type of the colour topic")
+    depth: str = option("camera/aligned_depth_to_color/image_raw", "depth aligned to colour (empty: none)")
+    depth_type: Literal["Image", "CompressedImage"] = option("Image", "message type of the depth topic")
+    twist_hash: str = option(TWIST_HASH, "rmw_zenoh only: type hash of geometry_msgs/Twist (your distro's)")
+    image_hash: str = option("*", "rmw_zenoh only: type hash of the colour topic (* accepts any)")
+    depth_hash: str = option("*", "rmw_zenoh only: type hash of the depth topic (* accepts any)")
+    connect: list[str] = option([], "endpoints of the robot's bridge/router (empty: use the actor's session)")
+    first_frame_timeout_s: float = option(5.0, "connect() waits this long for the first image (0: don't wait)")
+    max_linear_mps: float = option(0.5, "linear velocity at throttle 1")
+    max_angular_rps: float = option(1.0, "angular velocity at steer 1")
+
+    def validate(self) -> None:
+        if self.domain_id < 0 or self.max_linear_mps <= 0 or self.max_angular_rps <= 0:
+            raise ConfigError("ros2: domain_id >= 0 and positive max_linear_mps/max_angular_rps required")
+        if not self.cmd_vel.strip("/") or not self.image.strip("/"):
+            raise ConfigError("ros2: cmd_vel and image topics must be set")
+
+
+@dataclasses.dataclass
+class Go2Config:
+    """Unitree Go2 through unitree-sdk2 (`[go2]`)."""
+
+    interface: str = option("eth0", "network interface wired to the Go2 (DDS runs over it)")
+    domain_id: int = option(0, "DDS domain of the Go2")
+    camera: Literal["go2", "config"] = option("go2", "go2: the dog's front camera (VideoClient); config: [camera]")
+    max_linear_mps: float = option(0.8, "linear velocity at throttle 1 (sport mode Move)")
+    max_angular_rps: float = option(1.2, "angular velocity at steer 1")
+
+    def validate(self) -> None:
+        if self.max_linear_mps <= 0 or self.max_angular_rps <= 0:
+            raise ConfigError("go2: max_linear_mps and max_angular_rps must be > 0")
+
+
+@dataclasses.dataclass
 class ActorConfig(NetConfig):
     """pvp4real actor: drives the robot at 5 Hz with the newest policy and streams every step."""
 
@@ -248,6 +312,9 @@ class ActorConfig(NetConfig):
     spool_max_mb: int = option(512, "bound of the on-disk spool; the oldest Steps go first past it")
     jpeg_quality: int = option(90, "JPEG quality of the RGB frame in each Step")
     record: str = option("", "MCAP file recording what this process sends and receives (empty: none)")
+    camera: CameraConfig = option(CameraConfig(), "camera of real-robot drivers")
+    ros2: Ros2Config = option(Ros2Config(), "ros2 driver: topics, namespace, type hashes")
+    go2: Go2Config = option(Go2Config(), "go2 driver: network interface and limits")
 
     def validate(self) -> None:
         super().validate()
