@@ -363,6 +363,82 @@ class LearnerConfig(NetConfig):
             raise ConfigError(f"gamma: must be in [0, 1), got {self.gamma}")
 
 
+SDL_BUTTONS = ("a", "b", "x", "y", "back", "guide", "start", "leftstick", "rightstick", "leftshoulder",
+               "rightshoulder", "dpup", "dpdown", "dpleft", "dpright")
+SDL_AXES = ("leftx", "lefty", "rightx", "righty", "lefttrigger", "righttrigger")
+
+
+@dataclasses.dataclass
+class GamepadConfig:
+    """[gamepad]: buttons and axes by SDL GameController name (Xbox, PlayStation, 8BitDo alike) and stick shaping.
+
+    The shaping (deadzone, expo, scales, inversion, silent_s) also applies to the `joystick` device."""
+
+    deadman: str = option("rightshoulder", "hold this button to take over (SDL name: a, b, x, y, leftshoulder, ...)")
+    estop: str = option("b", "press to latch the e-stop: the robot stops and stays stopped until cleared")
+    clear: str = option("start", "press to clear a latched e-stop")
+    linear_axis: str = option("lefty", "axis driving linear velocity (leftx, lefty, rightx, righty, ...trigger)")
+    angular_axis: str = option("rightx", "axis driving angular velocity")
+    invert_linear: bool = option(True, "sticks read negative when pushed up: invert so up drives forward")
+    invert_angular: bool = option(True, "sticks read positive to the right: invert so right turns clockwise")
+    deadzone: float = option(0.1, "stick travel (0-1) read as zero; the rest is rescaled to start from 0")
+    expo: float = option(0.3, "expo curve: 0 linear, 1 cubic (finer control near the centre)")
+    linear_scale: float = option(1.0, "full stick gives this normalised linear action")
+    angular_scale: float = option(1.0, "full stick gives this normalised angular action")
+    silent_s: float = option(0.0, "a device silent this long counts as released (0: off; a pad held still is silent)")
+    index: int = option(0, "which controller, when several are plugged in")
+
+    def validate(self) -> None:
+        for name in ("deadman", "estop", "clear"):
+            if getattr(self, name) not in SDL_BUTTONS:
+                raise ConfigError(f"gamepad.{name}: {getattr(self, name)!r} is not an SDL button "
+                                  f"({', '.join(SDL_BUTTONS)})")
+        for name in ("linear_axis", "angular_axis"):
+            if getattr(self, name) not in SDL_AXES:
+                raise ConfigError(f"gamepad.{name}: {getattr(self, name)!r} is not an SDL axis ({', '.join(SDL_AXES)})")
+        if not 0 <= self.deadzone < 0.95:
+            raise ConfigError(f"gamepad.deadzone: must be in [0, 0.95), got {self.deadzone}")
+        if not 0 <= self.expo <= 1:
+            raise ConfigError(f"gamepad.expo: must be in [0, 1], got {self.expo}")
+        if not (0 < self.linear_scale <= 1 and 0 < self.angular_scale <= 1):
+            raise ConfigError("gamepad.linear_scale/angular_scale: must be in (0, 1]")
+        if self.silent_s < 0:
+            raise ConfigError(f"gamepad.silent_s: must be >= 0, got {self.silent_s}")
+
+
+@dataclasses.dataclass
+class JoystickConfig:
+    """[joystick]: the Linux /dev/input/js* fallback, by button and axis number (Xbox layout by default)."""
+
+    path: str = option("/dev/input/js0", "joystick device file (a FIFO of js_event records works too)")
+    deadman: int = option(5, "deadman button number (5: right bumper on Xbox and PlayStation pads)")
+    estop: int = option(1, "e-stop button number (1: B / circle)")
+    clear: int = option(7, "clear button number (7: Xbox start; PlayStation options is 9)")
+    linear_axis: int = option(1, "axis number of linear velocity (1: left stick Y)")
+    angular_axis: int = option(3, "axis number of angular velocity (3: right stick X)")
+
+    def validate(self) -> None:
+        for name in ("deadman", "estop", "clear", "linear_axis", "angular_axis"):
+            if not 0 <= getattr(self, name) < 256:
+                raise ConfigError(f"joystick.{name}: must be in [0, 255], got {getattr(self, name)}")
+
+
+@dataclasses.dataclass
+class KeyboardConfig:
+    """[keyboard]: a terminal; hold w/a/s/d (or arrows) to drive, space latches the e-stop, c clears it."""
+
+    linear: float = option(0.5, "normalised linear action while w/s is held")
+    angular: float = option(0.5, "normalised angular action while a/d is held")
+    first_repeat_s: float = option(0.7, "a key counts as held this long after its press (the terminal's repeat delay)")
+    release_s: float = option(0.15, "... and this long after each repeat: no repeat within it is a release")
+
+    def validate(self) -> None:
+        if not (0 < self.linear <= 1 and 0 < self.angular <= 1):
+            raise ConfigError("keyboard.linear/angular: must be in (0, 1]")
+        if not 0 < self.release_s <= self.first_repeat_s:
+            raise ConfigError("keyboard.release_s: must be > 0 and <= first_repeat_s")
+
+
 @dataclasses.dataclass
 class TeleopConfig(NetConfig):
     """pvp4real teleop: turns an input device (or the simulated human) into Takeover messages."""
@@ -375,6 +451,9 @@ class TeleopConfig(NetConfig):
     sigma_throttle: float = option(0.46, "simulated human: expert's std on throttle (normalised)")
     epsilon: float = option(0.05, "simulated human: take over when the novice action's density < this")
     record: str = option("", "MCAP file recording what this process sends and receives (empty: none)")
+    gamepad: GamepadConfig = option(GamepadConfig(), "gamepad mapping and stick shaping")
+    joystick: JoystickConfig = option(JoystickConfig(), "Linux joystick device and its button/axis numbers")
+    keyboard: KeyboardConfig = option(KeyboardConfig(), "terminal keyboard driving")
 
     def validate(self) -> None:
         super().validate()
