@@ -57,6 +57,20 @@ class RobotDriver(ABC):
         """Zero velocity now (the safe state)."""
         self.send_velocity(0.0, 0.0)
 
+    def velocity(self, action: np.ndarray) -> tuple[float, float]:
+        """A normalised action in [-1, 1]² as (linear m/s, angular rad/s) for this robot."""
+        return self.limits.to_velocity(action)
+
+    def episode_outcome(self) -> str | None:
+        """Why the current episode ended (None while it runs); only a simulated robot ends episodes."""
+        return None
+
+    def start_episode(self) -> None:  # noqa: B027 - a real robot has no episodes to reset
+        """Begins a new episode (the fake robot resets its world; the next read() is its first frame)."""
+
+    def on_policy_action(self, a_n: np.ndarray, episode: str, index: int) -> None:  # noqa: B027
+        """Called each tick with the policy's action (the fake robot publishes SimState for the simulated human)."""
+
     def close(self) -> None:
         """Stops the robot and releases the hardware."""
         self.stop()

@@ -312,6 +312,8 @@ class ActorConfig(NetConfig):
     spool_max_mb: int = option(512, "bound of the on-disk spool; the oldest Steps go first past it")
     jpeg_quality: int = option(90, "JPEG quality of the RGB frame in each Step")
     record: str = option("", "MCAP file recording what this process sends and receives (empty: none)")
+    stats_file: str = option("", "write counters and timings as JSON here at exit (tests, benchmarks)")
+    wait_learner_s: float = option(0.0, "before the first tick, wait up to this long for a learner (0: don't)")
     camera: CameraConfig = option(CameraConfig(), "camera of real-robot drivers")
     ros2: Ros2Config = option(Ros2Config(), "ros2 driver: topics, namespace, type hashes")
     go2: Go2Config = option(Go2Config(), "go2 driver: network interface and limits")
