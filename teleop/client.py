@@ -163,7 +163,8 @@ class Client:
 
     def step(self) -> None:
         """One iteration: wait for input (at most until the next resend), publish, refresh the display."""
-        timeout = max(0.0, min(self._next_send, self._next_display) - time.monotonic())
+        wake = self._next_send if self.display is None else min(self._next_send, self._next_display)
+        timeout = max(0.0, wake - time.monotonic())
         self.state = self.device.poll(timeout)
         now = time.monotonic()
         msg = takeover_of(self.state, self.cfg, self.stats.sent)
