@@ -239,7 +239,7 @@ class CameraConfig:
     width: int = option(1280, "capture width (the paper: 1280x720 at 30 fps)")
     height: int = option(720, "capture height")
     fps: int = option(30, "capture rate")
-    detector: str = option("hog", "follow task: person detector turning frames into the box")
+    detector: str = option("hog+face", "follow task: person detector (hog, face, hog+face) making the box")
     detect_width: int = option(640, "follow task: frames are resized to this width before detection")
 
     def validate(self) -> None:
