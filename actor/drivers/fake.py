@@ -1,0 +1,109 @@
+"""The `fake` driver: the fake robot of `common.sim` behind the same interface as a real robot.
+
+`read()` advances the simulated world by one control period under the velocity commanded last (a real
+robot keeps its last command too), so a takeover applied between ticks is what the world executes.
+Each tick it publishes `SimState` (privileged state, the policy's a_n and the expert's action) for the
+simulated human. The world steps once per tick whatever the wall clock: `ActorConfig.speedup` only
+shortens the loop's period, which is how the fake robot runs faster than real time.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import numpy as np
+
+from pvp4real.actor.driver import DriverUnavailableError, Frame, RobotDriver, VelocityLimits, register_driver
+from pvp4real.common import topics, transport
+from pvp4real.common.config import ActorConfig
+from pvp4real.common.protocol import SimState, encode
+
+COMMAND_LOG = 100_000
+
+
+def _rows(value: Any, width: int) -> np.ndarray:
+    """A (N, width) float64 table from whatever the sim gives (extra columns cut; nothing usable: empty)."""
+    a = np.asarray(value if value is not None else [], dtype=np.float64)
+    if a.ndim == 2 and a.shape[1] >= width:
+        return np.ascontiguousarray(a[:, :width])
+    return np.zeros((0, width), np.float64)
+
+
+@register_driver("fake")
+class FakeDriver(RobotDriver):
+    name = "fake"
+
+    def __init__(self, cfg: ActorConfig, session: Any = None) -> None:
+        self.cfg, self.session = cfg, session
+        self.sim: Any = None
+        self.limits = VelocityLimits(1.0, 1.0)
+        self._lock = threading.Lock()
+        self._action = np.zeros(2, np.float32)
+        self._fresh = True  # the next read() returns the episode's first frame without stepping
+        self._publisher: Any = None
+        self._seq = 0
+        self.commands: deque[tuple[float, float, float]] = deque(maxlen=COMMAND_LOG)  # (monotonic, lin, ang)
+
+    def connect(self) -> None:
+        try:
+            from pvp4real.common.sim import make_sim
+        except ImportError as exc:  # the simulator is part of the package; this only guards a broken install
+            raise DriverUnavailableError(f"fake driver: the simulator cannot be imported ({exc})") from None
+        self.sim = make_sim(self.cfg.task, embodiment=self.cfg.embodiment, seed=self.cfg.seed)
+        self.limits = VelocityLimits(self.sim.profile.v_max, self.sim.profile.w_max)
+        if self.session is not None:
+            key = topics.sim_state(self.cfg.robot)
+            self._publisher = transport.declare_publisher(self.session, key, transport.SIM_STATE)
+
+    def velocity(self, action: np.ndarray) -> tuple[float, float]:
+        return self.sim.profile.command(action)
+
+    def send_velocity(self, linear_mps: float, angular_rps: float) -> None:
+        action = self.sim.profile.normalise(linear_mps, angular_rps).astype(np.float32)
+        with self._lock:
+            self._action = action
+            self.commands.append((time.monotonic(), float(linear_mps), float(angular_rps)))
+
+    def read(self) -> Frame:
+        with self._lock:
+            action = self._action.copy()
+        if self._fresh:
+            self._fresh = False
+            return dict(self.sim.frame)
+        return dict(self.sim.step(action))
+
+    def episode_outcome(self) -> str | None:
+        return self.sim.outcome
+
+    def start_episode(self) -> None:
+        self.sim.reset()
+        self._fresh = True
+
+    def on_policy_action(self, a_n: np.ndarray, episode: str, index: int) -> None:
+        if self._publisher is None:
+            return
+        self._publisher.put(encode(self.sim_state(a_n, episode, index)))
+
+    def sim_state(self, a_n: np.ndarray, episode: str, index: int) -> SimState:
+        state = self.sim.sim_state()
+        robot = state.get("robot", {})
+        self._seq += 1
+        return SimState(
+            robot=self.cfg.robot, t=time.monotonic(), seq=self._seq, task=self.cfg.task, episode=episode,
+            index=index,
+            pose=np.array([robot.get("x", 0.0), robot.get("y", 0.0), robot.get("theta", 0.0)], np.float64),
+            twist=np.array([robot.get("v", 0.0), robot.get("w", 0.0)], np.float64),
+            a_n=np.nan_to_num(np.clip(a_n, -1, 1), nan=0.0).astype(np.float32),
+            expert_action=np.asarray(state["expert_action"], np.float32),
+            obstacles=_rows(state.get("boxes", state.get("obstacles")), 3),
+            people=_rows(state.get("people"), 4))
+
+    def close(self) -> None:
+        if self.sim is not None:
+            self.stop()
+        if self._publisher is not None:
+            self._publisher.undeclare()
+            self._publisher = None

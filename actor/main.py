@@ -1,0 +1,71 @@
+"""`pvp4real actor`: the light process on the robot (numpy, torch CPU, zenoh; never SB3 or the learner)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from pvp4real.common.config import ActorConfig, parse_or_exit
+
+log = logging.getLogger("pvp4real.actor")
+
+
+def _install_stop_signals(stop: threading.Event) -> None:
+    def handler(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, handler)
+
+
+def write_json_atomic(path: str | Path, data: Any) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data))
+    os.replace(tmp, path)
+
+
+def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
+    """Drives the robot until `stop` (or SIGINT/SIGTERM, or `max_steps` ticks); 2 if the driver cannot start."""
+    import torch
+
+    import pvp4real.actor.drivers  # noqa: F401 - registers the drivers
+    from pvp4real.actor.driver import DriverUnavailableError, make_driver
+    from pvp4real.actor.loop import Actor
+    from pvp4real.common.transport import open_session
+
+    torch.set_num_threads(1)  # one core for inference: the loop must not fight the other processes
+    stop = stop or threading.Event()
+    _install_stop_signals(stop)
+    with open_session(cfg) as session:
+        driver = make_driver(cfg, session)
+        try:
+            driver.connect()
+        except DriverUnavailableError as exc:
+            print(f"pvp4real actor: {exc}", file=sys.stderr)
+            return 2
+        actor = Actor(cfg, session, driver)
+        try:
+            log.info("actor %s: driver %s, task %s, %.1f Hz x%.0f", cfg.robot, cfg.driver, cfg.task,
+                     cfg.rate_hz, cfg.speedup)
+            actor.run(stop)
+        finally:
+            actor.close()
+            driver.close()
+            if cfg.stats_file:
+                write_json_atomic(cfg.stats_file, actor.report())
+    return 0
+
+
+def cli(argv: list[str]) -> int:
+    cfg = parse_or_exit(ActorConfig, argv, prog="pvp4real actor")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s actor %(levelname)s %(message)s")
+    return main(cfg)

@@ -1,0 +1,86 @@
+"""The policy on the robot: plain torch (`common.policy_net`), random-init until weights arrive.
+
+Received `Weights` are verified off the control thread — the hash matches the spec, the spec is a valid
+architecture for this task's observation, every array has the right name, shape and dtype and is finite
+— and only then swapped in, under the lock the tick holds while it infers, so a tick always runs one
+version from start to end. A rejected message leaves the previous weights in use.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from pvp4real.common import policy_net
+from pvp4real.common.obs import observation_shape
+from pvp4real.common.protocol import Weights
+
+
+def initial_spec(task: str) -> dict[str, Any]:
+    """The architecture the learner uses by default for `task` (the robot starts from random weights of it)."""
+    if task == "nav":
+        return policy_net.cnn_spec(observation_shape("nav"))
+    return policy_net.mlp_spec(int(np.prod(observation_shape("follow"))))
+
+
+def verified_module(msg: Weights, task: str, locked_hash: str | None) -> torch.nn.Module:
+    """The policy module of `msg`, or ValueError saying why the message is refused."""
+    if policy_net.spec_hash(msg.spec) != msg.spec_hash:
+        raise ValueError(f"spec_hash {msg.spec_hash!r} does not match the spec it came with")
+    if locked_hash is not None and msg.spec_hash != locked_hash:
+        raise ValueError(f"architecture {msg.spec_hash} differs from the one in use ({locked_hash})")
+    spec = policy_net.validate_spec(msg.spec)
+    if list(spec["obs_shape"]) != list(observation_shape(task)) or spec["act_dim"] != 2:
+        raise ValueError(f"spec is for observations {spec['obs_shape']} / {spec['act_dim']} actions, "
+                         f"this robot has {list(observation_shape(task))} / 2")
+    module = policy_net.build_policy(spec)
+    policy_net.load_params(module, msg.params)
+    return module
+
+
+@dataclass
+class WeightsStats:
+    accepted: int = 0
+    rejected: int = 0
+    last_reason: str = ""
+    latencies_ms: list[float] = field(default_factory=list)  # publisher's stamp → swapped in (same host only)
+
+
+class PolicyHolder:
+    """The policy in use and its version; `act` for the loop, `offer` for the weights thread."""
+
+    def __init__(self, task: str, seed: int = 0) -> None:
+        self.task = task
+        torch.manual_seed(seed)
+        self._module = policy_net.build_policy(initial_spec(task))
+        self.version = -1
+        self.locked_hash: str | None = None
+        self.lock = threading.Lock()
+        self.stats = WeightsStats()
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """a_n = π(obs) with the weights in use (may be NaN if the weights are bad: the arbiter guards)."""
+        with self.lock, torch.inference_mode():
+            out = self._module(torch.from_numpy(np.ascontiguousarray(obs)[None]))
+        return out[0].numpy().astype(np.float32)
+
+    def offer(self, msg: Weights) -> bool:
+        """Verifies and swaps in `msg`; False (previous weights kept) with `stats.last_reason` if refused."""
+        if msg.version == self.version and msg.spec_hash == self.locked_hash:
+            return False  # the same version again (a late-joiner query racing the live stream)
+        try:
+            module = verified_module(msg, self.task, self.locked_hash)
+        except ValueError as exc:
+            self.stats.rejected += 1
+            self.stats.last_reason = str(exc)
+            return False
+        with self.lock:
+            self._module, self.version, self.locked_hash = module, msg.version, msg.spec_hash
+        self.stats.accepted += 1
+        self.stats.latencies_ms.append((time.monotonic() - msg.t) * 1000.0)
+        return True
