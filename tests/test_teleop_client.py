@@ -126,3 +126,15 @@ def test_the_teleop_never_imports_the_actor_or_the_learner() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.strip() == "", out.stdout
+
+
+def test_the_teleop_benchmark_runs_and_writes_its_figures(tmp_path) -> None:
+    import json
+
+    from pvp4real.teleop import bench
+
+    out = tmp_path / "teleop.json"
+    bench.cli(["--events", "20", "--devices", "joystick", "--json", str(out)])  # speed is the bench's verdict
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["events"] == 20 and row["source"].startswith("joystick")
+    assert 0 < row["p50_ms"] <= row["p99_ms"] <= row["max_ms"]

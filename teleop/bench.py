@@ -1,0 +1,262 @@
+"""`pvp4real bench teleop [--json FILE]`: input event → Takeover received, p99 target 2 ms.
+
+A real client (`run_client`) and a real subscriber session in its own process (as the actor would
+be) talk over loopback TCP. Input events are
+injected where the hardware would produce them: kernel `js_event` records into the FIFO the Linux
+joystick device reads, and a virtual controller inside pygame's SDL for the gamepad device. Each
+event alternates the stick between two values with the deadman held, so every change must produce a
+new Takeover; the latency is from writing the event to the subscriber's callback, both stamped with
+the host's monotonic clock.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import random
+import socket
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from pvp4real.common import topics
+from pvp4real.common.config import JoystickConfig, NetConfig, TeleopConfig
+from pvp4real.common.protocol import Takeover, decode
+from pvp4real.common.transport import open_session
+from pvp4real.teleop.client import run_client
+from pvp4real.teleop.device import InputDevice
+from pvp4real.teleop.joystick import JS_EVENT_AXIS, JS_EVENT_BUTTON, LinuxJoystick, js_event
+
+TARGET_P99_MS = 2.0
+WAIT_S = 5.0
+STICK_VALUES = (-0.4, -0.8)  # pushed up: the shaped linear action differs for each, never zero
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+@dataclass(frozen=True)
+class Arrival:
+    """One Takeover as the subscriber process saw it."""
+
+    received: float  # subscriber's time.monotonic() in its callback (CLOCK_MONOTONIC: one clock per host)
+    built: float  # the client's stamp `t`
+    engaged: bool
+    linear: float
+
+
+def _subscriber_process(hub: str, robot: str, conn: Any, ready: Any) -> None:
+    """The receiving side, in its own process as the actor would be: stamps every Takeover on arrival."""
+    with open_session(NetConfig(listen=[hub])) as session:
+        def on_sample(sample: zenoh.Sample) -> None:
+            received = time.monotonic()
+            msg = decode(sample.payload.to_bytes(), Takeover)
+            conn.send(Arrival(received, msg.t, msg.engaged, float(msg.a_h[0])))
+
+        sub = session.declare_subscriber(topics.takeover(robot), on_sample)
+        ready.set()
+        conn.recv()  # anything: stop
+        sub.undeclare()
+
+
+class Arrivals:
+    """A subscriber session in a spawned process, listening on a free loopback endpoint."""
+
+    def __init__(self, robot: str) -> None:
+        ctx = mp.get_context("spawn")  # never fork a process that may hold a Zenoh session
+        self.hub = free_endpoint()
+        self.conn, child = ctx.Pipe()
+        ready = ctx.Event()
+        self.process = ctx.Process(target=_subscriber_process, args=(self.hub, robot, child, ready), daemon=True)
+        self.process.start()
+        if not ready.wait(60):
+            raise RuntimeError("the subscriber process did not start")
+
+    def first(self, predicate: Callable[[Arrival], bool]) -> Arrival:
+        """The next Takeover satisfying `predicate` (resends in between are skipped)."""
+        deadline = time.monotonic() + WAIT_S
+        while True:
+            if not self.conn.poll(max(0.0, deadline - time.monotonic())):
+                raise TimeoutError("no matching Takeover arrived")
+            arrival = self.conn.recv()
+            if predicate(arrival):
+                return arrival
+
+    def drain(self) -> None:
+        while self.conn.poll():
+            self.conn.recv()
+
+    def close(self) -> None:
+        self.conn.send("stop")
+        self.process.join(WAIT_S)
+        if self.process.is_alive():
+            self.process.kill()
+
+
+class FifoInput:
+    """Writes js_event records into a FIFO read by the Linux joystick device."""
+
+    label = "joystick: js_event via FIFO"
+
+    def __init__(self, folder: str) -> None:
+        path = os.path.join(folder, "js0")
+        os.mkfifo(path)
+        self.fd = os.open(path, os.O_RDWR)  # a writer before the reader opens: never blocks
+        self.cfg = TeleopConfig(robot="bench", device="joystick", joystick=JoystickConfig(path=path))
+        self.js = self.cfg.joystick
+
+    def device(self) -> InputDevice:
+        return LinuxJoystick(self.cfg)
+
+    def deadman(self) -> None:
+        os.write(self.fd, js_event(JS_EVENT_BUTTON, self.js.deadman, 1))
+
+    def stick(self, value: float) -> None:
+        os.write(self.fd, js_event(JS_EVENT_AXIS, self.js.linear_axis, round(value * 32767)))
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+class SdlInput:
+    """Sets a virtual SDL game controller read by the gamepad device."""
+
+    label = "gamepad: SDL virtual controller"
+
+    def __init__(self, folder: str) -> None:
+        from pvp4real.teleop.gamepad import VirtualPad
+
+        self.pad = VirtualPad()
+        self.cfg = TeleopConfig(robot="bench", device="gamepad")
+        import pygame
+
+        self.pygame = pygame
+
+    def device(self) -> InputDevice:
+        from pvp4real.teleop.gamepad import SdlGamepad
+
+        return SdlGamepad(self.cfg)
+
+    def deadman(self) -> None:
+        self.pad.button(self.pygame.CONTROLLER_BUTTON_RIGHTSHOULDER, True)
+
+    def stick(self, value: float) -> None:
+        self.pad.axis(self.pygame.CONTROLLER_AXIS_LEFTY, value)
+
+    def close(self) -> None:
+        self.pad.unplug()
+
+
+def measure(source: Any, trials: int, progress: Callable[[str], None]) -> list[tuple[float, float]]:
+    """(total, input → message built) latencies in ms of `trials` stick changes through one running client."""
+    arrivals = Arrivals(source.cfg.robot)
+    with open_session(NetConfig(connect=[arrivals.hub])) as teleop:
+        stop = threading.Event()
+        thread = threading.Thread(target=run_client, args=(source.cfg, teleop, source.device(), stop), daemon=True)
+        thread.start()
+        try:
+            arrivals.first(lambda m: not m.engaged)  # linked and running
+            source.stick(STICK_VALUES[1])
+            source.deadman()
+            arrivals.first(lambda m: m.engaged)
+            return _trials(source, arrivals, trials, progress)
+        finally:
+            stop.set()
+            thread.join(WAIT_S)
+            arrivals.close()
+
+
+def _trials(source: Any, arrivals: Arrivals, trials: int,
+            progress: Callable[[str], None]) -> list[tuple[float, float]]:
+    rng = random.Random(0)
+    latencies = []
+    for i in range(trials):
+        value = STICK_VALUES[i % 2]
+        time.sleep(rng.uniform(0.002, 0.012))  # events at random phases of the 20 Hz resend
+        arrivals.drain()
+        sent = time.monotonic()
+        source.stick(value)
+        got = arrivals.first(lambda m, v=value: m.engaged and _matches(m.linear, v))
+        latencies.append((1000 * (got.received - sent), 1000 * (got.built - sent)))
+        if (i + 1) % 250 == 0:
+            p99 = np.percentile([t for t, _ in latencies], 99)
+            progress(f"  {source.label}: {i + 1}/{trials} events, p99 so far {p99:.3f} ms")
+    return latencies
+
+
+def _matches(linear: float, stick: float) -> bool:
+    # the other stick value gives a clearly different action; only this event's Takeover matches
+    other = STICK_VALUES[0] if stick == STICK_VALUES[1] else STICK_VALUES[1]
+    return abs(linear - _shaped(stick)) < abs(linear - _shaped(other))
+
+
+def _shaped(stick: float) -> float:
+    from pvp4real.common.config import GamepadConfig
+    from pvp4real.teleop.mapping import shape_axis
+
+    g = GamepadConfig()
+    return shape_axis(stick, g.deadzone, g.expo, g.linear_scale, g.invert_linear)
+
+
+def summarise(label: str, latencies: list[tuple[float, float]]) -> dict[str, Any]:
+    """Percentiles of the total, and of its two parts: input → message built (device and client),
+    message built → received (encode, Zenoh, loopback TCP, the subscriber's callback)."""
+    total, built = (np.asarray(x) for x in zip(*latencies, strict=True))
+    p99 = float(np.percentile(total, 99))
+    return {"source": label, "events": len(total), "p50_ms": float(np.percentile(total, 50)),
+            "p90_ms": float(np.percentile(total, 90)), "p99_ms": p99, "max_ms": float(total.max()),
+            "input_to_built_p99_ms": float(np.percentile(built, 99)),
+            "built_to_received_p99_ms": float(np.percentile(total - built, 99)),
+            "target_p99_ms": TARGET_P99_MS, "ok": p99 <= TARGET_P99_MS}
+
+
+def print_table(rows: list[dict[str, Any]]) -> None:
+    print(f"{'input event -> Takeover received, ms':36} {'events':>6} {'p50':>7} {'p90':>7} {'p99':>7} "
+          f"{'max':>7} {'p99 in':>7} {'p99 net':>7}  target p99")
+    for r in rows:
+        print(f"{r['source']:36} {r['events']:6d} {r['p50_ms']:7.3f} {r['p90_ms']:7.3f} {r['p99_ms']:7.3f} "
+              f"{r['max_ms']:7.3f} {r['input_to_built_p99_ms']:7.3f} {r['built_to_received_p99_ms']:7.3f}"
+              f"  <= {r['target_p99_ms']:.0f} ms {'ok' if r['ok'] else 'MISSED'}")
+    print("(p99 in: input event -> Takeover built by the client; p99 net: built -> received over loopback Zenoh)")
+
+
+def _sources(names: list[str]) -> list[type]:
+    known = {"joystick": FifoInput, "gamepad": SdlInput}
+    return [known[n] for n in names]
+
+
+def cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="pvp4real bench teleop", description=__doc__.splitlines()[0])
+    parser.add_argument("--events", type=int, default=1000, help="stick changes per device")
+    parser.add_argument("--devices", default="joystick,gamepad", help="comma list: joystick, gamepad")
+    parser.add_argument("--json", type=Path, default=None, help="write the figures here")
+    args = parser.parse_args(argv)
+    rows = []
+    for source_cls in _sources([n for n in args.devices.split(",") if n]):
+        with tempfile.TemporaryDirectory() as folder:
+            try:
+                source = source_cls(folder)
+            except Exception as exc:  # e.g. no pygame: report the row as skipped, keep the others
+                print(f"skipped {source_cls.label}: {exc}", file=sys.stderr)
+                continue
+            try:
+                rows.append(summarise(source.label, measure(source, args.events, print)))
+            finally:
+                source.close()
+    print_table(rows)
+    if args.json:
+        args.json.write_text(json.dumps({"benchmark": "teleop", "rows": rows}, indent=2))
+    return 0 if rows and all(r["ok"] for r in rows) else 1
