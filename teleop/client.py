@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import signal
 import sys
 import threading
 import time
@@ -244,10 +245,19 @@ def _run(cfg: TeleopConfig, session: zenoh.Session | None, stop: threading.Event
     return run_client(cfg, session, device, stop, display=display)
 
 
+def _stop_on_signals(stop: threading.Event) -> dict[int, Any]:
+    """Ctrl-C and SIGTERM end the loop between polls, so the last released Takeover always goes out."""
+    def handler(signum: int, frame: Any) -> None:
+        stop.set()
+
+    return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+
 def main(cfg: TeleopConfig) -> int:
-    """`pvp4real teleop`: runs until Ctrl-C (or the device asks to quit); 2 if the device cannot start."""
+    """`pvp4real teleop`: runs until Ctrl-C or SIGTERM; 2 if the device cannot start."""
     load_devices()
     stop = threading.Event()
+    previous = _stop_on_signals(stop)
     try:
         if _needs_session(cfg):
             with transport.open_session(cfg) as session:
@@ -257,6 +267,8 @@ def main(cfg: TeleopConfig) -> int:
     except DeviceUnavailableError as exc:
         print(f"pvp4real teleop: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("\npvp4real teleop: stopped (released)", file=sys.stderr)
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+    print("pvp4real teleop: stopped (released)", file=sys.stderr)
     return 0

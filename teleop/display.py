@@ -9,6 +9,7 @@ clear), `RELEASED` (the device is unplugged or silent: your takeover does not co
 from __future__ import annotations
 
 import math
+import shutil
 import sys
 from typing import Any, TextIO
 
@@ -53,12 +54,14 @@ def render(state: DeviceInput, takeover: Takeover | None, robot: Any, now: float
     mode = mode_of(state)
     why = f" ({state.detail})" if state.detail and mode in ("RELEASED", "STOPPED") else ""
     sent = "sent engaged" if takeover is not None and takeover.engaged else "sent released"
-    return (f"{mode:8}{why} lin {lin:+.2f} ang {ang:+.2f} [{sent}] | {robot_part(robot, now)} | "
+    return (f"{mode + why:8} lin {lin:+.2f} ang {ang:+.2f} [{sent}] | {robot_part(robot, now)} | "
             f"{link_part(robot, now)}")
 
 
 class TerminalDisplay:
-    """Rewrites one terminal line; prints a full line whenever the mode changes, so the log keeps it."""
+    """Rewrites one terminal line in place; on a mode change the old line is kept in the scrollback.
+
+    Not a terminal (a log file, a pipe): one full line per mode change, nothing in between."""
 
     def __init__(self, cfg: TeleopConfig, out: TextIO | None = None) -> None:
         self.out = out or sys.stderr
@@ -69,13 +72,13 @@ class TerminalDisplay:
     def update(self, state: DeviceInput, takeover: Takeover | None, robot: Any, now: float) -> None:
         line = render(state, takeover, robot, now)
         mode = mode_of(state)
-        if self.tty:
-            self.out.write(CLEAR_LINE + line)
-            if mode != self.last_mode and self.last_mode:
-                self.out.write("\n")
-        elif mode != self.last_mode:
-            self.out.write(line + "\n")
+        changed, had_line = mode != self.last_mode, bool(self.last_mode)
         self.last_mode = mode
+        if self.tty:
+            width = shutil.get_terminal_size().columns - 1  # a wrapped line cannot be redrawn in place
+            self.out.write(("\n" if changed and had_line else "") + CLEAR_LINE + line[:width])
+        elif changed:
+            self.out.write(line + "\n")
         self.out.flush()
 
     def close(self) -> None:
