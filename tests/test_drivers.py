@@ -1,0 +1,104 @@
+"""Real-robot drivers and cameras without their hardware: each fails at start with one clear line naming the
+missing extra or device, never a traceback; the OpenCV camera path runs for real on a video file."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+import pvp4real.actor.drivers  # noqa: F401 - registers the drivers
+from pvp4real.actor.driver import DRIVERS, DriverUnavailableError, make_driver
+from pvp4real.actor.drivers.cameras import FrameMaker, FrameWorker, OpenCvCamera, RealSenseCamera, make_camera
+from pvp4real.common.config import ActorConfig, CameraConfig, Ros2Config
+
+HAS_UNITREE = importlib.util.find_spec("unitree_sdk2py") is not None
+HAS_REALSENSE = importlib.util.find_spec("pyrealsense2") is not None
+
+
+def test_real_drivers_are_registered() -> None:
+    assert {"fake", "ros2", "go2"} <= set(DRIVERS)
+
+
+@pytest.mark.skipif(HAS_UNITREE, reason="unitree-sdk2 is installed here")
+def test_go2_without_its_extra_names_it() -> None:
+    driver = make_driver(ActorConfig(driver="go2"))
+    with pytest.raises(DriverUnavailableError, match=r"the 'go2' extra is not installed.*pvp4real\[go2\]"):
+        driver.connect()
+
+
+@pytest.mark.skipif(HAS_UNITREE, reason="unitree-sdk2 is installed here")
+def test_actor_command_prints_one_line_and_no_traceback() -> None:
+    run = subprocess.run([sys.executable, "-m", "pvp4real.common.cli", "actor", "--driver", "go2", "--max-steps", "1"],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2, run.stderr
+    assert "Traceback" not in run.stderr and "go2' extra is not installed" in run.stderr
+    assert len([line for line in run.stderr.splitlines() if "pvp4real actor:" in line]) == 1
+
+
+@pytest.mark.skipif(HAS_REALSENSE, reason="pyrealsense2 is installed here")
+def test_realsense_without_its_extra_names_it() -> None:
+    with pytest.raises(DriverUnavailableError, match=r"'realsense' extra is not installed.*pvp4real\[realsense\]"):
+        RealSenseCamera(CameraConfig(kind="realsense")).open()
+
+
+def test_missing_video_device_is_named() -> None:
+    with pytest.raises(DriverUnavailableError, match="cannot open video device '/dev/video-none'"):
+        OpenCvCamera(CameraConfig(kind="opencv", device="/dev/video-none")).open()
+
+
+def test_ros2_unreachable_bridge_is_named() -> None:
+    cfg = ActorConfig(driver="ros2", ros2=dataclasses.replace(Ros2Config(), connect=["tcp/127.0.0.1:9"]))
+    with pytest.raises(DriverUnavailableError, match=r"ros2: cannot reach tcp/127\.0\.0\.1:9"):
+        make_driver(cfg).connect()
+
+
+def test_ros2_without_any_session_says_what_to_set() -> None:
+    with pytest.raises(DriverUnavailableError, match=r"--ros2\.connect"):
+        make_driver(ActorConfig(driver="ros2")).connect()
+
+
+def test_unknown_detector_is_a_driver_error() -> None:
+    with pytest.raises(DriverUnavailableError, match="follow task: person detector 'nope': unknown"):
+        FrameMaker("follow", detector="nope")
+
+
+def test_opencv_camera_reads_a_video_file_into_nav_frames(tmp_path) -> None:
+    path = str(tmp_path / "clip.avi")
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 30, (320, 180))
+    assert writer.isOpened(), "this OpenCV build cannot write MJPG"
+    for i in range(60):
+        bgr = np.zeros((180, 320, 3), np.uint8)
+        bgr[:, :, 2] = 200  # red in BGR
+        cv2.putText(bgr, str(i), (10, 100), cv2.FONT_HERSHEY_SIMPLEX, 2, (255, 255, 255), 3)
+        writer.write(bgr)
+    writer.release()
+    camera = make_camera(CameraConfig(kind="opencv", device=path, width=320, height=180))
+    camera.start()
+    worker = FrameWorker(FrameMaker("nav"), camera.latest)
+    try:
+        assert worker.wait_first(5.0), camera.error or worker.error
+        frame = worker.latest()
+    finally:
+        worker.stop()
+        camera.stop()
+    assert frame["rgb"].shape == (84, 84, 3) and frame["depth"].shape == (84, 84)
+    red, _, blue = (float(frame["rgb"][..., c].mean()) for c in range(3))
+    assert red > 120 and red > 3 * blue  # BGR from OpenCV became RGB
+    assert not frame["depth"].any()  # an RGB-only camera reports unknown depth (0)
+
+
+def test_blank_frames_before_the_first_image() -> None:
+    assert not FrameMaker("follow").blank()["box"].any()
+    worker = FrameWorker(FrameMaker("nav"), lambda: None)
+    try:
+        time.sleep(0.05)
+        assert not worker.has_frame() and not worker.latest()["rgb"].any()
+    finally:
+        worker.stop()
