@@ -196,7 +196,8 @@ class Client:
     def release(self) -> None:
         """The last word on exit: released, so the actor never holds a stale engage."""
         estop = self.stats.last.estop if self.stats.last is not None else False
-        self.publish(takeover_of(DeviceInput(connected=False, estop=estop), self.cfg, self.stats.sent), True)
+        msg = takeover_of(DeviceInput(connected=False, estop=estop), self.cfg, self.stats.sent)
+        self.publish(msg, not same_intent(self.stats.last, msg))
 
     def close(self) -> None:
         if self._status_sub is not None:
@@ -238,10 +239,10 @@ def _needs_session(cfg: TeleopConfig) -> bool:
 
 
 def _run(cfg: TeleopConfig, session: zenoh.Session | None, stop: threading.Event) -> ClientStats:
-    from pvp4real.teleop.display import TerminalDisplay
+    from pvp4real.teleop.display import DeviceLog, TerminalDisplay
 
     device = make_device(cfg, session)
-    display = None if cfg.dry_run else TerminalDisplay(cfg)
+    display = DeviceLog() if cfg.dry_run else TerminalDisplay(cfg)
     return run_client(cfg, session, device, stop, display=display)
 
 

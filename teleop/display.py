@@ -85,3 +85,21 @@ class TerminalDisplay:
         if self.tty:
             self.out.write("\n")
             self.out.flush()
+
+
+class DeviceLog:
+    """`--dry-run`'s display: one line whenever the device's mode changes (plugged, unplugged, e-stop)."""
+
+    def __init__(self, out: TextIO | None = None) -> None:
+        self.out = out or sys.stdout
+        self.last = ""
+
+    def update(self, state: DeviceInput, takeover: Takeover | None, robot: Any, now: float) -> None:
+        mode = mode_of(state)
+        if mode != self.last:
+            self.last = mode
+            self.out.write(f"device: {mode} ({state.detail})\n")
+            self.out.flush()
+
+    def close(self) -> None:
+        pass

@@ -119,5 +119,6 @@ class PadMapper:
 
     def raw_detail(self) -> str:
         b = self.bindings
-        return (f"raw lin {self.axes.get(b.linear_axis, 0.0):+.2f} ang {self.axes.get(b.angular_axis, 0.0):+.2f}"
+        name = f"{self.why}: " if self.why else ""  # the pad's name once plugged
+        return (f"{name}raw lin {self.axes.get(b.linear_axis, 0.0):+.2f} ang {self.axes.get(b.angular_axis, 0.0):+.2f}"
                 f" deadman {'down' if self.buttons.get(b.deadman) else 'up'}")

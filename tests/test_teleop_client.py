@@ -138,3 +138,40 @@ def test_the_teleop_benchmark_runs_and_writes_its_figures(tmp_path) -> None:
     (row,) = json.loads(out.read_text())["rows"]
     assert row["events"] == 20 and row["source"].startswith("joystick")
     assert 0 < row["p50_ms"] <= row["p99_ms"] <= row["max_ms"]
+
+
+def test_the_teleop_command_drives_over_the_network_and_releases_on_sigterm(sessions, hub, tmp_path) -> None:
+    import os
+    import signal
+
+    from pvp4real.teleop.joystick import JS_EVENT_AXIS, JS_EVENT_BUTTON, js_event
+
+    fifo = str(tmp_path / "js0")
+    os.mkfifo(fifo)
+    writer = os.open(fifo, os.O_RDWR)  # the pad exists before the teleop opens it
+    listener = sessions(listen=[hub])
+    inbox = TakeoverInbox(listener)
+    watch = transport.LivelinessWatch(listener, topics.robot_alive("r0", "teleop"))
+    proc = subprocess.Popen([sys.executable, "-m", "pvp4real.common.cli", "teleop", "--robot", "r0",
+                             "--device", "joystick", "--joystick.path", fifo, "--connect", hub],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert watch.wait(lambda alive: topics.robot_alive("r0", "teleop") in alive, 60)
+        os.write(writer, js_event(JS_EVENT_AXIS, 1, -32767) + js_event(JS_EVENT_BUTTON, 5, 1))
+        msg = inbox.wait_for(lambda m: m.engaged, 30)
+        np.testing.assert_allclose(msg.a_h, [1.0, 0.0], atol=1e-3)
+        assert msg.device == "joystick"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0
+        assert watch.wait(lambda alive: not alive, WAIT_S)
+        time.sleep(0.1)
+        last = None
+        while not inbox.messages.empty():
+            last = inbox.messages.get()[1]
+        assert last is not None and not last.engaged
+    finally:
+        proc.kill()
+        out = proc.communicate()[0]
+        os.close(writer)
+        watch.close()
+    assert "stopped (released)" in out

@@ -192,3 +192,23 @@ def test_a_silent_device_counts_as_released_when_asked(rig) -> None:
     inbox.wait_for(lambda m: not m.engaged)  # nothing more arrives from the pad: released
     pad.axis("linear", -0.2)  # it speaks again with the deadman still down
     inbox.wait_for(lambda m: m.engaged)
+
+
+def test_a_gamepad_plugged_in_after_the_start_is_picked_up(sessions, hub) -> None:
+    from pvp4real.teleop.gamepad import SdlGamepad, VirtualPad
+
+    cfg = TeleopConfig(robot="r0", device="gamepad")
+    device = SdlGamepad(cfg)
+    inbox = TakeoverInbox(sessions(listen=[hub]))
+    client = ClientThread(cfg, sessions(connect=[hub]), device)
+    try:
+        inbox.wait_for(lambda m: not m.engaged)
+        assert not device.mapper.connected and "no gamepad" in device.mapper.why
+        pad = VirtualPad()
+        pad.button(pygame.CONTROLLER_BUTTON_RIGHTSHOULDER, True)
+        msg = inbox.wait_for(lambda m: m.engaged)
+        assert not msg.estop
+        pad.unplug()
+        inbox.wait_for(lambda m: not m.engaged)
+    finally:
+        client.stop()
