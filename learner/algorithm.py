@@ -106,10 +106,16 @@ class PVP4Real(TD3):
 
     def _actor_step(self, batch: losses.TransitionBatch) -> th.Tensor:
         actions = self.actor(batch.observations)
-        q1 = None if self.variant == "bc" else self.critic.q1_forward(batch.observations, actions)
-        loss, parts = losses.actor_loss(batch, actions, q1, self.bc_weight, self.variant)
-        self.actor.optimizer.zero_grad()
-        loss.backward()
+        # The critic's weights get no gradient from the policy loss (SB3 computes and then discards
+        # it): freezing them saves about a third of the backward pass through Q1.
+        self.critic.requires_grad_(False)
+        try:
+            q1 = None if self.variant == "bc" else self.critic.q1_forward(batch.observations, actions)
+            loss, parts = losses.actor_loss(batch, actions, q1, self.bc_weight, self.variant)
+            self.actor.optimizer.zero_grad()
+            loss.backward()
+        finally:
+            self.critic.requires_grad_(True)
         self.actor.optimizer.step()
         return th.stack(parts)
 

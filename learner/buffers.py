@@ -202,12 +202,11 @@ class HumanNoviceBuffers(ReplayBuffer):
         """SB3's call from `collect_rollouts`: `action` is the (scaled) novice action per env."""
         for i, info in enumerate(infos):
             takeover = bool(info.get("takeover", False))
-            if "raw_action" in info:
+            applied = action[i]  # a = a_n while the novice drives (paper, Algorithm 1)
+            if takeover:
+                if "raw_action" not in info:
+                    raise ValueError("env info has takeover=True but no raw_action (the applied action)")
                 applied = self._scale(np.asarray(info["raw_action"], dtype=np.float32))
-            elif takeover:
-                raise ValueError("env info has takeover=True but no raw_action (the applied action)")
-            else:
-                applied = action[i]
             timeout = self.handle_timeout_termination and bool(info.get("TimeLimit.truncated", False))
             self._store(i, obs[i], next_obs[i], applied, action[i], takeover,
                         bool(info.get("takeover_start", False)), bool(done[i]), timeout)
@@ -234,6 +233,8 @@ class HumanNoviceBuffers(ReplayBuffer):
     def _scale(self, action: np.ndarray) -> np.ndarray:
         # The env reports the applied action in its own units; the buffers hold [-1, 1] like SB3's.
         low, high = self.action_space.low, self.action_space.high
+        if np.all(low == -1.0) and np.all(high == 1.0):
+            return action.reshape(self.action_dim)
         return (2.0 * (action - low) / (high - low) - 1.0).astype(np.float32)
 
     def _model_layout(self, obs: np.ndarray) -> np.ndarray:

@@ -1,0 +1,186 @@
+"""`pvp4real bench learner`: PVP4Real update rate next to SB3's plain `TD3.train`, and replay bytes per step.
+
+Both algorithms get the same networks (the paper's: 256-256 MLPs, the 16-32-64-128 CNN for RGB-D),
+the same batch size and the same device, in the same process; their timed rounds alternate so that
+load from other processes hits both alike. The ratio is PVP4Real's updates/s over TD3's (target
+>= 0.95, design §10 asks >= 0.8). Bytes per stored RGB-D step are measured on a stream of episodes
+with takeovers, so steps alternate between the two buffers as they do in training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3 import TD3
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.vec_env import VecTransposeImage
+
+from pvp4real.learner.algorithm import PVP4Real
+from pvp4real.learner.networks import default_policy_kwargs
+
+ACTIONS = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+SPACES = {
+    "box": spaces.Box(0.0, 1.0, (25,), dtype=np.float32),
+    "rgbd": spaces.Box(0, 255, (84, 84, 20), dtype=np.uint8),
+}
+FRAME_CHANNELS = 4
+
+
+@dataclass
+class Result:
+    network: str
+    batch_size: int
+    device: str
+    updates_timed: int
+    pvp4real_updates_per_s: float
+    td3_updates_per_s: float
+    ratio: float
+
+
+class EpisodeStream:
+    """Channel-last stacks of random frames along episodes, with takeovers in runs (as the actor sends them)."""
+
+    def __init__(self, space: spaces.Box, rng: np.random.Generator, episode_steps: int = 100) -> None:
+        self.space, self.rng, self.episode_steps = space, rng, episode_steps
+        self.image = len(space.shape) == 3
+        self.t = 0
+        self.stack = self._reset()
+
+    def _frame(self) -> np.ndarray:
+        if self.image:
+            h, w, _ = self.space.shape
+            return self.rng.integers(0, 256, (h, w, FRAME_CHANNELS), dtype=np.uint8)
+        return self.rng.random(self.space.shape, dtype=np.float32)
+
+    def _reset(self) -> np.ndarray:
+        self.t = 0
+        if self.image:
+            return np.concatenate([self._frame()] * (self.space.shape[-1] // FRAME_CHANNELS), axis=-1)
+        return self._frame()
+
+    def step(self) -> tuple[np.ndarray, np.ndarray, bool, bool]:
+        """(s, s', intervened, done); the takeover pattern is 10 steps on, 10 off."""
+        obs = self.stack
+        nxt = np.concatenate([obs[..., FRAME_CHANNELS:], self._frame()], axis=-1) if self.image else self._frame()
+        self.t += 1
+        intervened, done = (self.t // 10) % 2 == 1, self.t >= self.episode_steps
+        self.stack = self._reset() if done else nxt
+        return obs, nxt, intervened, done
+
+
+def fill_pvp4real(model: PVP4Real, stream: EpisodeStream, count: int) -> None:
+    for _ in range(count):
+        obs, nxt, intervened, done = stream.step()
+        a_n = stream.rng.uniform(-1, 1, 2).astype(np.float32)
+        a_h = stream.rng.uniform(-1, 1, 2).astype(np.float32) if intervened else None
+        model.add_transition(obs, nxt, a_n, a_h, intervened, done=done)
+
+
+def fill_td3(model: TD3, stream: EpisodeStream, count: int) -> None:
+    transpose = stream.image
+    for _ in range(count):
+        obs, nxt, _, done = stream.step()
+        if transpose:  # SB3 sees images channel-first (VecTransposeImage)
+            obs, nxt = np.moveaxis(obs, -1, 0), np.moveaxis(nxt, -1, 0)
+        action = stream.rng.uniform(-1, 1, (1, 2)).astype(np.float32)
+        model.replay_buffer.add(obs[None], nxt[None], action, np.zeros(1), np.array([done]), [{}])
+
+
+def make_td3(space: spaces.Box, batch_size: int, buffer_size: int, device: str, seed: int) -> TD3:
+    """SB3's TD3 with PVP4Real's networks and hyper-parameters, built from spaces like `PVP4Real.from_spaces`."""
+    model_space = VecTransposeImage.transpose_space(space) if len(space.shape) == 3 else space
+    model = TD3("CnnPolicy" if len(space.shape) == 3 else "MlpPolicy", None, learning_rate=1e-4,
+                buffer_size=buffer_size, batch_size=batch_size, tau=0.05, gamma=0.99, device=device, seed=seed,
+                policy_kwargs=default_policy_kwargs(model_space), _init_setup_model=False)
+    model.observation_space, model.action_space, model.n_envs = model_space, ACTIONS, 1
+    model._setup_model()
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
+
+
+def time_updates(train: Any, updates: int) -> float:
+    start = time.perf_counter()
+    train(updates)
+    return time.perf_counter() - start
+
+
+def bench_network(network: str, batch_size: int, updates: int, rounds: int, device: str, seed: int) -> Result:
+    space = SPACES[network]
+    stored = batch_size + 64
+    pvp = PVP4Real.from_spaces(space, ACTIONS, batch_size=batch_size, buffer_size=stored, device=device, seed=seed)
+    td3 = make_td3(space, batch_size, stored, device, seed)
+    fill_pvp4real(pvp, EpisodeStream(space, np.random.default_rng(seed)), stored)
+    fill_td3(td3, EpisodeStream(space, np.random.default_rng(seed)), stored)
+    pvp.train(2)  # warm-up: allocator, kernels, and both halves of the policy delay
+    td3.train(2, batch_size)
+    t_pvp = t_td3 = 0.0
+    for r in range(rounds):
+        t_pvp += time_updates(lambda n: pvp.train(n), updates)
+        t_td3 += time_updates(lambda n: td3.train(n, batch_size), updates)
+        print(f"  [{network}] round {r + 1}/{rounds}: pvp4real {updates * (r + 1) / t_pvp:7.2f} upd/s, "
+              f"td3 {updates * (r + 1) / t_td3:7.2f} upd/s", flush=True)
+    total = updates * rounds
+    return Result(network, batch_size, str(pvp.device), total, total / t_pvp, total / t_td3, t_td3 / t_pvp)
+
+
+def rgbd_bytes_per_step(steps: int, seed: int) -> dict[str, float]:
+    """Replay memory per stored RGB-D step over a stream of 100-step episodes with takeovers."""
+    model = PVP4Real.from_spaces(SPACES["rgbd"], ACTIONS, buffer_size=steps, device="cpu", seed=seed)
+    fill_pvp4real(model, EpisodeStream(SPACES["rgbd"], np.random.default_rng(seed)), steps)
+    rb = model.replay_buffer
+    naive = 2 * int(np.prod(SPACES["rgbd"].shape)) * 4
+    return {"steps": steps, "human": rb.human.size(), "novice": rb.novice.size(),
+            "frames_stored": rb.frames.frames_in_use, "bytes_per_step": rb.storage_bytes() / rb.size(),
+            "naive_float32_pair_bytes": naive}
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="pvp4real bench learner", description=__doc__.splitlines()[0])
+    parser.add_argument("--json", type=Path, default=None, help="write the figures to this file")
+    parser.add_argument("--batch-size", type=int, default=1024, help="N, the minibatch size")
+    parser.add_argument("--networks", default="box,rgbd", help="comma-separated: box, rgbd")
+    parser.add_argument("--box-updates", type=int, default=20, help="updates per timed round, box network")
+    parser.add_argument("--rgbd-updates", type=int, default=2, help="updates per timed round, RGB-D network")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating timed rounds per algorithm")
+    parser.add_argument("--memory-steps", type=int, default=1000, help="RGB-D steps stored for the bytes figure")
+    parser.add_argument("--device", default="auto", help="torch device: auto, cpu, cuda")
+    parser.add_argument("--seed", type=int, default=0)
+    return parser.parse_args(argv)
+
+
+def print_table(results: list[Result], memory: dict[str, float]) -> None:
+    print(f"\n{'network':8} {'N':>5} {'device':>7} {'updates':>8} {'PVP4Real upd/s':>15} {'TD3 upd/s':>10} "
+          f"{'ratio':>6}  (target >= 0.95)")
+    for r in results:
+        print(f"{r.network:8} {r.batch_size:5d} {r.device:>7} {r.updates_timed:8d} {r.pvp4real_updates_per_s:15.2f} "
+              f"{r.td3_updates_per_s:10.2f} {r.ratio:6.3f}")
+    if memory:
+        print(f"\nRGB-D replay memory: {memory['bytes_per_step'] / 1024:.1f} KiB per stored step over "
+              f"{memory['steps']} steps ({memory['human']} in D_h, {memory['novice']} in D_n, "
+              f"{memory['frames_stored']} frames); target <= 30 KB; a naive float32 (s, s') pair is "
+              f"{memory['naive_float32_pair_bytes'] / 1e6:.2f} MB")
+
+
+def cli(argv: list[str]) -> int:
+    args = parse(argv)
+    networks = [n for n in args.networks.split(",") if n]
+    results = []
+    for network in networks:
+        if network not in SPACES:
+            print(f"unknown network {network!r} (box, rgbd)")
+            return 2
+        updates = args.rgbd_updates if network == "rgbd" else args.box_updates
+        print(f"timing {network}: N = {args.batch_size}, {args.rounds} rounds of {updates} updates each", flush=True)
+        results.append(bench_network(network, args.batch_size, updates, args.rounds, args.device, args.seed))
+    memory = rgbd_bytes_per_step(args.memory_steps, args.seed) if "rgbd" in networks else {}
+    print_table(results, memory)
+    if args.json:
+        args.json.write_text(json.dumps({"updates": [asdict(r) for r in results], "rgbd_memory": memory}, indent=2))
+    return 0

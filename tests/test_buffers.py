@@ -1,0 +1,239 @@
+"""The two buffers: routing, balanced sampling, frame-deduplicated RGB-D storage (learner/buffers.py)."""
+
+from __future__ import annotations
+
+import pickle
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+
+from pvp4real.learner.buffers import HumanNoviceBuffers
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread() -> Iterator[None]:
+    # Small networks run faster on one thread, and far faster while other processes share the cores.
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+BOX = spaces.Box(-np.inf, np.inf, (3,), dtype=np.float32)
+ACT = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+IMAGE = spaces.Box(0, 255, (20, 12, 12), dtype=np.uint8)  # 5 frames of 4 channels, channel-first
+
+
+def box_buffers(size: int = 100) -> HumanNoviceBuffers:
+    return HumanNoviceBuffers(size, BOX, ACT, device="cpu")
+
+
+def add_box(buf: HumanNoviceBuffers, value: float, intervened: bool, start: bool = False) -> None:
+    obs = np.full(3, value, dtype=np.float32)
+    a_n = np.array([value, -value], dtype=np.float32) / 100
+    a_h = np.array([0.5, 0.5], dtype=np.float32) if intervened else None
+    buf.add_transition(obs, obs + 1, a_n, a_h, intervened, takeover_start=start)
+
+
+# ------------------------------------------------------------------------------------------ routing
+def test_sb3_add_routes_by_takeover_and_takeover_start() -> None:
+    buf = box_buffers()
+    obs = np.zeros((1, 3), dtype=np.float32)
+    novice = np.array([[0.1, 0.2]], dtype=np.float32)
+    cases = [({"takeover": False, "raw_action": novice[0]}, "novice"),
+             ({"takeover": True, "raw_action": np.array([0.9, -0.9])}, "human"),
+             ({"takeover": False, "takeover_start": True, "raw_action": novice[0]}, "human"),
+             ({}, "novice")]
+    for info, _ in cases:
+        buf.add(obs, obs, novice, np.zeros(1), np.array([False]), [info])
+    assert (buf.human.size(), buf.novice.size()) == (2, 2)
+    # D_h keeps a_n and the applied a_h, with I = takeover (the takeover-start step without takeover has I = 0)
+    np.testing.assert_allclose(buf.human.actions[:2, 0], [[0.9, -0.9], [0.1, 0.2]], rtol=1e-6)
+    np.testing.assert_allclose(buf.human.novice_actions[:2, 0], [[0.1, 0.2], [0.1, 0.2]], rtol=1e-6)
+    assert buf.human.interventions[:2, 0].tolist() == [1.0, 0.0]
+    np.testing.assert_allclose(buf.novice.actions[:2, 0], buf.novice.novice_actions[:2, 0])
+
+
+def test_raw_action_in_env_units_is_scaled_to_the_buffer_range() -> None:
+    wide = spaces.Box(np.array([0.0, -2.0], dtype=np.float32), np.array([1.0, 2.0], dtype=np.float32))
+    buf = HumanNoviceBuffers(10, BOX, wide, device="cpu")
+    obs = np.zeros((1, 3), dtype=np.float32)
+    buf.add(obs, obs, np.zeros((1, 2), dtype=np.float32), np.zeros(1), np.array([False]),
+            [{"takeover": True, "raw_action": np.array([1.0, -1.0])}])
+    np.testing.assert_allclose(buf.human.actions[0, 0], [1.0, -0.5])
+
+
+def test_takeover_without_raw_action_is_an_error() -> None:
+    buf = box_buffers()
+    obs = np.zeros((1, 3), dtype=np.float32)
+    with pytest.raises(ValueError, match="raw_action"):
+        buf.add(obs, obs, np.zeros((1, 2)), np.zeros(1), np.array([False]), [{"takeover": True}])
+    with pytest.raises(ValueError, match="a_h"):
+        buf.add_transition(obs[0], obs[0], np.zeros(2), None, intervened=True)
+
+
+def test_time_limit_ends_bootstrap_but_terminal_ends_do_not() -> None:
+    buf = box_buffers()
+    obs = np.zeros((1, 3), dtype=np.float32)
+    for info, done in (({"TimeLimit.truncated": True}, True), ({}, True), ({}, False)):
+        buf.add(obs, obs, np.zeros((1, 2), dtype=np.float32), np.zeros(1), np.array([done]), [info])
+    assert buf.novice.rows(np.arange(3))["dones"][:, 0].tolist() == [0.0, 1.0, 0.0]
+
+
+# ------------------------------------------------------------------------------------------ sampling
+@pytest.mark.parametrize(("n_human", "n_novice", "batch", "expected"), [
+    (5, 7, 1024, (512, 512)),
+    (5, 7, 7, (3, 4)),
+    (0, 7, 16, (0, 16)),
+    (5, 0, 16, (16, 0)),
+])
+def test_split_is_half_each_or_all_from_the_non_empty_buffer(n_human: int, n_novice: int, batch: int,
+                                                             expected: tuple[int, int]) -> None:
+    buf = box_buffers()
+    for i in range(n_human):
+        add_box(buf, i, intervened=True)
+    for i in range(n_novice):
+        add_box(buf, 100 + i, intervened=False)
+    assert buf.split(batch) == expected
+    sample = buf.sample(batch)
+    values = sample.observations[:, 0].numpy()
+    n_h = expected[0]
+    assert (values[:n_h] < 100).all() and (values[n_h:] >= 100).all()  # human rows first, then novice
+    assert sample.intervened_rows.tolist() == list(range(n_h))
+    assert sample.interventions.shape == (batch, 1) and sample.dones.shape == (batch, 1)
+
+
+def test_sampling_from_empty_buffers_is_an_error() -> None:
+    with pytest.raises(ValueError, match="empty"):
+        box_buffers().sample(4)
+
+
+def test_balanced_sampling_covers_the_small_human_buffer_uniformly() -> None:
+    np.random.seed(0)
+    buf = box_buffers(1000)
+    for i in range(4):
+        add_box(buf, i, intervened=True)
+    for i in range(500):
+        add_box(buf, 100 + i, intervened=False)
+    values = buf.sample(4000).observations[:2000, 0].numpy()
+    counts = np.bincount(values.astype(int), minlength=4)
+    assert counts.sum() == 2000 and counts.min() > 400  # about 500 each of the 4 human steps
+
+
+def test_sample_carries_novice_and_applied_actions_row_by_row() -> None:
+    buf = box_buffers()
+    add_box(buf, 7, intervened=True)
+    add_box(buf, 109, intervened=False)
+    sample = buf.sample(2)
+    np.testing.assert_allclose(sample.novice_actions.numpy(), [[0.07, -0.07], [1.09, -1.09]], rtol=1e-6)
+    np.testing.assert_allclose(sample.actions.numpy(), [[0.5, 0.5], [1.09, -1.09]], rtol=1e-6)
+    np.testing.assert_allclose(sample.next_observations[:, 0].numpy(), [8, 110])
+
+
+# ------------------------------------------------------------------------------------------ RGB-D frames
+def episode_stacks(rng: np.random.Generator, steps: int) -> list[np.ndarray]:
+    """Channel-first stacks of one episode: the reset stack repeats its frame, then one new frame a step."""
+    frames = [rng.integers(0, 256, (4, 12, 12), dtype=np.uint8) for _ in range(steps + 1)]
+    stacks = []
+    for t in range(steps + 1):
+        stacks.append(np.concatenate([frames[max(0, t - 4 + k)] for k in range(5)]))
+    return stacks
+
+
+def feed_episodes(buf: HumanNoviceBuffers, episodes: int, steps: int, seed: int = 0,
+                  channel_last: bool = False) -> list[tuple[np.ndarray, np.ndarray, bool]]:
+    rng = np.random.default_rng(seed)
+    stored = []
+    for _ in range(episodes):
+        stacks = episode_stacks(rng, steps)
+        for t in range(steps):
+            intervened = (t // 3) % 2 == 1  # takeovers come and go: steps alternate between D_h and D_n
+            obs, nxt = stacks[t], stacks[t + 1]
+            if channel_last:
+                obs, nxt = np.moveaxis(obs, 0, -1), np.moveaxis(nxt, 0, -1)
+            buf.add_transition(obs, nxt, np.zeros(2), np.ones(2) if intervened else None, intervened,
+                               done=t == steps - 1)
+            stored.append((stacks[t], stacks[t + 1], intervened))
+    return stored
+
+
+def all_rows(buf: HumanNoviceBuffers, part: str) -> tuple[np.ndarray, np.ndarray]:
+    b = getattr(buf, part)
+    rows = b.rows(np.arange(b.size()))
+    return buf.frames.gather(rows["observations"]), buf.frames.gather(rows["next_observations"])
+
+
+def test_rgbd_stacks_are_rebuilt_exactly_from_frames_stored_once() -> None:
+    buf = HumanNoviceBuffers(1000, IMAGE, ACT, device="cpu")
+    stored = feed_episodes(buf, episodes=3, steps=20)
+    # one frame per step plus the reset frame of each episode: nothing stored twice across D_h/D_n
+    assert buf.frames.frames_in_use == 3 * 21
+    for part, flag in (("human", True), ("novice", False)):
+        obs, nxt = all_rows(buf, part)
+        expected = [(s, n) for s, n, i in stored if i == flag]
+        assert len(obs) == len(expected)
+        for k, (s, n) in enumerate(expected):
+            assert np.array_equal(obs[k], s) and np.array_equal(nxt[k], n)
+
+
+def test_channel_last_stacks_from_the_actor_are_accepted() -> None:
+    buf = HumanNoviceBuffers(1000, IMAGE, ACT, device="cpu")
+    stored = feed_episodes(buf, episodes=1, steps=10, channel_last=True)
+    obs, _ = all_rows(buf, "novice")
+    assert np.array_equal(obs[0], stored[0][0])
+    with pytest.raises(ValueError, match="shape"):
+        buf.add_transition(np.zeros((12, 12, 19), np.uint8), np.zeros((12, 12, 20), np.uint8), np.zeros(2), None,
+                           False)
+
+
+def test_overwritten_transitions_free_their_frames_and_survivors_stay_intact() -> None:
+    buf = HumanNoviceBuffers(8, IMAGE, ACT, device="cpu")  # each buffer wraps many times
+    stored = feed_episodes(buf, episodes=6, steps=20, seed=3)
+    assert buf.human.full and buf.novice.full
+    # live frames are bounded by what the 16 live transitions use, not by what was ever added
+    assert buf.frames.frames_in_use <= 16 * 2 + 5
+    assert buf.frames.top <= 64  # freed slots are reused
+    for part, flag in (("human", True), ("novice", False)):
+        obs, nxt = all_rows(buf, part)
+        b = getattr(buf, part)
+        newest = [(s, n) for s, n, i in stored if i == flag][-8:]
+        order = np.roll(np.arange(8), -b.pos)  # ring order: oldest first
+        for k, (s, n) in zip(order, newest, strict=True):
+            assert np.array_equal(obs[k], s) and np.array_equal(nxt[k], n)
+
+
+def test_rgbd_step_costs_at_most_30_kb_at_the_paper_size() -> None:
+    space = spaces.Box(0, 255, (20, 84, 84), dtype=np.uint8)
+    buf = HumanNoviceBuffers(500, space, ACT, device="cpu")
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (84, 84, 4), dtype=np.uint8) for _ in range(5)]
+    stack = np.concatenate(frames, axis=-1)
+    for t in range(300):
+        nxt = np.concatenate([stack[..., 4:], rng.integers(0, 256, (84, 84, 4), dtype=np.uint8)], axis=-1)
+        intervened = t % 7 < 3
+        buf.add_transition(stack, nxt, np.zeros(2), np.ones(2) if intervened else None, intervened)
+        stack = nxt
+    per_step = buf.storage_bytes() / buf.size()
+    assert 84 * 84 * 4 <= per_step <= 30_000
+
+
+def test_sampled_rgbd_batch_is_uint8_channel_first() -> None:
+    buf = HumanNoviceBuffers(1000, IMAGE, ACT, device="cpu")
+    feed_episodes(buf, episodes=2, steps=12)
+    sample = buf.sample(16)
+    assert sample.observations.shape == (16, 20, 12, 12) and sample.observations.dtype.is_floating_point is False
+    assert sample.next_observations.shape == (16, 20, 12, 12)
+
+
+def test_pickle_round_trip_keeps_frames_and_sampling() -> None:
+    buf = HumanNoviceBuffers(100_000, IMAGE, ACT, device="cpu")
+    stored = feed_episodes(buf, episodes=2, steps=10)
+    blob = pickle.dumps(buf)
+    assert len(blob) < 16 * 1024 * 1024  # only used frame slots travel, not the whole capacity
+    back = pickle.loads(blob)
+    obs, _ = all_rows(back, "novice")
+    assert np.array_equal(obs[0], stored[0][0])
+    feed_episodes(back, episodes=1, steps=5, seed=9)  # still usable: it grows again as needed
+    assert back.sample(8).observations.shape == (8, 20, 12, 12)
