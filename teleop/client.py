@@ -26,6 +26,7 @@ import zenoh
 from pvp4real.common import topics, transport
 from pvp4real.common.config import TeleopConfig
 from pvp4real.common.protocol import DecodeError, Status, Takeover, decode, encode
+from pvp4real.common.recording import Recorder
 from pvp4real.teleop.device import DeviceInput, DeviceUnavailableError, InputDevice, make_device
 
 DEVICE_MODULES = ("gamepad", "joystick", "keyboard", "simulated")
@@ -54,11 +55,16 @@ class TakeoverSink(Protocol):
 class ZenohSink:
     """Publishes on `pvp4real/robot/<id>/takeover` with the Takeover QoS (REAL_TIME, express, DROP)."""
 
-    def __init__(self, session: zenoh.Session, robot: str) -> None:
-        self.publisher = transport.declare_publisher(session, topics.takeover(robot), transport.TAKEOVER)
+    def __init__(self, session: zenoh.Session, robot: str, recorder: Recorder | None = None) -> None:
+        self.key = topics.takeover(robot)
+        self.publisher = transport.declare_publisher(session, self.key, transport.TAKEOVER)
+        self.recorder = recorder
 
     def send(self, msg: Takeover, changed: bool) -> None:
-        self.publisher.put(encode(msg))
+        data = encode(msg)
+        self.publisher.put(data)
+        if self.recorder is not None:  # after the put: recording never delays a Takeover
+            self.recorder.write(self.key, "Takeover", data)
 
     def close(self) -> None:
         self.publisher.undeclare()
@@ -147,8 +153,9 @@ class Client:
     """One takeover client: device in, Takeover messages out, Status in for the display."""
 
     def __init__(self, cfg: TeleopConfig, session: zenoh.Session | None, device: InputDevice,
-                 sink: TakeoverSink, display: Any = None) -> None:
+                 sink: TakeoverSink, display: Any = None, recorder: Recorder | None = None) -> None:
         self.cfg, self.session, self.device, self.sink, self.display = cfg, session, device, sink, display
+        self.recorder = recorder
         self.period = 1.0 / cfg.rate_hz
         self.stats = ClientStats()
         self.robot = RobotView()
@@ -191,7 +198,10 @@ class Client:
             return
         sample = self._status_sub.try_recv()
         if sample is not None:
-            self.robot.take(sample.payload.to_bytes(), now)
+            data = sample.payload.to_bytes()
+            self.robot.take(data, now)
+            if self.recorder is not None:
+                self.recorder.write(str(sample.key_expr), "Status", data)
 
     def release(self) -> None:
         """The last word on exit: released, so the actor never holds a stale engage."""
@@ -210,11 +220,13 @@ def run_client(cfg: TeleopConfig, session: zenoh.Session | None, device: InputDe
     """Runs the client until `stop_event` is set: connects and closes `device`, declares the publisher
     and the liveliness token `pvp4real/robot/<id>/alive/teleop` (both withdrawn on return).
 
-    With `session=None` (dry run) nothing goes on the network and messages are printed."""
+    With `session=None` (dry run) nothing goes on the network and messages are printed. With
+    `cfg.record` set, the Takeovers sent and the Status received go to that MCAP file."""
+    recorder = Recorder(cfg.record) if cfg.record and not cfg.dry_run else None
     if sink is None:
-        sink = PrintSink() if session is None or cfg.dry_run else ZenohSink(session, cfg.robot)
+        sink = PrintSink() if session is None or cfg.dry_run else ZenohSink(session, cfg.robot, recorder)
     token = transport.declare_token(session, topics.robot_alive(cfg.robot, "teleop")) if session else None
-    client = Client(cfg, session, device, sink, display)
+    client = Client(cfg, session, device, sink, display, recorder)
     device.connect()
     try:
         client.open()
@@ -230,6 +242,8 @@ def run_client(cfg: TeleopConfig, session: zenoh.Session | None, device: InputDe
                 token.undeclare()
             if display is not None:
                 display.close()
+            if recorder is not None:
+                recorder.close()
     return client.stats
 
 

@@ -175,3 +175,37 @@ def test_the_teleop_command_drives_over_the_network_and_releases_on_sigterm(sess
         os.close(writer)
         watch.close()
     assert "stopped (released)" in out
+
+
+def test_status_reaches_the_display_and_the_record_holds_what_went_both_ways(sessions, hub, tmp_path) -> None:
+    from pvp4real.common.protocol import Status, decode, encode
+    from pvp4real.common.recording import read_records
+
+    record = tmp_path / "teleop.mcap"
+    listener = sessions(listen=[hub])
+    inbox = TakeoverInbox(listener)
+    device = ScriptedDevice()
+    seen = []
+
+    class Spy:  # a display that keeps what it was shown
+        def update(self, state, takeover, robot, now):
+            seen.append(robot.status)
+
+        def close(self):
+            pass
+
+    client = ClientThread(teleop_cfg(record=str(record)), sessions(connect=[hub]), device, display=Spy())
+    inbox.wait_for(lambda m: not m.engaged)
+    status_pub = transport.declare_publisher(listener, topics.status("r0"), transport.STATUS)
+    assert transport.wait_matching(status_pub, WAIT_S)
+    deadline = time.monotonic() + WAIT_S
+    while not any(s is not None and s.weights_version == 7 for s in seen) and time.monotonic() < deadline:
+        status_pub.put(encode(Status(robot="r0", mode="agent", weights_version=7, steps=3)))
+        time.sleep(0.05)
+    client.stop()
+    status_pub.undeclare()
+    assert any(s is not None and s.weights_version == 7 for s in seen)
+    records = list(read_records([record]))
+    assert {r.schema for r in records} == {"Takeover", "Status"}
+    status = next(r for r in records if r.key == topics.status("r0"))
+    assert decode(status.data, Status).weights_version == 7
