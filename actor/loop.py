@@ -289,17 +289,17 @@ class Actor:
             replies = self.session.get(topics.weights(self.cfg.policy), timeout=QUERY_TIMEOUT_S)
             for reply in replies:
                 if reply.ok is not None:
-                    self._take_weights(reply.ok.payload.to_bytes())
+                    self._take_weights(reply.ok.payload.to_bytes(), live=False)
         except Exception as exc:  # a closing session while querying: nothing to do but report
             log.warning("weights query failed: %s", exc)
 
-    def _take_weights(self, data: bytes) -> None:
+    def _take_weights(self, data: bytes, live: bool = True) -> None:
         try:
             msg = decode(data, Weights)
         except DecodeError as exc:
             self.bad.add("weights", exc)
             return
-        if self.policy.offer(msg):
+        if self.policy.offer(msg, live):
             log.info("weights v%d in use", msg.version)
         elif self.policy.stats.last_reason:
             log.warning("weights v%d rejected: %s", msg.version, self.policy.stats.last_reason)

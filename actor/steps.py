@@ -62,7 +62,7 @@ class StepSender:
             self.spool.append(data)
             self.spooled += 1
 
-    def close(self, flush_timeout_s: float = 2.0) -> None:
+    def close(self, flush_timeout_s: float = 30.0) -> None:
         """Delivers what is queued (spooling it if no learner listens) and stops the thread."""
         self._queue.put(None)
         self._thread.join(flush_timeout_s)

@@ -49,6 +49,7 @@ class WeightsStats:
     rejected: int = 0
     last_reason: str = ""
     latencies_ms: list[float] = field(default_factory=list)  # publisher's stamp → swapped in (same host only)
+    versions: list[int] = field(default_factory=list)  # every version swapped in, in order
 
 
 class PolicyHolder:
@@ -69,8 +70,10 @@ class PolicyHolder:
             out = self._module(torch.from_numpy(np.ascontiguousarray(obs)[None]))
         return out[0].numpy().astype(np.float32)
 
-    def offer(self, msg: Weights) -> bool:
-        """Verifies and swaps in `msg`; False (previous weights kept) with `stats.last_reason` if refused."""
+    def offer(self, msg: Weights, live: bool = True) -> bool:
+        """Verifies and swaps in `msg`; False (previous weights kept) with `stats.last_reason` if refused.
+
+        `live`: it came on the weights stream just now (its stamp then dates the publication), not from a query."""
         if msg.version == self.version and msg.spec_hash == self.locked_hash:
             return False  # the same version again (a late-joiner query racing the live stream)
         try:
@@ -82,5 +85,7 @@ class PolicyHolder:
         with self.lock:
             self._module, self.version, self.locked_hash = module, msg.version, msg.spec_hash
         self.stats.accepted += 1
-        self.stats.latencies_ms.append((time.monotonic() - msg.t) * 1000.0)
+        self.stats.versions.append(msg.version)
+        if live:
+            self.stats.latencies_ms.append((time.monotonic() - msg.t) * 1000.0)
         return True

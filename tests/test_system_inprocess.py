@@ -1,0 +1,73 @@
+"""Actor, learner and simulated teleop as three sessions in one pytest process, on a free loopback port."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import pytest
+
+import pvp4real.actor.drivers  # noqa: F401 - registers the fake driver
+from pvp4real.actor.driver import make_driver
+from pvp4real.actor.loop import Actor
+from pvp4real.common.config import ActorConfig, LearnerConfig, TeleopConfig
+from pvp4real.learner.service import LearnerService
+from pvp4real.teleop.client import load_devices, run_client
+from pvp4real.teleop.device import make_device
+from tests.system_helpers import in_thread, recorded_steps, wait_for
+
+TASK = "follow"
+TICKS = 300
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_weights_rise_transitions_arrive_in_order_takeovers_engage_and_release(hub, sessions, tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    lcfg = LearnerConfig(task=TASK, listen=[hub], batch_size=32, run_dir=str(run_dir), publish_every_updates=5,
+                         publish_every_s=0.5, checkpoint_every_steps=100, device="cpu")
+    service = LearnerService(lcfg, sessions(listen=[hub]), run_dir)
+    learner_stop = threading.Event()
+    learner = in_thread(service.run, learner_stop)
+
+    load_devices()
+    tcfg = TeleopConfig(device="simulated", robot="robot0")
+    teleop_session = sessions(connect=[hub])
+    teleop_stop = threading.Event()
+    teleop = in_thread(run_client, tcfg, teleop_session, make_device(tcfg, teleop_session), teleop_stop)
+
+    acfg = ActorConfig(task=TASK, speedup=10, max_steps=TICKS, wait_learner_s=30, spool_dir=str(tmp_path / "spool"))
+    actor_session = sessions(connect=[hub])
+    driver = make_driver(acfg, actor_session)
+    driver.connect()
+    actor = Actor(acfg, actor_session, driver)
+    try:
+        actor.run(threading.Event())
+    finally:
+        actor.close()
+        driver.close()
+    teleop_stop.set()
+    teleop.join(10)
+    wait_for(lambda: service.ingest.stats.steps >= actor.stats.steps, 60, "the learner to receive every Step")
+    learner_stop.set()
+    learner.join(60)
+    service.close()
+
+    versions = actor.policy.stats.versions
+    assert len(versions) >= 3 and versions == sorted(versions) and versions[-1] > versions[0]
+    steps = recorded_steps(run_dir)
+    assert len(steps) == actor.stats.steps == actor.sender.sent_live  # every Step went out live, exactly once
+    by_episode: dict[str, list[int]] = {}
+    for s in steps:
+        by_episode.setdefault(s.episode, []).append(s.index)
+    for indices in by_episode.values():
+        assert indices == list(range(indices[0], indices[0] + len(indices)))  # in order, no gaps
+    stats = service.ingest.stats
+    assert stats.gaps == 0 and stats.duplicates == 0
+    assert stats.transitions == len(steps) - len(by_episode)
+    assert service.updates >= stats.transitions  # at least one update per transition
+    flags = [s.intervened for s in steps if not s.done]
+    starts = [s.takeover_start for s in steps]
+    released_after_engage = any(a and not b for a, b in zip(flags, flags[1:], strict=False))
+    assert actor.arbiter.stats.engages >= 1 and any(starts) and released_after_engage
+    assert all(s.a_h is not None for s in steps if s.intervened)
