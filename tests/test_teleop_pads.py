@@ -128,9 +128,14 @@ def test_inside_the_deadzone_the_action_is_zero(rig) -> None:
     pad.button("deadman", True)
     pad.axis("linear", -0.08)
     pad.axis("angular", 0.09)
-    time.sleep(0.1)
+    time.sleep(0.15)  # the stick events have been read: drop what was sent before them
+    while not inbox.messages.empty():
+        inbox.messages.get()
     msg = inbox.wait_for(lambda m: m.engaged)
     np.testing.assert_allclose(msg.a_h, [0.0, 0.0], atol=1e-6)
+    pad.axis("linear", -0.2)  # just past the deadzone: moves
+    assert inbox.wait_for(lambda m: m.a_h[0] > 0).a_h[0] == pytest.approx((0.2 - 0.1) / 0.9 * 0.7 + 0.3 * (1 / 9) ** 3,
+                                                                           abs=2e-3)
 
 
 def test_the_expo_curve_and_scale_shape_the_stick(rig) -> None:
