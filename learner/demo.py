@@ -8,6 +8,7 @@ config, checkpoint, MCAP record, `results.json`, `curves.png` (takeover rate and
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -66,15 +67,14 @@ def commands(cfg: DemoConfig, run_dir: Path, port: int) -> dict[str, list[str]]:
     hub = f"tcp/127.0.0.1:{port}"
     base = [sys.executable, "-m", "pvp4real.common.cli"]
     return {
-        "learner": base + ["learner", "--task", cfg.task, "--listen", hub, "--run-dir", str(run_dir),
-                           "--batch-size", str(_batch(cfg)), "--utd", str(cfg.utd), "--variant", cfg.variant,
-                           "--seed", str(cfg.seed), "--device", cfg.device],
-        "teleop": base + ["teleop", "--device", "simulated", "--connect", hub],
-        "actor": base + ["actor", "--driver", "fake", "--task", cfg.task, "--embodiment", cfg.embodiment,
-                         "--connect", hub, "--speedup", str(cfg.speedup), "--max-steps", str(cfg.steps),
-                         "--seed", str(cfg.seed), "--wait-learner-s", "30",
-                         "--stats-file", str(run_dir / "actor-stats.json"),
-                         "--spool-dir", str(run_dir / "spool")],
+        "learner": [*base, "learner", "--task", cfg.task, "--listen", hub, "--run-dir", str(run_dir),
+                    "--batch-size", str(_batch(cfg)), "--utd", str(cfg.utd), "--variant", cfg.variant,
+                    "--seed", str(cfg.seed), "--device", cfg.device],
+        "teleop": [*base, "teleop", "--device", "simulated", "--connect", hub],
+        "actor": [*base, "actor", "--driver", "fake", "--task", cfg.task, "--embodiment", cfg.embodiment,
+                  "--connect", hub, "--speedup", str(cfg.speedup), "--max-steps", str(cfg.steps),
+                  "--seed", str(cfg.seed), "--wait-learner-s", "30",
+                  "--stats-file", str(run_dir / "actor-stats.json"), "--spool-dir", str(run_dir / "spool")],
     }
 
 
@@ -140,10 +140,8 @@ class StatusView:
     def _on_sample(self, sample: Any) -> None:
         from pvp4real.common.protocol import DecodeError, Status, decode
 
-        try:
+        with contextlib.suppress(DecodeError):
             self.latest = decode(sample.payload.to_bytes(), Status)
-        except DecodeError:
-            pass
 
     def close(self) -> None:
         self._sub.undeclare()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -79,10 +80,8 @@ class StatusWatch:
     def _on_sample(self, sample: Any) -> None:
         from pvp4real.common.protocol import DecodeError, Status
 
-        try:
+        with contextlib.suppress(DecodeError):
             self.history.append((time.monotonic(), decode(sample.payload.to_bytes(), Status)))
-        except DecodeError:
-            pass
 
     @property
     def latest(self) -> Any:

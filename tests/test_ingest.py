@@ -42,7 +42,7 @@ def test_a_gap_is_counted_and_no_transition_spans_it_or_uses_a_cut_stack() -> No
     steps = [step(i) for i in range(4)] + [step(i) for i in range(6, 16)]
     transitions = feed(ingest, steps)
     indices = [t.index for t in transitions]
-    assert indices == [0, 1, 2] + list(range(10, 15))  # after the gap, 5 frames are needed again
+    assert indices == [0, 1, 2, *range(10, 15)]  # after the gap, 5 frames are needed again
     assert ingest.stats.gaps == 1 and ingest.stats.missing_steps == 2
 
 
@@ -57,7 +57,7 @@ def test_duplicates_and_replays_are_dropped() -> None:
 def test_terminal_step_sets_done_and_closes_the_episode() -> None:
     ingest = Ingest("follow")
     steps = [step(0), step(1, intervened=True), step(2, done=True, reason="collision")]
-    transitions = feed(ingest, steps + [step(2, done=True, reason="collision")])
+    transitions = feed(ingest, [*steps, step(2, done=True, reason="collision")])
     assert [(t.done, t.timeout, t.intervened) for t in transitions] == [(False, False, False), (True, False, True)]
     np.testing.assert_array_equal(transitions[1].a_h, [0.5, -0.5])
     assert ingest.stats.finished == {"collision": 1} and ingest.stats.duplicates == 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import threading
 from pathlib import Path
 
@@ -68,6 +69,6 @@ def test_weights_rise_transitions_arrive_in_order_takeovers_engage_and_release(h
     assert service.updates >= stats.transitions  # at least one update per transition
     flags = [s.intervened for s in steps if not s.done]
     starts = [s.takeover_start for s in steps]
-    released_after_engage = any(a and not b for a, b in zip(flags, flags[1:], strict=False))
+    released_after_engage = any(a and not b for a, b in itertools.pairwise(flags))
     assert actor.arbiter.stats.engages >= 1 and any(starts) and released_after_engage
     assert all(s.a_h is not None for s in steps if s.intervened)
