@@ -35,7 +35,8 @@ def robot_part(robot: Any, now: float) -> str:
     status = robot.status
     if status is None:
         return "robot: no status yet"
-    return (f"robot: {status.mode:7} w v{status.weights_version}  takeover {100 * status.takeover_rate:3.0f}%  "
+    mode = f"{status.mode} ({status.reason})" if status.reason and status.mode == "stopped" else status.mode
+    return (f"robot: {mode:7} w v{status.weights_version}  takeover {100 * status.takeover_rate:3.0f}%  "
             f"{status.tick_hz:4.1f} Hz  steps {status.steps}")
 
 

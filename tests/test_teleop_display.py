@@ -57,3 +57,9 @@ def test_off_a_terminal_one_line_per_mode_change() -> None:
     for state in (DeviceInput(), DeviceInput(), DeviceInput(engaged=True), DeviceInput(engaged=True), DeviceInput()):
         display.update(state, None, RobotView(), 0.0)
     assert [line.split()[0] for line in out.getvalue().splitlines()] == ["policy", "YOU", "policy"]
+
+
+def test_a_stopped_robot_says_why() -> None:
+    robot = RobotView()
+    robot.take(encode(Status(robot="r0", mode="stopped", reason="takeover stale (> 0.30 s)")), 1.0)
+    assert "robot: stopped (takeover stale (> 0.30 s))" in render(DeviceInput(), None, robot, 1.0)
