@@ -1,0 +1,63 @@
+"""`pvp4real router --config FILE.json5`: a Zenoh router for sites without `zenohd` (which is not on PyPI).
+
+A Python session opened with `mode: "router"` routes peers and clients like zenohd does (design §3), with
+the same JSON5 config: TLS, user/password and access control included (deploy/zenoh/router.json5, filled
+by deploy/fleet.py). It runs until SIGINT or SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+
+import zenoh
+
+DEFAULT_LISTEN = ["tcp/0.0.0.0:7447"]
+
+
+def router_config(config_file: str | Path | None, listen: list[str] | None = None) -> zenoh.Config:
+    """The file's config in router mode; `listen` (if given) replaces its endpoints; multicast scouting off."""
+    if config_file is not None and not Path(config_file).is_file():
+        raise FileNotFoundError(f"no such config file: {config_file}")
+    conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps("router"))
+    if listen or not config_file:
+        conf.insert_json5("listen/endpoints", json.dumps(listen or DEFAULT_LISTEN))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def open_router(config_file: str | Path | None, listen: list[str] | None = None) -> zenoh.Session:
+    """Opens the router session (close it, or use `with`)."""
+    return zenoh.open(router_config(config_file, listen))
+
+
+def _wait_for_signal() -> None:
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    while not stop.wait(1.0):
+        pass
+
+
+def cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="pvp4real router", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", type=Path, default=None, help="Zenoh JSON5 config (e.g. fleet/router/zenoh.json5)")
+    parser.add_argument("--listen", action="append", default=None, help="endpoint to listen on (repeatable; "
+                        f"replaces the file's; default without a file: {DEFAULT_LISTEN[0]})")
+    args = parser.parse_args(argv)
+    try:
+        session = open_router(args.config, args.listen)
+    except (FileNotFoundError, zenoh.ZError, ValueError) as exc:
+        print(f"pvp4real router: {exc}", file=sys.stderr)
+        return 2
+    with session:
+        endpoints = json.loads(router_config(args.config, args.listen).get_json("listen/endpoints"))
+        print(f"pvp4real router {session.info.zid()}: listening on {', '.join(map(str, endpoints))}", flush=True)
+        _wait_for_signal()
+    print("pvp4real router: stopped", flush=True)
+    return 0

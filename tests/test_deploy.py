@@ -1,0 +1,219 @@
+"""deploy/ exercised: deploy/fleet.py makes a fresh CA and device certificates once per session, a router from
+deploy/zenoh/router.json5 runs as a Python session on a free loopback port (the configs' endpoints are replaced,
+their TLS, user/password and access-control settings kept), and real client sessions try to get in."""
+
+from __future__ import annotations
+
+import json
+import queue
+import re
+import signal
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from pvp4real.common.config import NetConfig
+from pvp4real.common.router import open_router
+from pvp4real.common.transport import open_session, wait_matching
+from tests.conftest import free_port
+
+ROOT = Path(__file__).resolve().parents[1]
+FLEET = ROOT / "deploy" / "fleet.py"
+NO_MESSAGE_S = 1.5  # how long a refused message is waited for
+
+
+def make_fleet(out: Path, *robots: str) -> Path:
+    args = [sys.executable, str(FLEET), "--out", str(out), "--in-place"]
+    for robot in robots:
+        args += ["--robot", robot]
+    run = subprocess.run(args, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    return out
+
+
+@pytest.fixture(scope="session")
+def fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_fleet(tmp_path_factory.mktemp("fleet"), "robot1", "robot2")
+
+
+@pytest.fixture(scope="session")
+def foreign_fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Another fleet: same device names, another CA."""
+    return make_fleet(tmp_path_factory.mktemp("foreign"), "robot1")
+
+
+@pytest.fixture
+def router(fleet: Path) -> Iterator[str]:
+    """The fleet's router on a free port; yields the endpoint clients dial (the name in its certificate)."""
+    port = free_port()
+    with open_router(fleet / "router" / "zenoh.json5", [f"tls/127.0.0.1:{port}"]):
+        yield f"tls/localhost:{port}"
+
+
+@pytest.fixture
+def connect(router: str) -> Iterator[Callable[[Path], zenoh.Session]]:
+    opened: list[zenoh.Session] = []
+
+    def open_(config: Path) -> zenoh.Session:
+        session = open_session(NetConfig(mode="client", connect=[router], zenoh_config=str(config)))
+        opened.append(session)
+        return session
+
+    yield open_
+    for session in reversed(opened):
+        session.close()
+
+
+def variant(config: Path, tmp_path: Path, edit: Callable[[str], str]) -> Path:
+    """A copy of a device's config with one thing changed."""
+    out = tmp_path / f"{config.parent.name}-{len(list(tmp_path.iterdir()))}.json5"
+    text = config.read_text()
+    changed = edit(text)
+    assert changed != text, "the edit changed nothing"
+    out.write_text(changed)
+    return out
+
+
+def collect(session: zenoh.Session, key: str) -> queue.Queue:
+    q: queue.Queue = queue.Queue()
+    session.declare_subscriber(key, lambda s: q.put((str(s.key_expr), s.payload.to_bytes())))
+    return q
+
+
+def publish_matched(session: zenoh.Session, key: str, timeout: float = 5.0) -> zenoh.Publisher:
+    pub = session.declare_publisher(key)
+    assert wait_matching(pub, timeout), f"no subscriber of {key} reached this session"
+    return pub
+
+
+def nothing_arrives(q: queue.Queue) -> bool:
+    try:
+        got = q.get(timeout=NO_MESSAGE_S)
+    except queue.Empty:
+        return True
+    raise AssertionError(f"a refused message arrived: {got}")
+
+
+def test_router_admits_a_robot_with_its_credentials_and_the_streams_flow(fleet: Path, connect) -> None:
+    learner, teleop = connect(fleet / "learner" / "zenoh.json5"), connect(fleet / "teleop" / "zenoh.json5")
+    steps = collect(learner, "pvp4real/robot/*/step")  # the learner's wildcard subscription
+    robot = connect(fleet / "robot1" / "zenoh.json5")
+    takeovers = collect(robot, "pvp4real/robot/robot1/takeover")
+    weights = collect(robot, "pvp4real/policy/default/weights")
+    step_pub = publish_matched(robot, "pvp4real/robot/robot1/step")  # matches only thanks to the egress rule
+    step_pub.put(b"step-1")
+    assert steps.get(timeout=5.0) == ("pvp4real/robot/robot1/step", b"step-1")
+    publish_matched(teleop, "pvp4real/robot/robot1/takeover").put(b"engage")
+    assert takeovers.get(timeout=5.0)[1] == b"engage"
+    publish_matched(learner, "pvp4real/policy/default/weights").put(b"weights-v1")
+    assert weights.get(timeout=5.0)[1] == b"weights-v1"
+
+
+def test_wrong_password_is_refused(fleet: Path, connect, tmp_path: Path) -> None:
+    def wrong_password(text: str) -> str:
+        return re.sub(r'password: "[^"]+"', 'password: "guess"', text)
+
+    bad = variant(fleet / "robot1" / "zenoh.json5", tmp_path, wrong_password)
+    with pytest.raises(zenoh.ZError):
+        connect(bad)
+
+
+def test_missing_client_certificate_is_refused(fleet: Path, connect, tmp_path: Path) -> None:
+    def drop_certificate(text: str) -> str:
+        return re.sub(r"\s*connect_(private_key|certificate): \"[^\"]+\",", "", text)
+
+    with pytest.raises(zenoh.ZError):
+        connect(variant(fleet / "robot1" / "zenoh.json5", tmp_path, drop_certificate))
+
+
+def test_certificate_of_another_ca_is_refused_even_with_the_right_password(
+    fleet: Path, foreign_fleet: Path, connect, tmp_path: Path
+) -> None:
+    ours = fleet / "robot1" / "zenoh.json5"
+    password = re.search(r'password: "([^"]+)"', ours.read_text()).group(1)
+    foreign_cert = variant(ours, tmp_path, lambda t: t.replace(str(fleet / "robot1" / "key.pem"),
+                                                               str(foreign_fleet / "robot1" / "key.pem"))
+                           .replace(str(fleet / "robot1" / "cert.pem"), str(foreign_fleet / "robot1" / "cert.pem")))
+    assert password in foreign_cert.read_text()
+    with pytest.raises(zenoh.ZError):
+        connect(foreign_cert)
+
+
+def test_a_robot_cannot_publish_into_another_robots_subtree(fleet: Path, connect) -> None:
+    learner = connect(fleet / "learner" / "zenoh.json5")
+    robot2 = connect(fleet / "robot2" / "zenoh.json5")
+    steps = collect(learner, "pvp4real/robot/*/step")
+    takeovers = collect(robot2, "pvp4real/robot/robot2/takeover")
+    robot1 = connect(fleet / "robot1" / "zenoh.json5")
+    publish_matched(robot1, "pvp4real/robot/robot1/step").put(b"own step")
+    assert steps.get(timeout=5.0) == ("pvp4real/robot/robot1/step", b"own step")  # robot1 is admitted and routed...
+    robot1.put("pvp4real/robot/robot2/step", b"forged step")
+    robot1.put("pvp4real/robot/robot2/takeover", b"forged takeover")
+    assert nothing_arrives(steps) and nothing_arrives(takeovers)  # ...but its writes into robot2's subtree are dropped
+    robot2.put("pvp4real/robot/robot2/step", b"genuine")  # positive control: the owner's own write arrives
+    assert steps.get(timeout=5.0) == ("pvp4real/robot/robot2/step", b"genuine")
+
+
+def test_a_robot_cannot_listen_to_another_robots_takeover(fleet: Path, connect) -> None:
+    teleop = connect(fleet / "teleop" / "zenoh.json5")
+    robot1, robot2 = connect(fleet / "robot1" / "zenoh.json5"), connect(fleet / "robot2" / "zenoh.json5")
+    mine, eavesdrop = collect(robot1, "pvp4real/robot/robot1/takeover"), collect(robot2, "pvp4real/robot/robot1/**")
+    publish_matched(teleop, "pvp4real/robot/robot1/takeover").put(b"engage robot1")
+    assert mine.get(timeout=5.0)[1] == b"engage robot1"
+    assert nothing_arrives(eavesdrop)
+
+
+def test_without_the_egress_rule_the_learners_subscription_never_reaches_the_robot(
+    fleet: Path, tmp_path: Path
+) -> None:
+    """Design §3's Zenoh fact, shown: drop 'see-subscribers' from the robots' policies and Steps never leave."""
+    config = variant(fleet / "router" / "zenoh.json5", tmp_path, lambda t: t.replace(', "see-subscribers"', ""))
+    port = free_port()
+    with open_router(config, [f"tls/127.0.0.1:{port}"]):
+        net = {"mode": "client", "connect": [f"tls/localhost:{port}"]}
+        with open_session(NetConfig(**net, zenoh_config=str(fleet / "learner" / "zenoh.json5"))) as learner, \
+                open_session(NetConfig(**net, zenoh_config=str(fleet / "robot1" / "zenoh.json5"))) as robot:
+            steps = collect(learner, "pvp4real/robot/*/step")
+            pub = robot.declare_publisher("pvp4real/robot/robot1/step")
+            assert not wait_matching(pub, NO_MESSAGE_S)
+            pub.put(b"step")
+            assert nothing_arrives(steps)
+
+
+def test_router_command_runs_until_interrupted(fleet: Path) -> None:
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "pvp4real.common.cli", "router", "--config",
+                             str(fleet / "router" / "zenoh.json5"), "--listen", f"tls/127.0.0.1:{port}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert "listening on" in proc.stdout.readline()
+        net = NetConfig(mode="client", connect=[f"tls/localhost:{port}"],
+                        zenoh_config=str(fleet / "robot1" / "zenoh.json5"))
+        with open_session(net) as robot:
+            assert robot.info.routers_zid()  # admitted by the subprocess router
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_router_command_with_a_missing_file_says_so() -> None:
+    run = subprocess.run([sys.executable, "-m", "pvp4real.common.cli", "router", "--config", "/nonexistent.json5"],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "no such config file" in run.stderr and "Traceback" not in run.stderr
+
+
+def test_fleet_acl_names_every_robot_and_rejects_bad_ids(fleet: Path, tmp_path: Path) -> None:
+    acl = json.loads(zenoh.Config.from_file(str(fleet / "router" / "zenoh.json5")).get_json("access_control"))
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    own = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["id"].startswith("own-")}
+    assert own == {"own-robot1": ["pvp4real/robot/robot1/**"], "own-robot2": ["pvp4real/robot/robot2/**"]}
+    run = subprocess.run([sys.executable, str(FLEET), "--out", str(tmp_path / "x"), "--robot", "a/b"],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "robot ids" in run.stderr
