@@ -54,7 +54,8 @@ def render(state: DeviceInput, takeover: Takeover | None, robot: Any, now: float
     lin, ang = float(state.action[0]), float(state.action[1])
     mode = mode_of(state)
     why = f" ({state.detail})" if state.detail and mode in ("RELEASED", "STOPPED") else ""
-    sent = "sent engaged" if takeover is not None and takeover.engaged else "sent released"
+    sent = "sent released" if takeover is None or not (takeover.engaged or takeover.estop) else (
+        "sent e-stop" if takeover.estop else "sent engaged")
     return (f"{mode + why:8} lin {lin:+.2f} ang {ang:+.2f} [{sent}] | {robot_part(robot, now)} | "
             f"{link_part(robot, now)}")
 

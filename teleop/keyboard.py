@@ -109,7 +109,7 @@ class TerminalKeyboard(InputDevice):
         action = np.array([lin * self.cfg.linear, ang * self.cfg.angular], np.float32)
         if self.closed_input:
             return DeviceInput(False, action, self.estop.latched, connected=False, detail="keyboard input closed")
-        detail = "e-stop latched: press c to clear" if self.estop.latched else f"key {self.key!r}"
+        detail = "e-stop latched: c clears" if self.estop.latched else f"key {self.key!r}"
         return DeviceInput(bool(self.key), action, self.estop.latched, connected=True, detail=detail)
 
     def close(self) -> None:

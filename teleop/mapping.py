@@ -113,7 +113,7 @@ class PadMapper:
         engaged = connected and self.buttons.get(self.bindings.deadman, False)
         detail = why if not connected else self.raw_detail()
         if self.estop.latched:
-            detail = f"e-stop latched: press {self.bindings.clear} to clear" + ("" if connected else f"; {why}")
+            detail = f"e-stop latched: {self.bindings.clear} clears" + ("" if connected else f"; {why}")
         return DeviceInput(engaged=engaged, action=self.action(), estop=self.estop.latched,
                            connected=connected, detail=detail)
 

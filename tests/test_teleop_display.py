@@ -34,7 +34,7 @@ def test_modes_say_why_the_person_does_not_drive() -> None:
     robot, now = RobotView(), 1.0
     gone = DeviceInput(engaged=False, connected=False, detail="gamepad unplugged (Xbox)")
     assert render(gone, None, robot, now).startswith("RELEASED (gamepad unplugged (Xbox))")
-    stopped = DeviceInput(estop=True, detail="e-stop latched: press start to clear")
+    stopped = DeviceInput(estop=True, detail="e-stop latched: start clears")
     assert render(stopped, None, robot, now).startswith("STOPPED (e-stop latched")
     assert render(DeviceInput(), None, robot, now).startswith("policy")
     assert "no status yet" in render(DeviceInput(), None, robot, now)
