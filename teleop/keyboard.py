@@ -63,6 +63,7 @@ class TerminalKeyboard(InputDevice):
         self.key = ""  # the drive key held now ("" for none)
         self.held_until = -math.inf
         self.closed_input = False
+        self.partial = ""
         self.saved_tty: list | None = None
 
     def connect(self) -> None:
@@ -88,7 +89,11 @@ class TerminalKeyboard(InputDevice):
         if not data:
             self.closed_input, self.key = True, ""
             return
-        for key in split_keys(data.decode("utf-8", errors="ignore")):
+        text = self.partial + data.decode("utf-8", errors="ignore")
+        # an arrow's escape sequence split across two reads: keep its start for the next read
+        cut = 2 if text.endswith("\x1b[") else int(text.endswith("\x1b"))
+        text, self.partial = text[:len(text) - cut], text[len(text) - cut:]
+        for key in split_keys(text):
             self.press(key, time.monotonic())
 
     def press(self, key: str, now: float) -> None:

@@ -88,3 +88,12 @@ def test_closed_input_counts_as_a_device_gone(keys) -> None:
     inbox.wait_for(lambda m: not m.engaged)
     for _ in range(3):
         assert not inbox.next().engaged
+
+
+def test_an_arrow_split_across_two_reads_still_drives(keys) -> None:
+    write, inbox = keys
+    write("\x1b[")
+    time.sleep(0.1)  # read on its own
+    write("C")  # right arrow: turn clockwise
+    msg = inbox.wait_for(lambda m: m.engaged)
+    np.testing.assert_allclose(msg.a_h, [0.0, -0.4])
