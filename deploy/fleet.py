@@ -5,9 +5,10 @@ credentials and access-control list, and each device's zenoh.json5 from the temp
     python deploy/fleet.py --out fleet --router-host laptop.local --robot coco1 --robot go2-1
 
 writes fleet/ca.pem + fleet/ca-key.pem (keep the key on the laptop, offline if you can) and one folder per
-device: fleet/router, fleet/learner, fleet/teleop, fleet/<robot id>. Copy each folder to its device's
---install-dir (default /etc/pvp4real); the configs name their files there. `--in-place` writes the paths of
-the generated folders instead (tests, or a laptop that runs everything from one checkout).
+device: fleet/router, fleet/learner, fleet/teleop, fleet/<robot id>. Copy router/, learner/ and teleop/ into
+the laptop's --install-dir (default /etc/pvp4real, giving /etc/pvp4real/router/...), and the files of each
+robot's folder into that robot's --install-dir itself (/etc/pvp4real/zenoh.json5, ...): the configs name their
+files there. `--in-place` writes the generated folders' own paths instead (tests, or everything on one machine).
 Needs only Python 3 and the `openssl` command. Re-running with the same --out keeps the CA (and so every
 device already issued) and issues the listed devices again.
 """
@@ -100,7 +101,7 @@ def write_router(out: Path, robots: list[str], passwords: dict[str, str], port: 
     text = (TEMPLATES / "router.json5").read_text()
     for marker, json_items in robot_acl(robots).items():
         text = text.replace(marker, json_items)
-    directory = str(install or folder.resolve())
+    directory = str(install / "router" if install else folder.resolve())
     (folder / "zenoh.json5").write_text(fill(text, {"PORT": str(port), "DIR": directory,
                                                     "PASSWORD": passwords["router"]}))
     users = "".join(f"{name}:{pw}\n" for name, pw in passwords.items() if name != "router")
@@ -111,7 +112,9 @@ def write_router(out: Path, robots: list[str], passwords: dict[str, str], port: 
 def write_client(out: Path, name: str, password: str, router: str, port: int, install: Path | None) -> None:
     folder = out / name
     text = (TEMPLATES / "client.json5").read_text()
-    directory = str(install or folder.resolve())
+    # the laptop holds router/, learner/ and teleop/ side by side; a robot holds only its own folder's files
+    laptop = name in LAPTOP_DEVICES
+    directory = str((install / name if laptop else install) if install else folder.resolve())
     (folder / "zenoh.json5").write_text(fill(text, {"ROUTER": router, "PORT": str(port), "DIR": directory,
                                                     "NAME": name, "PASSWORD": password}))
     (folder / "zenoh.json5").chmod(0o600)  # holds the password

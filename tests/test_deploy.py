@@ -217,3 +217,30 @@ def test_fleet_acl_names_every_robot_and_rejects_bad_ids(fleet: Path, tmp_path: 
     run = subprocess.run([sys.executable, str(FLEET), "--out", str(tmp_path / "x"), "--robot", "a/b"],
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 2 and "robot ids" in run.stderr
+
+
+def test_liveliness_and_the_weights_query_pass_the_acl(fleet: Path, connect) -> None:
+    """What the actor does besides pub/sub: liveliness both ways and a query of the learner's newest weights."""
+    from pvp4real.common.transport import LivelinessWatch, declare_token
+
+    learner = connect(fleet / "learner" / "zenoh.json5")
+    queryable = learner.declare_queryable("pvp4real/policy/default/weights", lambda q: q.reply(q.key_expr, b"newest"))
+    learner_token = declare_token(learner, "pvp4real/policy/default/alive/learner")
+    robots_alive = LivelinessWatch(learner, "pvp4real/robot/*/alive/*")
+    robot = connect(fleet / "robot1" / "zenoh.json5")
+    robot_token = declare_token(robot, "pvp4real/robot/robot1/alive/actor")
+    learner_alive = LivelinessWatch(robot, "pvp4real/policy/default/alive/learner")
+    try:
+        assert robots_alive.wait(lambda keys: "pvp4real/robot/robot1/alive/actor" in keys, 5.0)
+        assert learner_alive.wait(lambda keys: bool(keys), 5.0)
+        replies = list(robot.get("pvp4real/policy/default/weights", timeout=5.0))
+        assert [r.ok.payload.to_bytes() for r in replies if r.ok] == [b"newest"]
+        forged = declare_token(robot, "pvp4real/robot/robot2/alive/actor")  # not its subtree: never seen
+        assert not robots_alive.wait(lambda keys: "pvp4real/robot/robot2/alive/actor" in keys, NO_MESSAGE_S)
+        forged.undeclare()
+    finally:
+        robots_alive.close()
+        learner_alive.close()
+        robot_token.undeclare()
+        learner_token.undeclare()
+        queryable.undeclare()
