@@ -244,3 +244,44 @@ def test_liveliness_and_the_weights_query_pass_the_acl(fleet: Path, connect) -> 
         robot_token.undeclare()
         learner_token.undeclare()
         queryable.undeclare()
+
+
+PROFILE_FOR_UNIT = {"/etc/pvp4real/robot.toml": ROOT / "deploy" / "robots" / "coco.toml",
+                    "/etc/pvp4real/learner.toml": ROOT / "deploy" / "laptop" / "learner.toml"}
+
+
+@pytest.mark.parametrize("name", ["fake", "coco", "go2"])
+def test_robot_profiles_are_valid_actor_configs(name: str) -> None:
+    from pvp4real.common.config import ActorConfig, parse
+
+    cfg = parse(ActorConfig, ["--config", str(ROOT / "deploy" / "robots" / f"{name}.toml")])
+    assert cfg.driver == name if name != "coco" else cfg.driver == "ros2"
+    if name != "fake":  # real robots join the fleet over TLS with their fleet.py config
+        assert cfg.mode == "client" and cfg.connect[0].startswith("tls/") and cfg.zenoh_config.endswith("zenoh.json5")
+
+
+def test_laptop_configs_are_valid() -> None:
+    from pvp4real.common.config import LearnerConfig, TeleopConfig, parse
+
+    assert parse(LearnerConfig, ["--config", str(ROOT / "deploy" / "laptop" / "learner.toml")]).mode == "client"
+    assert parse(TeleopConfig, ["--config", str(ROOT / "deploy" / "laptop" / "teleop.toml")]).device == "gamepad"
+
+
+@pytest.mark.parametrize("unit", ["pvp4real-actor", "pvp4real-learner", "pvp4real-router"])
+def test_systemd_units_run_a_registered_command_with_valid_flags(unit: str, fleet: Path) -> None:
+    from importlib.metadata import entry_points
+
+    from pvp4real.common.config import ActorConfig, LearnerConfig, parse
+
+    text = (ROOT / "deploy" / "systemd" / f"{unit}.service").read_text()
+    argv = re.search(r"^ExecStart=(.+)$", text, re.M).group(1).split()
+    assert argv[0].endswith("/bin/pvp4real") and argv[1] in {ep.name for ep in entry_points(group="pvp4real.commands")}
+    env = dict(line.split("=", 1) for line in (fleet / "robot1" / "actor.env").read_text().splitlines())
+    args = [env.get(a[2:-1], a) if a.startswith("${") else PROFILE_FOR_UNIT.get(a, a) for a in argv[2:]]
+    if argv[1] == "actor":
+        cfg = parse(ActorConfig, [str(a) for a in args])
+        assert cfg.robot == "robot1" and cfg.connect == [env["PVP4REAL_CONNECT"]]
+    elif argv[1] == "learner":
+        parse(LearnerConfig, [str(a) for a in args])
+    else:
+        assert args == ["--config", "/etc/pvp4real/router/zenoh.json5"]  # where fleet.py's router/ is installed
