@@ -24,7 +24,7 @@ from pvp4real.common.config import ConfigError, option, parse_or_exit, to_toml
 
 PAPER_PVP4REAL = {  # design §6: the paper's real-robot PVP4Real success rates
     "nav": {"straight": 1.00, "static": 0.85, "dynamic": 0.90, "estop": 1.00},
-    "follow": {"straight": 1.00, "left": 0.80, "right": 1.00, "sudden_stop": 0.85},
+    "follow": {"straight": 1.00, "left_curve": 0.80, "right_curve": 1.00, "sudden_stop": 0.85},  # coco
 }
 PROGRESS_EVERY_S = 5.0
 
@@ -190,7 +190,7 @@ def train(cfg: DemoConfig, run_dir: Path) -> dict[str, Any]:
 
 def run(cfg: DemoConfig) -> dict[str, Any]:
     from pvp4real.learner.curves import curves_from_records, plot
-    from pvp4real.learner.evaluate import evaluate_policy_file
+    from pvp4real.learner.policy_file import evaluate_policy_file
     from pvp4real.learner.service import default_run_dir, record_files
 
     started = time.monotonic()

@@ -1,0 +1,185 @@
+"""`pvp4real bench latency`: the control-path numbers of design §10, over real processes on loopback.
+
+A learner (nav task: the CNN policy) and an actor (fake robot, real time) run as processes; this process
+plays the teleop (liveliness token, Takeover at 20 Hz, an engage every `--period-s`) and listens to the
+Step stream. Measured (all on this host's monotonic clock, so only valid on loopback):
+- takeover engage → velocity command at the fake driver (the actor logs it when the engage is applied);
+- weights published (learner's stamp) → swapped in at the actor (live samples only);
+- tick jitter: a tick's start minus its schedule;
+- Step size on the wire (nav: JPEG RGB + PNG-16 depth of the newest frame).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+TARGETS = {"engage_p99_ms": 10.0, "weights_max_ms": 100.0, "jitter_p99_ms": 5.0, "step_mean_kb": 12.0}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(argv: list[str], log: Path) -> subprocess.Popen:
+    with open(log, "wb") as out:
+        return subprocess.Popen([sys.executable, "-m", "pvp4real.common.cli", *argv], stdout=out,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+
+def _stop(proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+class Teleop:
+    """A scripted person: engaged for `period_s`, released for `period_s`, re-sent at 20 Hz, changes at once."""
+
+    def __init__(self, session: Any, robot: str, period_s: float) -> None:
+        from pvp4real.common import topics, transport
+
+        self.pub = transport.declare_publisher(session, topics.takeover(robot), transport.TAKEOVER)
+        self.token = transport.declare_token(session, topics.robot_alive(robot, "teleop"))
+        self.robot, self.period_s = robot, period_s
+        self.engages = 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _send(self, engaged: bool, seq: int) -> None:
+        from pvp4real.common.protocol import Takeover, encode
+
+        a_h = np.array([0.3, 0.1], np.float32) if engaged else np.zeros(2, np.float32)
+        self.pub.put(encode(Takeover(robot=self.robot, t=time.monotonic(), seq=seq, engaged=engaged, a_h=a_h,
+                                     device="bench")))
+
+    def _run(self) -> None:
+        seq, engaged, next_toggle = 0, False, time.monotonic() + self.period_s
+        while not self.stop.is_set():
+            now = time.monotonic()
+            if now >= next_toggle:
+                engaged, next_toggle = not engaged, now + self.period_s * (0.8 + 0.4 * np.random.rand())
+                self.engages += int(engaged)
+            self._send(engaged, seq)
+            seq += 1
+            self.stop.wait(min(0.05, max(0.0, next_toggle - time.monotonic())))
+        self._send(False, seq)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(2)
+        self.pub.undeclare()
+        self.token.undeclare()
+
+
+class StepSizes:
+    def __init__(self, session: Any) -> None:
+        from pvp4real.common import topics
+
+        self.sizes: list[int] = []
+        self.sub = session.declare_subscriber(topics.step("*"), lambda s: self.sizes.append(len(s.payload)))
+
+
+def _pct(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def measure(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
+    from pvp4real.common import topics
+    from pvp4real.common.config import NetConfig
+    from pvp4real.common.transport import LivelinessWatch, open_session
+
+    hub = f"tcp/127.0.0.1:{_free_port()}"
+    learner = _start(["learner", "--task", "nav", "--listen", hub, "--run-dir", str(tmp / "run"), "--batch-size",
+                      str(args.batch_size), "--publish-every-s", str(args.publish_every_s), "--device", "cpu"],
+                     tmp / "learner.log")
+    try:
+        with open_session(NetConfig(connect=[hub])) as session:
+            watch = LivelinessWatch(session, topics.learner_alive("default"))
+            if not watch.wait(bool, 120):
+                raise RuntimeError(f"learner did not start: {(tmp / 'learner.log').read_text()[-2000:]}")
+            watch.close()
+            sizes, teleop = StepSizes(session), Teleop(session, "robot0", args.period_s)
+            actor = _start(["actor", "--driver", "fake", "--task", "nav", "--connect", hub, "--wait-learner-s", "60",
+                            "--stats-file", str(tmp / "actor.json"), "--spool-dir", str(tmp / "spool")],
+                           tmp / "actor.log")
+            teleop.thread.start()
+            _progress(args.duration, sizes)
+            teleop.close()
+            _stop(actor)
+            sizes.sub.undeclare()
+    finally:
+        _stop(learner, 120)
+    return _figures(json.loads((tmp / "actor.json").read_text()), sizes.sizes, teleop.engages)
+
+
+def _progress(duration: float, sizes: StepSizes) -> None:
+    start = time.monotonic()
+    while time.monotonic() - start < duration:
+        time.sleep(min(5.0, duration))
+        print(f"  [{time.monotonic() - start:5.0f} s / {duration:.0f} s] {len(sizes.sizes)} Steps seen", flush=True)
+
+
+def _figures(actor: dict[str, Any], sizes: list[int], engages_sent: int) -> dict[str, Any]:
+    engage, weights, jitter = actor["engage_latency_ms"], actor["weights_latency_ms"], actor["jitter_ms"][5:]
+    return {
+        "engage_p50_ms": _pct(engage, 50), "engage_p99_ms": _pct(engage, 99), "engage_max_ms": _pct(engage, 100),
+        "engages": len(engage), "engages_sent": engages_sent,
+        "weights_p50_ms": _pct(weights, 50), "weights_max_ms": _pct(weights, 100), "weights_swaps": len(weights),
+        "jitter_p50_ms": _pct(jitter, 50), "jitter_p99_ms": _pct(jitter, 99), "ticks": len(jitter),
+        "tick_p50_ms": _pct(actor["tick_ms"], 50), "tick_p99_ms": _pct(actor["tick_ms"], 99),
+        "step_mean_kb": float(np.mean(sizes)) / 1000 if sizes else float("nan"), "steps": len(sizes),
+    }
+
+
+def table(figures: dict[str, Any]) -> str:
+    rows = [
+        ("takeover engage → driver command p99", figures["engage_p99_ms"], "ms", "engage_p99_ms",
+         f"p50 {figures['engage_p50_ms']:.2f}, n={figures['engages']}"),
+        ("weights published → in use (CNN), max", figures["weights_max_ms"], "ms", "weights_max_ms",
+         f"p50 {figures['weights_p50_ms']:.1f}, n={figures['weights_swaps']}"),
+        ("tick jitter p99 (5 Hz)", figures["jitter_p99_ms"], "ms", "jitter_p99_ms",
+         f"p50 {figures['jitter_p50_ms']:.2f}, n={figures['ticks']}"),
+        ("Step size on the wire, nav, mean", figures["step_mean_kb"], "KB", "step_mean_kb", f"n={figures['steps']}"),
+    ]
+    lines = [f"{'what':<40} {'value':>9} {'target':>8}  ok   detail"]
+    for name, value, unit, key, detail in rows:
+        ok = "yes" if value <= TARGETS[key] else "NO"
+        lines.append(f"{name:<40} {value:>7.2f}{unit:>2} {TARGETS[key]:>6.0f}{unit:>2}  {ok:<4} {detail}")
+    lines.append(f"actor tick (sim render + CNN + encode): p50 {figures['tick_p50_ms']:.1f} ms, "
+                 f"p99 {figures['tick_p99_ms']:.1f} ms")
+    return "\n".join(lines)
+
+
+def cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="pvp4real bench latency", description=__doc__.splitlines()[0])
+    parser.add_argument("--json", type=Path, help="write the figures here")
+    parser.add_argument("--duration", type=float, default=40.0, help="seconds of measurement")
+    parser.add_argument("--period-s", type=float, default=0.5, help="mean time between engage and release")
+    parser.add_argument("--batch-size", type=int, default=16, help="learner minibatch (CPU: small)")
+    parser.add_argument("--publish-every-s", type=float, default=0.5, help="learner's weights period")
+    args = parser.parse_args(argv)
+    print(f"bench latency: learner + actor (nav, CNN, fake robot at 5 Hz) on loopback for {args.duration:.0f} s")
+    with tempfile.TemporaryDirectory(prefix="pvp4real-bench-") as tmp:
+        figures = measure(args, Path(tmp))
+    print(table(figures))
+    if args.json:
+        args.json.write_text(json.dumps({"figures": figures, "targets": TARGETS}, indent=1))
+    return 0
