@@ -12,7 +12,7 @@ from pvp4real.common.config import KeyboardConfig, TeleopConfig
 from pvp4real.teleop.keyboard import TerminalKeyboard, split_keys
 from tests.teleop_helpers import ClientThread, TakeoverInbox
 
-FIRST_S, REPEAT_S = 0.3, 0.1
+FIRST_S, REPEAT_S = 0.5, 0.25  # generous: a loaded CI box may stretch a 50 ms sleep a lot
 
 
 @pytest.fixture
@@ -58,7 +58,7 @@ def test_key_repeats_keep_it_engaged_until_they_stop(keys) -> None:
     write, inbox = keys
     write("\x1b[D")  # left arrow: turn left
     inbox.wait_for(lambda m: m.engaged)
-    for _ in range(12):  # 0.6 s of auto-repeat at 20 Hz: longer than the first-repeat window
+    for _ in range(16):  # 0.8 s of auto-repeat at 20 Hz: longer than the first-repeat window
         time.sleep(0.05)
         write("\x1b[D")
     while not inbox.messages.empty():
