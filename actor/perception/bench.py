@@ -29,18 +29,18 @@ def _person_photo() -> tuple[np.ndarray, str]:
         cv2.rectangle(figure, (20, 55), (80, 240), (200, 60, 40), -1)
         return figure, "synthetic figure"
     photo = data.astronaut()
-    return cv2.resize(photo, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA), "skimage astronaut photo"
+    return cv2.resize(photo, None, fx=0.6, fy=0.6, interpolation=cv2.INTER_AREA), "skimage astronaut photo"
 
 
 def frames(count: int) -> tuple[list[np.ndarray], str]:
-    """`count` 640x360 RGB frames: the photo moving 8 px a frame from left to right."""
+    """`count` 640x360 RGB frames: the photo sliding 24 px a frame from left to right (as in the tests)."""
     photo, source = _person_photo()
     h, w = min(photo.shape[0], HEIGHT), photo.shape[1]
     out = []
     for i in range(count):
         frame = np.full((HEIGHT, WIDTH, 3), 128, np.uint8)
-        x = (8 * i) % max(8, WIDTH - w)
-        frame[HEIGHT - h:, x:x + w] = photo[:h]
+        x = (24 * i) % max(24, WIDTH - w)
+        frame[:h, x:x + w] = photo[:h]
         out.append(frame)
     return out, source
 
