@@ -69,8 +69,12 @@ class SdlPad:
     def button(self, role: str, pressed: bool) -> None:
         self.virtual.button(self.numbers[role], pressed)
         # a virtual pad holds values, not events: SDL samples it when the device polls, so a press
-        # and release set back to back would never be seen (a USB pad queues its events)
-        time.sleep(0.05)
+        # and release set back to back would never be seen (a USB pad queues its events): wait
+        # until the device has taken this one
+        name = {"deadman": "rightshoulder", "estop": "b", "clear": "start"}[role]
+        deadline = time.monotonic() + 10
+        while self.device.mapper.buttons.get(name, False) != pressed and time.monotonic() < deadline:
+            time.sleep(0.005)
 
     def axis(self, role: str, value: float) -> None:
         self.virtual.axis(self.numbers[role], value)
