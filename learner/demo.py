@@ -202,8 +202,11 @@ def run(cfg: DemoConfig) -> dict[str, Any]:
     curves = curves_from_records(record_files(run_dir))
     plot(curves, run_dir / "curves.png", f"PVP4Real demo: {cfg.task}, simulated human")
     print(f"evaluating {run_dir / 'policy.weights'}: {cfg.eval_trials} trials per sub-task ...", flush=True)
-    table = evaluate_policy_file(run_dir / "policy.weights", cfg.task, cfg.embodiment, cfg.eval_trials, cfg.seed)
+    evaluation = evaluate_policy_file(run_dir / "policy.weights", cfg.task, cfg.embodiment, cfg.eval_trials,
+                                      progress=lambda line: print("  " + line, flush=True))
+    table = {name: row["success_rate"] for name, row in evaluation["subtasks"].items()}
     results = _results(cfg, run_dir, timing, curves, table, time.monotonic() - started)
+    results["eval_detail"] = evaluation["subtasks"]
     (run_dir / "results.json").write_text(json.dumps(results, indent=1))
     print(format_table(results))
     print(f"run folder: {run_dir}  (results.json, curves.png, checkpoint.zip, policy.weights, record-*.mcap)")

@@ -2,7 +2,7 @@
 
 The file is an encoded `Weights` message, read back through the same strict decoder and checks as weights
 received by the actor (no pickle). `evaluate_policy_file` runs the fake robot's evaluation helper
-(`common.sim.evaluate`) when it is there, else a plain loop over the task's evaluation scenarios.
+(`common.sim.evaluate`): fixed seeds, every sub-task.
 """
 
 from __future__ import annotations
@@ -36,29 +36,9 @@ def load_policy(path: str | Path) -> tuple[Policy, dict[str, Any]]:
 
 
 def evaluate_policy_file(path: str | Path, task: str, embodiment: str = "coco", trials: int = 20,
-                         seed: int = 0) -> dict[str, float]:
-    """Success rate per evaluation sub-task of the policy saved at `path`."""
+                         progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """The fake robot's sub-task evaluation (`common.sim.evaluate`) of the policy saved at `path`."""
+    from pvp4real.common.sim.evaluate import evaluate
+
     act, _ = load_policy(path)
-    try:
-        from pvp4real.common.sim.evaluate import evaluate
-    except ImportError:
-        return _evaluate_locally(act, task, embodiment, trials, seed)
-    result = evaluate(act, task=task, embodiment=embodiment, trials=trials, seed=seed)
-    return {name: float(getattr(v, "success_rate", v)) for name, v in dict(result).items()}
-
-
-def _evaluate_locally(act: Policy, task: str, embodiment: str, trials: int, seed: int) -> dict[str, float]:
-    from pvp4real.common.obs import FrameStack
-    from pvp4real.common.sim import SCENARIOS, make_sim
-
-    table = {}
-    for scenario in (s for s in SCENARIOS[task] if s != "train"):
-        sim, wins = make_sim(task, embodiment, seed=seed, scenario=scenario), 0
-        for trial in range(trials):
-            stack = FrameStack(task)
-            obs = stack.reset(sim.reset(seed=seed * 1000 + trial))
-            while sim.outcome is None:
-                obs = stack.push(sim.step(act(obs)))
-            wins += sim.outcome in ("success", "timeout")
-        table[scenario] = wins / trials
-    return table
+    return evaluate(act, task, embodiment, trials, name=str(path), progress=progress)
