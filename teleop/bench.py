@@ -257,6 +257,9 @@ def cli(argv: list[str]) -> int:
             finally:
                 source.close()
     print_table(rows)
+    machine = {"cpus": os.cpu_count(), "load_avg_1m": round(os.getloadavg()[0], 2)}
+    print(f"(machine: {machine['cpus']} CPUs, load average {machine['load_avg_1m']} over the last minute: "
+          "other work on the box shows in the tail)")
     if args.json:
-        args.json.write_text(json.dumps({"benchmark": "teleop", "rows": rows}, indent=2))
+        args.json.write_text(json.dumps({"benchmark": "teleop", "machine": machine, "rows": rows}, indent=2))
     return 0 if rows and all(r["ok"] for r in rows) else 1
