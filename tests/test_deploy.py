@@ -122,8 +122,11 @@ def test_wrong_password_is_refused(fleet: Path, connect, tmp_path: Path) -> None
         connect(bad)
 
 
-def test_missing_client_certificate_is_refused(fleet: Path, connect, tmp_path: Path) -> None:
+@pytest.mark.parametrize("how", ["no certificate", "mtls off on the client"])
+def test_missing_client_certificate_is_refused(fleet: Path, connect, tmp_path: Path, how: str) -> None:
     def drop_certificate(text: str) -> str:
+        if how == "mtls off on the client":  # design §3: enable_mtls is needed on both sides
+            return text.replace("enable_mtls: true", "enable_mtls: false")
         return re.sub(r"\s*connect_(private_key|certificate): \"[^\"]+\",", "", text)
 
     with pytest.raises(zenoh.ZError):

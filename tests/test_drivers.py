@@ -8,6 +8,7 @@ import importlib.util
 import subprocess
 import sys
 import time
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -102,3 +103,59 @@ def test_blank_frames_before_the_first_image() -> None:
         assert not worker.has_frame() and not worker.latest()["rgb"].any()
     finally:
         worker.stop()
+
+
+class RecordingSportClient:
+    """Stands in for unitree_sdk2py's SportClient (the SDK needs a Go2 on the wire): records the calls."""
+
+    calls: ClassVar[list[tuple]] = []
+
+    def SetTimeout(self, t: float) -> None:  # noqa: N802 - the SDK's names
+        pass
+
+    def Init(self) -> None:  # noqa: N802
+        self.calls.append(("Init",))
+
+    def __getattr__(self, name: str):
+        return lambda *args: self.calls.append((name, *args))
+
+
+def install_fake_unitree_sdk(monkeypatch) -> list[tuple]:
+    import types
+
+    calls: ClassVar[list[tuple]] = []
+    RecordingSportClient.calls = calls
+    modules = {
+        "unitree_sdk2py": types.ModuleType("unitree_sdk2py"),
+        "unitree_sdk2py.core": types.ModuleType("unitree_sdk2py.core"),
+        "unitree_sdk2py.core.channel": types.ModuleType("unitree_sdk2py.core.channel"),
+        "unitree_sdk2py.go2": types.ModuleType("unitree_sdk2py.go2"),
+        "unitree_sdk2py.go2.sport": types.ModuleType("unitree_sdk2py.go2.sport"),
+        "unitree_sdk2py.go2.sport.sport_client": types.ModuleType("unitree_sdk2py.go2.sport.sport_client"),
+        "unitree_sdk2py.go2.video": types.ModuleType("unitree_sdk2py.go2.video"),
+        "unitree_sdk2py.go2.video.video_client": types.ModuleType("unitree_sdk2py.go2.video.video_client"),
+    }
+    channel = modules["unitree_sdk2py.core.channel"]
+    channel.ChannelFactoryInitialize = lambda dom, nic: calls.append(("Channel", dom, nic))
+    modules["unitree_sdk2py.go2.sport.sport_client"].SportClient = RecordingSportClient
+    modules["unitree_sdk2py.go2.video.video_client"].VideoClient = object
+    for name, module in modules.items():
+        monkeypatch.setitem(sys.modules, name, module)
+    return calls
+
+
+def test_go2_maps_velocity_to_sport_mode_and_stops_then_damps(monkeypatch) -> None:
+    from pvp4real.actor.drivers.go2 import Go2Driver
+
+    calls = install_fake_unitree_sdk(monkeypatch)
+    monkeypatch.setattr(Go2Driver, "STAND_DOWN_S", 0.0)
+    cfg = ActorConfig(driver="go2", task="follow")
+    cfg.go2.camera = "config"  # [camera] kind none: no frames, blank box
+    driver = make_driver(cfg)
+    driver.connect()
+    driver.send_velocity(*driver.velocity(np.array([0.5, -1.0])))
+    driver.stop()
+    assert not driver.read()["box"].any()
+    driver.close()
+    assert calls == [("Channel", 0, "eth0"), ("Init",), ("Move", 0.4, 0.0, -1.2), ("StopMove",),
+                     ("StopMove",), ("StandDown",), ("Damp",)]
