@@ -1,0 +1,25 @@
+"""The robot side never loads SB3 or the learner (design §1, §9): checked in a fresh interpreter."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+CHECK = """
+import sys
+import pvp4real.actor.main, pvp4real.actor.loop, pvp4real.actor.drivers
+from pvp4real.common.config import ActorConfig
+import pvp4real.actor.drivers.fake as fake
+driver = fake.FakeDriver(ActorConfig(task="nav"))
+driver.connect()
+driver.read()
+bad = sorted(m for m in sys.modules if m.startswith(("stable_baselines3", "pvp4real.learner")))
+print("LOADED", bad)
+sys.exit(1 if bad else 0)
+"""
+
+
+def test_actor_modules_and_the_fake_driver_import_neither_sb3_nor_the_learner() -> None:
+    proc = subprocess.run([sys.executable, "-c", CHECK], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "LOADED []" in proc.stdout

@@ -1,0 +1,55 @@
+"""Weights at the robot: verified (hash, architecture, shapes, finiteness), the previous kept on reject."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from pvp4real.actor.weights import PolicyHolder, initial_spec
+from pvp4real.common import policy_net
+from pvp4real.common.protocol import Weights, decode, encode
+
+
+def weights(version: int, spec: dict | None = None, scale: float = 0.01, seed: int = 0) -> Weights:
+    spec = spec or initial_spec("follow")
+    rng = np.random.default_rng(seed)
+    params = {k: (rng.standard_normal(v.shape) * scale).astype(np.float32)
+              for k, v in policy_net.build_policy(spec).state_dict().items()}
+    return Weights(t=time.monotonic(), policy="default", version=version, spec=spec,
+                   spec_hash=policy_net.spec_hash(spec), params=params)
+
+
+def test_accepted_weights_change_the_policy_output() -> None:
+    holder = PolicyHolder("follow")
+    obs = np.full(25, 0.5, np.float32)
+    before = holder.act(obs)
+    assert holder.offer(decode(encode(weights(3, scale=0.5)), Weights))
+    assert holder.version == 3 and not np.allclose(holder.act(obs), before)
+    assert holder.stats.versions == [3] and len(holder.stats.latencies_ms) == 1
+
+
+def test_wrong_hash_architecture_shape_or_nan_are_rejected_and_the_previous_kept() -> None:
+    holder = PolicyHolder("follow")
+    assert holder.offer(weights(1, scale=0.5))
+    obs = np.full(25, 0.5, np.float32)
+    good = holder.act(obs)
+    bad_hash = weights(2)
+    bad_hash.spec_hash = "0" * 16
+    other_arch = weights(3, spec=policy_net.mlp_spec(25, hidden=(64, 64)))
+    wrong_task = weights(4, spec=policy_net.mlp_spec(30))
+    bad_shape = weights(5)
+    bad_shape.params["mu.0.weight"] = bad_shape.params["mu.0.weight"][:, :-1].copy()
+    with_nan = weights(6)
+    with_nan.params["mu.0.bias"][0] = np.nan
+    for msg in (bad_hash, other_arch, wrong_task, bad_shape, with_nan):
+        assert not holder.offer(msg)
+        assert holder.stats.last_reason
+    assert holder.stats.rejected == 5 and holder.version == 1
+    np.testing.assert_array_equal(holder.act(obs), good)
+
+
+def test_a_query_reply_is_not_timed_as_a_publication() -> None:
+    holder = PolicyHolder("follow")
+    assert holder.offer(weights(1), live=False)
+    assert holder.stats.latencies_ms == [] and holder.version == 1
