@@ -222,12 +222,12 @@ def run_client(cfg: TeleopConfig, session: zenoh.Session | None, device: InputDe
 
     With `session=None` (dry run) nothing goes on the network and messages are printed. With
     `cfg.record` set, the Takeovers sent and the Status received go to that MCAP file."""
+    device.connect()  # first: a device that cannot start leaves nothing declared behind
     recorder = Recorder(cfg.record) if cfg.record and not cfg.dry_run else None
     if sink is None:
         sink = PrintSink() if session is None or cfg.dry_run else ZenohSink(session, cfg.robot, recorder)
     token = transport.declare_token(session, topics.robot_alive(cfg.robot, "teleop")) if session else None
     client = Client(cfg, session, device, sink, display, recorder)
-    device.connect()
     try:
         client.open()
         while not stop_event.is_set():
@@ -236,15 +236,19 @@ def run_client(cfg: TeleopConfig, session: zenoh.Session | None, device: InputDe
         try:
             client.release()
         finally:
-            device.close()
-            client.close()
-            if token is not None:
-                token.undeclare()
-            if display is not None:
-                display.close()
-            if recorder is not None:
-                recorder.close()
+            _close_all(device, client, token, display, recorder)
     return client.stats
+
+
+def _close_all(device: InputDevice, client: Client, token: Any, display: Any, recorder: Recorder | None) -> None:
+    device.close()
+    client.close()
+    if token is not None:
+        token.undeclare()
+    if display is not None:
+        display.close()
+    if recorder is not None:
+        recorder.close()
 
 
 def _needs_session(cfg: TeleopConfig) -> bool:

@@ -209,3 +209,27 @@ def test_status_reaches_the_display_and_the_record_holds_what_went_both_ways(ses
     assert {r.schema for r in records} == {"Takeover", "Status"}
     status = next(r for r in records if r.key == topics.status("r0"))
     assert decode(status.data, Status).weights_version == 7
+
+
+def test_a_device_that_cannot_start_leaves_no_token_and_the_command_says_why(sessions, hub, tmp_path) -> None:
+    import pytest
+
+    from pvp4real.teleop.client import run_client
+    from pvp4real.teleop.device import DeviceUnavailableError
+    from pvp4real.teleop.joystick import LinuxJoystick
+
+    cfg = TeleopConfig(robot="r0", device="joystick")
+    cfg.joystick.path = str(tmp_path / "no-such-js")
+    listener = sessions(listen=[hub])
+    watch = transport.LivelinessWatch(listener, topics.robot_alive("r0", "teleop"))
+    import threading
+
+    with pytest.raises(DeviceUnavailableError, match="no-such-js"):
+        run_client(cfg, sessions(connect=[hub]), LinuxJoystick(cfg), threading.Event())
+    time.sleep(0.2)
+    assert not watch.alive()
+    watch.close()
+    out = subprocess.run([sys.executable, "-m", "pvp4real.common.cli", "teleop", "--device", "joystick",
+                          "--joystick.path", cfg.joystick.path, "--dry-run"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 2 and "cannot open" in out.stderr
