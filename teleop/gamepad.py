@@ -8,7 +8,9 @@ A pad unplugged while held counts as released at once; a pad plugged in later is
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import sys
 from typing import Any
 
 from pvp4real.common.config import TeleopConfig
@@ -46,7 +48,6 @@ def sdl_names(pygame: Any) -> tuple[dict[int, str], dict[int, str]]:
     return buttons, axes
 
 
-@register_device("gamepad")
 class SdlGamepad(InputDevice):
     """One SDL game controller (the `index`-th), mapped by `[gamepad]`."""
 
@@ -132,6 +133,26 @@ class SdlGamepad(InputDevice):
             self.pad = None
         if self.controller is not None:
             self.controller.quit()
+
+
+def pygame_available() -> bool:
+    return importlib.util.find_spec("pygame") is not None
+
+
+@register_device("gamepad")
+def make_gamepad(cfg: TeleopConfig, session: object = None) -> InputDevice:
+    """The SDL gamepad; without pygame, the Linux joystick device on `[joystick] path` if it exists."""
+    if pygame_available():
+        return SdlGamepad(cfg, session)
+    if os.path.exists(cfg.joystick.path):
+        from pvp4real.teleop.joystick import LinuxJoystick
+
+        print(f"gamepad: pygame is not installed: reading {cfg.joystick.path} directly (mapping from [joystick])",
+              file=sys.stderr)
+        return LinuxJoystick(cfg, session)
+    raise DeviceUnavailableError(
+        f"gamepad: pygame is not installed (pip install 'pvp4real[gamepad]') and {cfg.joystick.path} does not "
+        "exist for the Linux joystick fallback")
 
 
 class VirtualPad:

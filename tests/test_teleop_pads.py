@@ -221,3 +221,17 @@ def test_a_gamepad_plugged_in_after_the_start_is_picked_up(sessions, hub) -> Non
         inbox.wait_for(lambda m: not m.engaged)
     finally:
         client.stop()
+
+
+def test_without_pygame_the_gamepad_falls_back_to_the_linux_joystick(monkeypatch, tmp_path) -> None:
+    from pvp4real.teleop import gamepad
+    from pvp4real.teleop.device import DeviceUnavailableError, make_device
+
+    monkeypatch.setattr(gamepad, "pygame_available", lambda: False)
+    cfg = TeleopConfig(device="gamepad", joystick=JoystickConfig(path=str(tmp_path / "js0")))
+    with pytest.raises(DeviceUnavailableError, match="pygame is not installed"):
+        make_device(cfg)
+    os.mkfifo(cfg.joystick.path)
+    assert isinstance(make_device(cfg), LinuxJoystick)
+    monkeypatch.setattr(gamepad, "pygame_available", lambda: True)
+    assert isinstance(make_device(cfg), gamepad.SdlGamepad)
