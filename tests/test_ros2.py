@@ -207,3 +207,35 @@ def test_no_image_within_the_timeout_is_a_clear_error(sessions, hub) -> None:
 
     with pytest.raises(DriverUnavailableError, match="no image on Zenoh key 'camera/color/image_raw/compressed'"):
         driver.connect()
+
+
+def test_actor_drives_a_ros2_robot_end_to_end(sessions, hub) -> None:
+    """`pvp4real actor --driver ros2` in its own process: camera frames in, one Twist per tick out, zero at exit."""
+    import subprocess
+    import sys
+    import threading
+
+    robot = sessions(listen=[hub])
+    twists: list[tuple[float, ...]] = []
+    robot.declare_subscriber("cmd_vel", lambda s: twists.append(decode_twist_by_hand(s.payload.to_bytes())))
+    _, jpeg = cv2.imencode(".jpg", np.full((360, 640, 3), 128, np.uint8))
+    frame = ros_compressed_bytes(jpeg.tobytes())
+    done = threading.Event()
+
+    def camera() -> None:
+        while not done.wait(0.05):
+            robot.put("camera/color/image_raw/compressed", frame)
+
+    publisher = threading.Thread(target=camera, daemon=True)
+    publisher.start()
+    try:
+        run = subprocess.run([sys.executable, "-m", "pvp4real.common.cli", "actor", "--driver", "ros2", "--task",
+                              "follow", "--ros2.connect", hub, "--max-steps", "10", "--listen", "tcp/127.0.0.1:0"],
+                             capture_output=True, text=True, timeout=120)
+    finally:
+        done.set()
+        publisher.join()
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert len(twists) >= 10
+    assert all(t[1:5] == (0.0, 0.0, 0.0, 0.0) for t in twists)  # only linear.x and angular.z are ever set
+    assert twists[-1] == (0.0,) * 6  # the robot is left stopped
