@@ -159,3 +159,15 @@ def test_go2_maps_velocity_to_sport_mode_and_stops_then_damps(monkeypatch) -> No
     driver.close()
     assert calls == [("Channel", 0, "eth0"), ("Init",), ("Move", 0.4, 0.0, -1.2), ("StopMove",),
                      ("StopMove",), ("StandDown",), ("Damp",)]
+
+
+def test_a_stale_image_gives_the_blank_frame() -> None:
+    """The camera (or its link) stops: after stale_after_s the box turns invalid instead of repeating the past."""
+    image = (np.full((90, 160, 3), 200, np.uint8), None, time.monotonic())
+    worker = FrameWorker(FrameMaker("nav"), lambda: image, stale_after_s=0.3)
+    try:
+        assert worker.wait_first(2.0) and worker.latest()["rgb"].any()
+        time.sleep(0.4)
+        assert not worker.latest()["rgb"].any() and worker.stale_reads == 1
+    finally:
+        worker.stop()

@@ -218,14 +218,19 @@ Source = Any  # a callable () -> (rgb, depth | None, stamp) | None giving the ne
 
 class FrameWorker:
     """Makes frames from the newest image on its own thread, so read() returns at once and a slow detector
-    delays only the box (never the control loop); an image already used is not processed twice."""
+    delays only the box (never the control loop); an image already used is not processed twice.
 
-    def __init__(self, maker: FrameMaker, source: Source, period_s: float = 0.01) -> None:
+    An image older than `stale_after_s` (camera or link gone) gives the blank frame, not the last one: the
+    policy must not keep steering by a picture of the past (the person's box becomes invalid)."""
+
+    def __init__(self, maker: FrameMaker, source: Source, period_s: float = 0.01, stale_after_s: float = 1.0) -> None:
         self.maker = maker
         self.source = source
         self.period_s = period_s
+        self.stale_after_s = stale_after_s
         self.error = ""
         self.frames = 0
+        self.stale_reads = 0
         self._frame: Frame | None = None
         self._stamp: float | None = None
         self._lock = threading.Lock()
@@ -251,7 +256,13 @@ class FrameWorker:
 
     def latest(self) -> Frame:
         with self._lock:
-            return self._frame if self._frame is not None else self.maker.blank()
+            frame, stamp = self._frame, self._stamp
+        if frame is None:
+            return self.maker.blank()
+        if time.monotonic() - stamp > self.stale_after_s:
+            self.stale_reads += 1
+            return self.maker.blank()
+        return frame
 
     def has_frame(self) -> bool:
         with self._lock:
