@@ -3,7 +3,8 @@
 A real client (`run_client`) and a real subscriber session in its own process (as the actor would
 be) talk over loopback TCP. Input events are
 injected where the hardware would produce them: kernel `js_event` records into the FIFO the Linux
-joystick device reads, and a virtual controller inside pygame's SDL for the gamepad device. Each
+joystick device reads, a virtual controller inside pygame's SDL for the gamepad device, and key
+presses into the pipe the keyboard device reads. Each
 event alternates the stick between two values with the deadman held, so every change must produce a
 new Takeover; the latency is from writing the event to the subscriber's callback, both stamped with
 the host's monotonic clock.
@@ -106,6 +107,15 @@ class Arrivals:
             self.process.kill()
 
 
+def shaped(stick: float) -> float:
+    """The linear action the default [gamepad] shaping gives a stick value."""
+    from pvp4real.common.config import GamepadConfig
+    from pvp4real.teleop.mapping import shape_axis
+
+    g = GamepadConfig()
+    return shape_axis(stick, g.deadzone, g.expo, g.linear_scale, g.invert_linear)
+
+
 class FifoInput:
     """Writes js_event records into a FIFO read by the Linux joystick device."""
 
@@ -126,6 +136,8 @@ class FifoInput:
 
     def stick(self, value: float) -> None:
         os.write(self.fd, js_event(JS_EVENT_AXIS, self.js.linear_axis, round(value * 32767)))
+
+    expected = staticmethod(shaped)
 
     def close(self) -> None:
         os.close(self.fd)
@@ -156,8 +168,38 @@ class SdlInput:
     def stick(self, value: float) -> None:
         self.pad.axis(self.pygame.CONTROLLER_AXIS_LEFTY, value)
 
+    expected = staticmethod(shaped)
+
     def close(self) -> None:
         self.pad.unplug()
+
+
+class KeyInput:
+    """Types keys into the pipe the terminal keyboard device reads: `w` and `s` alternately."""
+
+    label = "keyboard: keys via pipe"
+
+    def __init__(self, folder: str) -> None:
+        self.read_fd, self.write_fd = os.pipe()
+        self.cfg = TeleopConfig(robot="bench", device="keyboard")
+
+    def device(self) -> InputDevice:
+        from pvp4real.teleop.keyboard import TerminalKeyboard
+
+        return TerminalKeyboard(self.cfg, fd=self.read_fd)
+
+    def deadman(self) -> None:
+        pass  # a held drive key is the deadman
+
+    def stick(self, value: float) -> None:
+        os.write(self.write_fd, b"w" if value == STICK_VALUES[0] else b"s")
+
+    def expected(self, value: float) -> float:
+        return self.cfg.keyboard.linear * (1 if value == STICK_VALUES[0] else -1)
+
+    def close(self) -> None:
+        os.close(self.write_fd)
+        os.close(self.read_fd)
 
 
 def measure(source: Any, trials: int, progress: Callable[[str], None]) -> list[tuple[float, float]]:
@@ -189,26 +231,14 @@ def _trials(source: Any, arrivals: Arrivals, trials: int,
         arrivals.drain()
         sent = time.monotonic()
         source.stick(value)
-        got = arrivals.first(lambda m, v=value: m.engaged and _matches(m.linear, v))
+        want, other = source.expected(value), source.expected(STICK_VALUES[(i + 1) % 2])
+        # only this event's Takeover is nearer to its own action than to the previous one
+        got = arrivals.first(lambda m, w=want, o=other: m.engaged and abs(m.linear - w) < abs(m.linear - o))
         latencies.append((1000 * (got.received - sent), 1000 * (got.built - sent)))
         if (i + 1) % 250 == 0:
             p99 = np.percentile([t for t, _ in latencies], 99)
             progress(f"  {source.label}: {i + 1}/{trials} events, p99 so far {p99:.3f} ms")
     return latencies
-
-
-def _matches(linear: float, stick: float) -> bool:
-    # the other stick value gives a clearly different action; only this event's Takeover matches
-    other = STICK_VALUES[0] if stick == STICK_VALUES[1] else STICK_VALUES[1]
-    return abs(linear - _shaped(stick)) < abs(linear - _shaped(other))
-
-
-def _shaped(stick: float) -> float:
-    from pvp4real.common.config import GamepadConfig
-    from pvp4real.teleop.mapping import shape_axis
-
-    g = GamepadConfig()
-    return shape_axis(stick, g.deadzone, g.expo, g.linear_scale, g.invert_linear)
 
 
 def summarise(label: str, latencies: list[tuple[float, float]]) -> dict[str, Any]:
@@ -234,14 +264,14 @@ def print_table(rows: list[dict[str, Any]]) -> None:
 
 
 def _sources(names: list[str]) -> list[type]:
-    known = {"joystick": FifoInput, "gamepad": SdlInput}
+    known = {"joystick": FifoInput, "gamepad": SdlInput, "keyboard": KeyInput}
     return [known[n] for n in names]
 
 
 def cli(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="pvp4real bench teleop", description=__doc__.splitlines()[0])
     parser.add_argument("--events", type=int, default=1000, help="stick changes per device")
-    parser.add_argument("--devices", default="joystick,gamepad", help="comma list: joystick, gamepad")
+    parser.add_argument("--devices", default="joystick,gamepad,keyboard", help="comma list of input devices")
     parser.add_argument("--json", type=Path, default=None, help="write the figures here")
     args = parser.parse_args(argv)
     rows = []
