@@ -151,7 +151,7 @@ class LearnerService:
         threads[0].join()
         with self.work:
             self.work.notify_all()
-        while self._behind():
+        while self._behind() and threads[1].is_alive():
             time.sleep(0.05)
         self._stop_threads.set()
         with self.work:
