@@ -1,6 +1,6 @@
 """The person's terminal display: one line, refreshed in place (plain ANSI, no curses).
 
-    YOU    lin +0.42 ang -0.10 | robot: human  w v12  takeover 18%  5.0 Hz  steps 340 | link 3 ms, status 0.2 s ago
+    YOU      lin +0.42 ang -0.10 [sent engaged] | robot: human   w v12  takeover  18%   5.0 Hz  steps 340 | ...
 
 Modes: `policy` (the robot drives itself), `YOU` (deadman held), `STOPPED` (e-stop latched, press
 clear), `RELEASED` (the device is unplugged or silent: your takeover does not count).
