@@ -1,0 +1,118 @@
+"""Safe navigation (design §6): traverse the corridor on RGB-D camera frames without hitting anything.
+
+Ends with `success` at x ≥ 19 m, `collision` on contact with a wall, an obstacle or a person, `stuck` when the
+robot made less than 0.3 m of progress in 6 s, `timeout` after 300 steps. `score` counts the hazard zones passed
+(the paper's per-obstacle success for the static and dynamic sub-tasks).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from . import nav_expert
+from .base import BaseSim
+from .camera import RGBDRenderer
+from .geometry import point_box_distance, point_segment_distance
+from .nav_world import GOAL_X, NAV_SCENARIOS, ZONE_HALF_M, ZONES_X, NavWorld, build_world
+
+STUCK_WINDOW_STEPS = 30
+STUCK_MIN_PROGRESS_M = 0.3
+KEEP_CLEAR_M = 0.05  # people stop walking this far from touching the robot
+
+
+class NavSim(BaseSim):
+    """The corridor task; frames are {"rgb": uint8[84,84,3], "depth": float32[84,84]}."""
+
+    task = "nav"
+    max_steps = 300
+
+    def __init__(self, embodiment="coco", seed: int = 0, scenario: str = "train", **overrides: float) -> None:
+        self.renderer: RGBDRenderer | None = None
+        super().__init__(embodiment, seed, scenario, **overrides)
+
+    def _check_scenario(self, scenario: str) -> str:
+        if scenario not in NAV_SCENARIOS:
+            raise ValueError(f"nav scenario {scenario!r}: must be one of {NAV_SCENARIOS}")
+        return scenario
+
+    def _build(self, scenario: str) -> None:
+        if self.renderer is None:
+            self.renderer = RGBDRenderer(self.profile.nav_camera)
+        self._start(build_world(scenario, self.world_rng))
+
+    def _start(self, world: NavWorld) -> None:
+        self.world = world
+        self.robot.place(*world.start)
+        self._x_history = [self.robot.x]
+        self.passed = [False] * len(world.hazards)
+        self.expert_memory = nav_expert.Memory()
+
+    def load_world(self, world: NavWorld) -> dict[str, np.ndarray]:
+        """Restarts the episode in a hand-built world (tests, demos); returns the first frame."""
+        self._start(world)
+        self.steps, self.t, self.outcome, self._expert_cache = 0, 0.0, None, None
+        self.frame = self._observe()
+        return self.frame
+
+    # ------------------------------------------------------------------ physics
+    def _move_world(self, dt: float) -> None:
+        keep = self.profile.radius_m + KEEP_CLEAR_M
+        xy = (self.robot.x, self.robot.y)
+        for w in self.world.walkers:
+            w.update(dt, self.robot.t, xy, keep + w.radius)
+
+    def _collides(self) -> bool:
+        return self.contact_distance() < 0.0
+
+    def contact_distance(self) -> float:
+        """Clearance between the robot's body and the nearest wall, obstacle or person (< 0: contact)."""
+        x, y, r, w = self.robot.x, self.robot.y, self.profile.radius_m, self.world
+        d = float(point_segment_distance(x, y, w.walls).min())
+        if len(w.boxes):
+            d = min(d, float(point_box_distance(x, y, w.boxes).min()))
+        for bx, by, br, _ in w.bins:
+            d = min(d, float(np.hypot(bx - x, by - y) - br))
+        for p in w.walkers:
+            d = min(d, float(np.hypot(p.x - x, p.y - y) - p.radius))
+        return d - r
+
+    def _after_step(self) -> None:
+        x = self.robot.x
+        self.last_reward = x - self._x_history[-1] - 0.01
+        self._x_history.append(x)
+        for i, (zone, _) in enumerate(self.world.hazards):
+            self.passed[i] = self.passed[i] or (self.outcome is None and x > ZONES_X[zone] + ZONE_HALF_M)
+        if self.outcome == "collision":
+            self.last_reward -= 10.0
+        elif x >= GOAL_X:
+            self.outcome = "success"
+            self.last_reward += 10.0
+        elif self.steps >= STUCK_WINDOW_STEPS and x - self._x_history[-1 - STUCK_WINDOW_STEPS] < STUCK_MIN_PROGRESS_M:
+            self.outcome = "stuck"
+            self.last_reward -= 5.0
+
+    @property
+    def score(self) -> float:
+        """Fraction of the hazards passed (1/0 for success/failure when the corridor has none)."""
+        if not self.passed:
+            return 1.0 if self.outcome == "success" else 0.0
+        return float(np.mean(self.passed))
+
+    # ------------------------------------------------------------------ sensing
+    def _observe(self) -> dict[str, np.ndarray]:
+        rgb, depth = self.renderer.render(self.robot.pose(), self.world.scene(), self.world.look, self.sensor_rng)
+        return {"rgb": rgb, "depth": depth}
+
+    def _expert(self) -> np.ndarray:
+        return nav_expert.act(self)
+
+    def _world_state(self) -> dict[str, Any]:
+        w = self.world
+        people = np.array([[p.x, p.y, p.vx, p.vy, p.radius] for p in w.walkers], np.float64).reshape(-1, 5)
+        return {
+            "boxes": w.boxes.copy(), "bins": w.bins.copy(), "people": people,
+            "people_kinds": [p.kind for p in w.walkers],
+            "hazards": [kind for _, kind in w.hazards], "passed": list(self.passed),
+        }

@@ -1,0 +1,227 @@
+"""Pictures of the fake robot: `pvp4real sim-render --task nav|follow --out FILE.png`.
+
+One PNG per run: the world from above with the robot's path (and the people's), and what the robot saw at a
+few moments: RGB and depth frames (nav) or the camera view with the detector's box (follow).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from ..obs import DEPTH_MAX_M
+from .base import BaseSim
+from .envs import make_sim
+from .nav_world import RECESS_DEPTH_M, RECESS_WIDTH_M, WIDTH_M, X_MAX, X_MIN
+
+N_SNAPSHOTS = 4
+SKETCH_W, SKETCH_H = 320, 180
+
+
+def depth_colour(depth: np.ndarray) -> np.ndarray:
+    """Depth in metres → an RGB image (near = bright yellow, far = dark blue, no return = black)."""
+    import matplotlib
+
+    rgba = matplotlib.colormaps["viridis_r"](np.clip(depth / DEPTH_MAX_M, 0, 1))
+    rgb = (rgba[..., :3] * 255).astype(np.uint8)
+    rgb[depth <= 0] = 0
+    return rgb
+
+
+def camera_view(sim: BaseSim) -> np.ndarray:
+    """What the robot sees now, as one RGB image: nav RGB|depth side by side, follow a sketch with the box."""
+    if sim.task == "nav":
+        rgb, depth = sim.frame["rgb"], sim.frame["depth"]
+        return np.kron(np.concatenate([rgb, depth_colour(depth)], axis=1), np.ones((3, 3, 1), np.uint8))
+    return follow_sketch(sim)
+
+
+def follow_sketch(sim) -> np.ndarray:
+    """The follow camera's view drawn small: ground, sky, the person's silhouette, the detector's box in green."""
+    cam = sim.profile.follow_camera
+    s = SKETCH_W / cam.width
+    img = np.empty((SKETCH_H, SKETCH_W, 3), np.uint8)
+    horizon = int(np.clip((cam.cy + cam.fy * math.tan(math.radians(cam.pitch_deg))) * s, 0, SKETCH_H))
+    img[:horizon] = (170, 200, 235)
+    img[horizon:] = (120, 120, 110)
+    if sim.true_box is not None:
+        u0, v0, u1, v1 = (np.clip(sim.true_box * s, -1, [SKETCH_W, SKETCH_H, SKETCH_W, SKETCH_H])).astype(int)
+        _fill(img, u0, int(v0 + 0.14 * (v1 - v0)), u1, v1, (60, 70, 140))  # body
+        head = int(0.14 * (v1 - v0))
+        _fill(img, int(u0 + 0.3 * (u1 - u0)), v0, int(u1 - 0.3 * (u1 - u0)), v0 + head, (220, 180, 150))
+    box = sim.frame["box"]
+    if box[4] > 0.5:
+        cx, cy, w, h = box[0] * SKETCH_W, box[1] * SKETCH_H, box[2] * SKETCH_W, box[3] * SKETCH_H
+        _outline(img, int(cx - w / 2), int(cy - h / 2), int(cx + w / 2), int(cy + h / 2), (0, 230, 0))
+    return img
+
+
+def _fill(img: np.ndarray, u0: int, v0: int, u1: int, v1: int, colour: tuple[int, int, int]) -> None:
+    h, w = img.shape[:2]
+    img[max(v0, 0):min(v1, h), max(u0, 0):min(u1, w)] = colour
+
+
+def _outline(img: np.ndarray, u0: int, v0: int, u1: int, v1: int, colour: tuple[int, int, int]) -> None:
+    for a, b, c, d in ((u0, v0, u1, v0 + 2), (u0, v1 - 2, u1, v1), (u0, v0, u0 + 2, v1), (u1 - 2, v0, u1, v1)):
+        _fill(img, a, b, c, d, colour)
+
+
+# ------------------------------------------------------------------------------------------------ episode
+def run_episode(sim: BaseSim, policy: Callable[[BaseSim], np.ndarray]) -> list[dict]:
+    """Drives one episode, keeping what the pictures need at every step."""
+    log = [_record(sim)]
+    while not sim.done:
+        sim.step(policy(sim))
+        log.append(_record(sim))
+    return log
+
+
+def _record(sim: BaseSim) -> dict:
+    r = sim.robot
+    entry = {"step": sim.steps, "t": sim.t, "pose": r.pose(), "view": camera_view(sim)}
+    if sim.task == "nav":
+        entry["people"] = [(p.x, p.y) for p in sim.world.walkers]
+        entry["frame"] = {k: v.copy() for k, v in sim.frame.items()}
+        entry["nearest"] = _nearest_ahead(sim)
+    else:
+        entry["person"] = (sim.person.x, sim.person.y)
+        entry["box"] = sim.frame["box"].copy()
+    return entry
+
+
+def _nearest_ahead(sim) -> float:
+    """Distance to the nearest obstacle or person within 30° of the heading (for picking telling moments)."""
+    x, y, th = sim.robot.pose()
+    points = [((b[0] + b[2]) / 2, (b[1] + b[3]) / 2) for b in sim.world.boxes]
+    points += [(b[0], b[1]) for b in sim.world.bins] + [(p.x, p.y) for p in sim.world.walkers]
+    best = math.inf
+    for px, py in points:
+        d, bearing = math.hypot(px - x, py - y), math.atan2(py - y, px - x) - th
+        if abs((bearing + math.pi) % (2 * math.pi) - math.pi) < math.radians(30):
+            best = min(best, d)
+    return best
+
+
+def pick_moments(log: list[dict], task: str) -> list[int]:
+    """The start, and the moments something is about 1.5-2.5 m ahead (nav) or spread over the episode."""
+    n = len(log)
+    if task == "follow":
+        return sorted({round(float(i)) for i in np.linspace(0, n - 1, N_SNAPSHOTS)})
+    near = [i for i, e in enumerate(log) if 1.2 < e["nearest"] < 2.6]
+    groups: list[list[int]] = []
+    for i in near:
+        if groups and i - groups[-1][-1] <= 3:
+            groups[-1].append(i)
+        else:
+            groups.append([i])
+    picks = [0, *[g[len(g) // 2] for g in groups][: N_SNAPSHOTS - 1]]
+    spare = [int(i) for i in np.linspace(0, n - 1, N_SNAPSHOTS + 2)[1:-1] if int(i) not in picks]
+    return sorted(picks + spare[: N_SNAPSHOTS - len(picks)])
+
+
+# ------------------------------------------------------------------------------------------------ figure
+def draw_nav_map(ax, sim, log: list[dict], moments: list[int]) -> None:
+    from matplotlib.patches import Circle, Rectangle
+
+    for x0, y0, x1, y1 in sim.world.walls:
+        ax.plot([x0, x1], [y0, y1], color="0.2", lw=2)
+    for x0, side in sim.world.recesses:
+        y = -RECESS_DEPTH_M if side == 0 else WIDTH_M
+        ax.add_patch(Rectangle((x0, y), RECESS_WIDTH_M, RECESS_DEPTH_M, color="0.85", zorder=0))
+    for (x0, y0, x1, y1), c in zip(sim.world.boxes, sim.world.box_colour, strict=True):
+        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color=c, ec="k"))
+    for (bx, by, br, _), c in zip(sim.world.bins, sim.world.bin_colour, strict=True):
+        ax.add_patch(Circle((bx, by), br, color=c, ec="k"))
+    for k, person in enumerate(sim.world.walkers):
+        path = np.array([e["people"][k] for e in log])
+        ax.plot(path[:, 0], path[:, 1], ":", color=person.colours[1], lw=1.5)
+        for i in moments:
+            px, py = log[i]["people"][k]
+            ax.add_patch(Circle((px, py), person.radius, color=person.colours[1], ec="k", alpha=0.8))
+    _draw_robot_path(ax, log, moments)
+    ax.set_xlim(X_MIN - 0.3, X_MAX + 0.3)
+    ax.set_ylim(-RECESS_DEPTH_M - 0.2, WIDTH_M + RECESS_DEPTH_M + 0.2)
+
+
+def draw_follow_map(ax, sim, log: list[dict], moments: list[int]) -> None:
+    from matplotlib.patches import Circle
+
+    path = np.array([e["person"] for e in log])
+    ax.plot(path[:, 0], path[:, 1], "-", color="tab:orange", lw=2, label="person")
+    for n, i in enumerate(moments):
+        ax.add_patch(Circle(log[i]["person"], sim.person.half_width, color="tab:orange", ec="k"))
+        ax.text(log[i]["person"][0] + 0.35, log[i]["person"][1], str(n + 1), fontsize=9, color="tab:orange",
+                weight="bold")
+    _draw_robot_path(ax, log, moments)
+    ax.legend(loc="best", fontsize=8)
+
+
+def _draw_robot_path(ax, log: list[dict], moments: list[int]) -> None:
+    poses = np.array([e["pose"] for e in log])
+    ax.scatter(poses[:, 0], poses[:, 1], c=np.arange(len(poses)), cmap="cool", s=6, zorder=3)
+    for n, i in enumerate(moments):
+        x, y, th = poses[i]
+        ax.annotate("", (x + 0.6 * math.cos(th), y + 0.6 * math.sin(th)), (x, y),
+                    arrowprops={"arrowstyle": "->", "color": "k", "lw": 1.5}, zorder=4)
+        ax.text(x, y - 0.35, str(n + 1), fontsize=9, ha="center", va="top", weight="bold", zorder=5)
+    ax.set_aspect("equal")
+
+
+def make_figure(sim: BaseSim, log: list[dict], title: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    moments = pick_moments(log, sim.task)
+    nav = sim.task == "nav"
+    fig = plt.figure(figsize=(16, 10.5) if nav else (15, 10), constrained_layout=True)
+    grid = fig.add_gridspec(3 if nav else 2, len(moments), height_ratios=[0.8, 1, 1] if nav else [1.7, 1])
+    ax = fig.add_subplot(grid[0, :])
+    (draw_nav_map if nav else draw_follow_map)(ax, sim, log, moments)
+    ax.set_title(title)
+    for n, i in enumerate(moments):
+        views = [log[i]["frame"]["rgb"], depth_colour(log[i]["frame"]["depth"])] if nav else [log[i]["view"]]
+        for row, image in enumerate(views):
+            sub = fig.add_subplot(grid[1 + row, n])
+            sub.imshow(image, interpolation="nearest")
+            sub.set_title(_caption(sim, log[i], n, row), fontsize=10)
+            sub.axis("off")
+    return fig
+
+
+def _caption(sim: BaseSim, entry: dict, n: int, row: int) -> str:
+    head = f"{n + 1}: t = {entry['t']:.1f} s"
+    if sim.task == "nav":
+        return f"{head}, RGB 84x84" if row == 0 else f"{head}, depth (yellow near, blue {DEPTH_MAX_M:.0f} m)"
+    cx, cy, w, h, valid = entry["box"]
+    box = f"box ({cx:.2f}, {cy:.2f}, {w:.2f}, {h:.2f})" if valid > 0.5 else "no detection"
+    return f"{head}   {box}"
+
+
+def cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="pvp4real sim-render", description=__doc__.strip().splitlines()[0])
+    parser.add_argument("--task", choices=("nav", "follow"), required=True)
+    parser.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    parser.add_argument("--embodiment", choices=("coco", "go2"), default="coco")
+    parser.add_argument("--scenario", default=None, help="train or an evaluation sub-task (default: a telling one)")
+    parser.add_argument("--seed", type=int, default=None)
+    args = parser.parse_args(argv)
+    scenario = args.scenario or ("train" if args.task == "nav" else "left_curve")
+    seed = args.seed if args.seed is not None else (DEFAULT_NAV_SEED if args.task == "nav" else 0)
+    sim = make_sim(args.task, args.embodiment, seed=seed, scenario=scenario)
+    log = run_episode(sim, lambda s: s.expert_action())
+    title = (f"{args.task} / {scenario} / {args.embodiment} / seed {seed}: expert, {sim.steps} steps, "
+             f"{sim.outcome}")
+    fig = make_figure(sim, log, title)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=80)
+    print(f"wrote {args.out} ({title})")
+    return 0
+
+
+DEFAULT_NAV_SEED = 3  # a training corridor with an obstacle, a walker and a sudden appearance
