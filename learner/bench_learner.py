@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch as th
 from gymnasium import spaces
 from stable_baselines3 import TD3
 from stable_baselines3.common.logger import Logger
@@ -38,6 +39,8 @@ class Result:
     network: str
     batch_size: int
     device: str
+    threads: int
+    policy_delay: int
     updates_timed: int
     pvp4real_updates_per_s: float
     td3_updates_per_s: float
@@ -93,12 +96,12 @@ def fill_td3(model: TD3, stream: EpisodeStream, count: int) -> None:
         model.replay_buffer.add(obs[None], nxt[None], action, np.zeros(1), np.array([done]), [{}])
 
 
-def make_td3(space: spaces.Box, batch_size: int, buffer_size: int, device: str, seed: int) -> TD3:
+def make_td3(space: spaces.Box, batch_size: int, buffer_size: int, device: str, seed: int, policy_delay: int) -> TD3:
     """SB3's TD3 with PVP4Real's networks and hyper-parameters, built from spaces like `PVP4Real.from_spaces`."""
     model_space = VecTransposeImage.transpose_space(space) if len(space.shape) == 3 else space
     model = TD3("CnnPolicy" if len(space.shape) == 3 else "MlpPolicy", None, learning_rate=1e-4,
                 buffer_size=buffer_size, batch_size=batch_size, tau=0.05, gamma=0.99, device=device, seed=seed,
-                policy_kwargs=default_policy_kwargs(model_space), _init_setup_model=False)
+                policy_delay=policy_delay, policy_kwargs=default_policy_kwargs(model_space), _init_setup_model=False)
     model.observation_space, model.action_space, model.n_envs = model_space, ACTIONS, 1
     model._setup_model()
     model.set_logger(Logger(folder=None, output_formats=[]))
@@ -115,7 +118,7 @@ def bench_network(network: str, batch_size: int, updates: int, rounds: int, devi
     space = SPACES[network]
     stored = batch_size + 64
     pvp = PVP4Real.from_spaces(space, ACTIONS, batch_size=batch_size, buffer_size=stored, device=device, seed=seed)
-    td3 = make_td3(space, batch_size, stored, device, seed)
+    td3 = make_td3(space, batch_size, stored, device, seed, pvp.policy_delay)  # same actor-update schedule
     fill_pvp4real(pvp, EpisodeStream(space, np.random.default_rng(seed)), stored)
     fill_td3(td3, EpisodeStream(space, np.random.default_rng(seed)), stored)
     pvp.train(2)  # warm-up: allocator, kernels, and both halves of the policy delay
@@ -127,7 +130,8 @@ def bench_network(network: str, batch_size: int, updates: int, rounds: int, devi
         print(f"  [{network}] round {r + 1}/{rounds}: pvp4real {updates * (r + 1) / t_pvp:7.2f} upd/s, "
               f"td3 {updates * (r + 1) / t_td3:7.2f} upd/s", flush=True)
     total = updates * rounds
-    return Result(network, batch_size, str(pvp.device), total, total / t_pvp, total / t_td3, t_td3 / t_pvp)
+    return Result(network, batch_size, str(pvp.device), th.get_num_threads(), pvp.policy_delay, total, total / t_pvp,
+                  total / t_td3, t_td3 / t_pvp)
 
 
 def rgbd_bytes_per_step(steps: int, seed: int) -> dict[str, float]:
@@ -151,16 +155,17 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--rounds", type=int, default=3, help="alternating timed rounds per algorithm")
     parser.add_argument("--memory-steps", type=int, default=1000, help="RGB-D steps stored for the bytes figure")
     parser.add_argument("--device", default="auto", help="torch device: auto, cpu, cuda")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--seed", type=int, default=0)
     return parser.parse_args(argv)
 
 
 def print_table(results: list[Result], memory: dict[str, float]) -> None:
-    print(f"\n{'network':8} {'N':>5} {'device':>7} {'updates':>8} {'PVP4Real upd/s':>15} {'TD3 upd/s':>10} "
-          f"{'ratio':>6}  (target >= 0.95)")
+    print(f"\n{'network':8} {'N':>5} {'device':>7} {'threads':>7} {'delay':>5} {'updates':>8} {'PVP4Real upd/s':>15} "
+          f"{'TD3 upd/s':>10} {'ratio':>6}  (target >= 0.95)")
     for r in results:
-        print(f"{r.network:8} {r.batch_size:5d} {r.device:>7} {r.updates_timed:8d} {r.pvp4real_updates_per_s:15.2f} "
-              f"{r.td3_updates_per_s:10.2f} {r.ratio:6.3f}")
+        print(f"{r.network:8} {r.batch_size:5d} {r.device:>7} {r.threads:7d} {r.policy_delay:5d} {r.updates_timed:8d} "
+              f"{r.pvp4real_updates_per_s:15.2f} {r.td3_updates_per_s:10.2f} {r.ratio:6.3f}")
     if memory:
         print(f"\nRGB-D replay memory: {memory['bytes_per_step'] / 1024:.1f} KiB per stored step over "
               f"{memory['steps']} steps ({memory['human']} in D_h, {memory['novice']} in D_n, "
@@ -170,6 +175,8 @@ def print_table(results: list[Result], memory: dict[str, float]) -> None:
 
 def cli(argv: list[str]) -> int:
     args = parse(argv)
+    if args.threads:
+        th.set_num_threads(args.threads)
     networks = [n for n in args.networks.split(",") if n]
     results = []
     for network in networks:

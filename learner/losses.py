@@ -89,10 +89,8 @@ def actor_loss(batch: TransitionBatch, policy_actions: th.Tensor, q1_policy: th.
     """The variant's policy loss; `q1_policy` = Q1(s, π(s)) on all rows (unused, may be None, for `bc`)."""
     check_variant(variant)
     rows = batch.intervened_rows
-    if rows.numel() > 0:
-        bc = ((policy_actions[rows] - batch.actions[rows]) ** 2).sum(dim=1).mean()
-    else:  # keeps the graph, so a step on a batch without human data is a no-op, not an error
-        bc = policy_actions.sum() * 0.0
+    # Without human rows the term is a zero that keeps the graph: the step is a no-op, not an error.
+    bc = bc_term(policy_actions[rows], batch.actions[rows]) if rows.numel() > 0 else policy_actions.sum() * 0.0
     if variant == "bc":
         return bc, ActorLossParts(q=th.zeros_like(bc.detach()), bc=bc.detach())
     if q1_policy is None:
@@ -101,6 +99,11 @@ def actor_loss(batch: TransitionBatch, policy_actions: th.Tensor, q1_policy: th.
     weight = bc_weight if variant == "pvp4real" else 0.0
     loss = q_term + weight * bc if weight else q_term
     return loss, ActorLossParts(q=q_term.detach(), bc=bc.detach())
+
+
+def bc_term(policy_actions: th.Tensor, human_actions: th.Tensor) -> th.Tensor:
+    """Mean over rows of the squared distance |π(s) − a_h|² (summed over action dimensions)."""
+    return ((policy_actions - human_actions) ** 2).sum(dim=1).mean()
 
 
 def _mean_or_zero(values: th.Tensor) -> th.Tensor:

@@ -60,6 +60,7 @@ def fed_model(variant: str = "pvp4real", n: int = 40, seed: int = 0, **kwargs: o
 def test_learn_on_a_simulated_human_env_routes_takeovers_and_trains_from_the_first_step() -> None:
     env = ToyFollowEnv()
     model = PVP4Real("MlpPolicy", env, batch_size=32, seed=1, device="cpu")
+    assert model.policy_delay == 1  # the policy learns at every interaction
     log = TakeoverLog()
     model.learn(60, callback=log)
     rb = model.replay_buffer
@@ -84,7 +85,7 @@ def test_learn_on_an_image_env_with_the_cnn_policy() -> None:
 
 
 def test_update_order_critic_every_step_actor_and_targets_every_policy_delay() -> None:
-    model = fed_model()
+    model = fed_model(policy_delay=2)
     actor, critic, actor_t, critic_t = (params_of(m) for m in (model.actor, model.critic, model.actor_target,
                                                                  model.critic_target))
     model.train(1)
@@ -98,7 +99,7 @@ def test_update_order_critic_every_step_actor_and_targets_every_policy_delay() -
 
 
 def test_polyak_update_uses_tau() -> None:
-    model = fed_model(tau=0.05)
+    model = fed_model(tau=0.05, policy_delay=2)
     before_t = params_of(model.critic_target)
     model.train(2)
     after, after_t = params_of(model.critic), params_of(model.critic_target)

@@ -1,0 +1,300 @@
+"""`pvp4real bench learning`: learning with the simulated human on the fake robot, the paper's way (design §10).
+
+For each seed: PVP4Real, PVP (λ_BC = 0) and the online `bc` variant (HG-DAgger-like) learn for `--steps`
+env steps with the simulated human taking over, from scratch, no reward; the paper's BC baseline gets
+the same number of steps of the expert driving alone, then MSE training offline (`--bc-epochs`; the
+paper used 5,000). Each final policy, as exported to the robot (`common.policy_net`), is evaluated on
+every sub-task (`--trials` each). Prints the paper-style table, the takeover rates, the design §10
+checks, and writes the figures (`--json`) and a PNG of the takeover-rate and success curves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+
+from pvp4real.common.policy_net import build_policy, load_params
+from pvp4real.common.sim.evaluate import SUBTASKS, evaluate
+from pvp4real.learner.algorithm import PVP4Real
+from pvp4real.learner.baselines import collect_expert, make_env, offline_bc, reward_td3
+from pvp4real.learner.networks import policy_spec
+
+ONLINE = ("pvp4real", "pvp", "bc")
+METHODS = (*ONLINE, "bc_offline", "td3")
+DEFAULT_METHODS = ("pvp4real", "pvp", "bc", "bc_offline")
+LABELS = {"pvp4real": "PVP4Real", "pvp": "PVP", "bc": "BC online (HG-DAgger-like)",
+          "bc_offline": "BC offline (expert data)", "td3": "TD3 (task reward)"}
+# design §6: the paper's real-robot success rates after 2,000 steps (following: no sharp turn on coco)
+PAPER = {
+    ("follow", "coco"): {"BC": {"straight": 1.0, "left_curve": 0.6, "right_curve": 0.6, "sudden_stop": 0.45},
+                         "PVP4Real": {"straight": 1.0, "left_curve": 0.8, "right_curve": 1.0, "sudden_stop": 0.85}},
+    ("follow", "go2"): {"BC": {"straight": 0.8, "left_curve": 0.6, "right_curve": 1.0, "sharp_turn": 0.0,
+                               "sudden_stop": 0.8},
+                        "PVP4Real": dict.fromkeys(SUBTASKS["follow"], 1.0)},
+    ("nav", "coco"): {"BC": {"straight": 0.25, "static": 0.5, "dynamic": 0.45, "estop": 0.6},
+                      "PVP4Real": {"straight": 1.0, "static": 0.85, "dynamic": 0.9, "estop": 1.0}},
+}
+TAKEOVER_TARGET = 0.15  # design §10: over the last 500 steps
+
+
+@dataclass
+class RunResult:
+    method: str
+    seed: int
+    final: dict[str, float]
+    eval_detail: dict[str, Any]
+    takeovers: list[int] = field(default_factory=list)
+    curve: list[tuple[int, float]] = field(default_factory=list)
+    train_episodes: dict[str, int] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+
+def exported_policy(model: BaseAlgorithm) -> Callable[[np.ndarray], np.ndarray]:
+    """The policy exactly as the robot would run it: spec + float32 arrays into the plain-torch net."""
+    if isinstance(model, PVP4Real):
+        spec, params = model.export_policy()
+    else:  # the TD3 baseline: same networks, same export
+        spec = policy_spec(model.actor, model.observation_space, 2)
+        state = model.actor.state_dict()
+        params = {k: state[k].detach().cpu().numpy().astype(np.float32) for k in build_policy(spec).state_dict()}
+    net = build_policy(spec)
+    load_params(net, params)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        with th.inference_mode():
+            return net(th.as_tensor(obs[None])).numpy()[0]
+
+    return act
+
+
+def evaluate_model(model: BaseAlgorithm, task: str, embodiment: str, trials: int) -> dict[str, Any]:
+    return evaluate(exported_policy(model), task, embodiment, trials)["subtasks"]
+
+
+class Recorder(BaseCallback):
+    """Per-step takeover flags, training-episode ends, periodic evaluation and a status line."""
+
+    def __init__(self, label: str, task: str, embodiment: str, eval_every: int, curve_trials: int,
+                 total: int, human: bool = True) -> None:
+        super().__init__()
+        self.human = human
+        self.label, self.task, self.embodiment = label, task, embodiment
+        self.eval_every, self.curve_trials, self.total = eval_every, curve_trials, total
+        self.takeovers: list[int] = []
+        self.curve: list[tuple[int, float]] = []
+        self.ends: dict[str, int] = {}
+        self.start = time.perf_counter()
+
+    def _on_step(self) -> bool:
+        info = self.locals["infos"][0]
+        if self.human:
+            self.takeovers.append(int(bool(info.get("takeover", False))))
+        if "reason" in info:
+            self.ends[info["reason"]] = self.ends.get(info["reason"], 0) + 1
+        step = self.num_timesteps
+        if self.eval_every and step % self.eval_every == 0 and step < self.total:
+            rows = evaluate_model(self.model, self.task, self.embodiment, self.curve_trials)
+            self.curve.append((step, float(np.mean([r["success_rate"] for r in rows.values()]))))
+        if step % 250 == 0:
+            recent = f"{np.mean(self.takeovers[-250:]):.2f}" if self.takeovers else "n/a"
+            ups = self.model.logger.name_to_value.get("train/updates_per_s", float("nan"))
+            print(f"  [{self.label}] step {step}/{self.total}: takeover rate (last 250) {recent}, "
+                  f"{ups:.1f} updates/s, {time.perf_counter() - self.start:.0f} s", flush=True)
+        return True
+
+
+def run_online(method: str, seed: int, args: argparse.Namespace) -> RunResult:
+    env = make_env(args.task, args.embodiment, human=method != "td3")
+    policy = "CnnPolicy" if args.task == "nav" else "MlpPolicy"
+    if method == "td3":
+        model: BaseAlgorithm = reward_td3(env, seed=seed, batch_size=args.batch_size, device=args.device)
+    else:
+        model = PVP4Real(policy, env, variant=method, seed=seed, batch_size=args.batch_size, device=args.device)
+    recorder = Recorder(f"{method} seed {seed}", args.task, args.embodiment, args.eval_every, args.curve_trials,
+                        args.steps, human=method != "td3")
+    start = time.perf_counter()
+    model.learn(args.steps, callback=recorder)
+    wall = time.perf_counter() - start
+    rows = evaluate_model(model, args.task, args.embodiment, args.trials)
+    final = {name: row["success_rate"] for name, row in rows.items()}
+    curve = [*recorder.curve, (args.steps, float(np.mean(list(final.values()))))]
+    env.close()
+    return RunResult(method, seed, final, rows, recorder.takeovers, curve, recorder.ends, wall)
+
+
+def run_offline_bc(seed: int, args: argparse.Namespace) -> RunResult:
+    start = time.perf_counter()
+    obs, actions = collect_expert(args.task, args.embodiment, args.steps, seed)
+    env = make_env(args.task, args.embodiment)
+    print(f"  [bc_offline seed {seed}] {len(obs)} expert steps; {args.bc_epochs} epochs of MSE ...", flush=True)
+    model = offline_bc(obs, actions, env.observation_space, epochs=args.bc_epochs, batch_size=args.batch_size,
+                       seed=seed, device=args.device)
+    env.close()
+    wall = time.perf_counter() - start
+    rows = evaluate_model(model, args.task, args.embodiment, args.trials)
+    final = {name: row["success_rate"] for name, row in rows.items()}
+    return RunResult("bc_offline", seed, final, rows, [], [(args.steps, float(np.mean(list(final.values()))))],
+                     {}, wall)
+
+
+# ------------------------------------------------------------------------------------------------ report
+def takeover_stats(flags: list[int]) -> dict[str, float]:
+    if not flags:
+        return {}
+    f = np.asarray(flags, dtype=float)
+    return {"overall": float(f.mean()), "first_500": float(f[:500].mean()), "last_500": float(f[-500:].mean())}
+
+
+def summarize(results: list[RunResult], task: str) -> dict[str, Any]:
+    summary: dict[str, Any] = {}
+    for method in dict.fromkeys(r.method for r in results):
+        runs = [r for r in results if r.method == method]
+        per_sub = {s: [r.final[s] for r in runs] for s in SUBTASKS[task]}
+        stats = [takeover_stats(r.takeovers) for r in runs if r.takeovers]
+        summary[method] = {
+            "success_mean": {s: float(np.mean(v)) for s, v in per_sub.items()},
+            "success_std": {s: float(np.std(v)) for s, v in per_sub.items()},
+            "takeover": {k: float(np.mean([s[k] for s in stats])) for k in stats[0]} if stats else {},
+            "wall_s": float(np.mean([r.wall_s for r in runs])),
+        }
+    return summary
+
+
+def design_checks(summary: dict[str, Any], task: str, embodiment: str) -> list[tuple[str, bool]]:
+    paper = PAPER.get((task, embodiment), {}).get("PVP4Real", {})
+    checks = []
+    if "pvp4real" in summary:
+        ours = summary["pvp4real"]["success_mean"]
+        for sub, target in paper.items():
+            checks.append((f"PVP4Real {sub} {ours[sub]:.2f} >= paper {target:.2f}", ours[sub] >= target))
+        last = summary["pvp4real"]["takeover"].get("last_500", float("nan"))
+        checks.append((f"PVP4Real takeover rate, last 500 steps {last:.3f} <= {TAKEOVER_TARGET}",
+                       last <= TAKEOVER_TARGET))
+    if "bc_offline" in summary and paper:
+        bc = summary["bc_offline"]["success_mean"]
+        below = [s for s in paper if bc[s] < paper[s]]
+        checks.append((f"offline BC below the paper's PVP4Real row on {len(below)}/{len(paper)} sub-tasks "
+                       f"({', '.join(below) or 'none'})", len(below) == len(paper)))
+    return checks
+
+
+def print_report(summary: dict[str, Any], args: argparse.Namespace) -> list[tuple[str, bool]]:
+    subs = SUBTASKS[args.task]
+    width = max(12, *(len(s) + 2 for s in subs))
+    print(f"\nSuccess rate, {args.task} / {args.embodiment}: {args.steps} steps, {args.seeds} seeds (mean ± std), "
+          f"{args.trials} trials per sub-task, N = {args.batch_size}")
+    print(f"{'':30}" + "".join(f"{s:>{width}}" for s in subs))
+    for method, row in summary.items():
+        cells = "".join(f"{row['success_mean'][s]:>{width - 5}.2f}±{row['success_std'][s]:.2f}" for s in subs)
+        print(f"{LABELS[method]:30}{cells}")
+    for name, row in PAPER.get((args.task, args.embodiment), {}).items():
+        cells = "".join(f"{row[s]:>{width}.2f}" if s in row else f"{'-':>{width}}" for s in subs)
+        print(f"{'paper ' + name:30}{cells}")
+    print("\nTakeover rate during training (mean over seeds): overall / first 500 / last 500 steps")
+    for method, row in summary.items():
+        t = row["takeover"]
+        text = f"{t['overall']:.3f} / {t['first_500']:.3f} / {t['last_500']:.3f}" if t else "n/a (no human)"
+        print(f"  {LABELS[method]:30} {text}   [{row['wall_s']:.0f} s a run]")
+    checks = design_checks(summary, args.task, args.embodiment)
+    print("\nDesign §10 targets:")
+    for text, ok in checks:
+        print(f"  [{'pass' if ok else 'FAIL'}] {text}")
+    return checks
+
+
+def rolling(flags: list[int], window: int = 100) -> np.ndarray:
+    f = np.asarray(flags, dtype=float)
+    kernel = np.ones(window) / window
+    return np.convolve(f, kernel, mode="valid")
+
+
+def plot(results: list[RunResult], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_t, ax_s) = plt.subplots(1, 2, figsize=(12, 4.5))
+    for method in dict.fromkeys(r.method for r in results):
+        runs = [r for r in results if r.method == method]
+        if runs[0].takeovers:
+            curves = np.stack([rolling(r.takeovers) for r in runs])
+            steps = np.arange(curves.shape[1]) + 100
+            ax_t.plot(steps, curves.mean(0), label=LABELS[method])
+            ax_t.fill_between(steps, curves.min(0), curves.max(0), alpha=0.15)
+        xs = [s for s, _ in runs[0].curve]
+        ys = np.array([[v for _, v in r.curve] for r in runs])
+        ax_s.plot(xs, ys.mean(0), marker="o", label=LABELS[method])
+    ax_t.axhline(TAKEOVER_TARGET, color="grey", ls="--", lw=1, label="design target (last 500)")
+    ax_t.set(xlabel="env step", ylabel="takeover rate (rolling 100 steps)", ylim=(0, 1), title="Takeover rate")
+    ax_s.set(xlabel="env step", ylabel="mean success over sub-tasks", ylim=(0, 1.05), title="Evaluation success")
+    for ax in (ax_t, ax_s):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="pvp4real bench learning", description=__doc__.splitlines()[0])
+    parser.add_argument("--task", choices=("follow", "nav"), default="follow")
+    parser.add_argument("--embodiment", choices=("coco", "go2"), default="coco")
+    parser.add_argument("--steps", type=int, default=2000, help="env steps of training (and of expert data for BC)")
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--methods", default=",".join(DEFAULT_METHODS), help=f"comma-separated, of {METHODS}")
+    parser.add_argument("--trials", type=int, default=20, help="evaluation trials per sub-task (final policies)")
+    parser.add_argument("--eval-every", type=int, default=500, help="steps between curve evaluations (0: none)")
+    parser.add_argument("--curve-trials", type=int, default=5, help="trials per sub-task of a curve evaluation")
+    parser.add_argument("--batch-size", type=int, default=1024, help="N (paper: 1024)")
+    parser.add_argument("--bc-epochs", type=int, default=5000, help="offline BC epochs over the expert data")
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these nets on CPU)")
+    parser.add_argument("--json", type=Path, default=None, help="write the figures to this file")
+    parser.add_argument("--png", type=Path, default=None, help="curves PNG (default: next to --json, or ./)")
+    args = parser.parse_args(argv)
+    args.methods = [m for m in args.methods.split(",") if m]
+    unknown = [m for m in args.methods if m not in METHODS]
+    if unknown:
+        parser.error(f"unknown method {unknown[0]!r}: choose from {METHODS}")
+    if args.png is None:
+        args.png = (args.json.with_suffix(".png") if args.json else Path("bench_learning.png"))
+    return args
+
+
+def cli(argv: list[str]) -> int:
+    args = parse(argv)
+    if args.threads:
+        th.set_num_threads(args.threads)
+    if args.task == "nav" and args.batch_size > 64 and not th.cuda.is_available():
+        print(f"note: nav on CPU at N = {args.batch_size} takes seconds per update (design §10); "
+              "consider --batch-size 32 and say so")
+    results = []
+    for seed in range(args.seeds):
+        for method in args.methods:
+            print(f"{LABELS[method]}, seed {seed}:", flush=True)
+            result = run_offline_bc(seed, args) if method == "bc_offline" else run_online(method, seed, args)
+            print(f"  -> success {result.final}", flush=True)
+            results.append(result)
+    summary = summarize(results, args.task)
+    checks = print_report(summary, args)
+    plot(results, args.png, f"{args.task} / {args.embodiment}, simulated human, {args.seeds} seeds, "
+                            f"N = {args.batch_size}")
+    print(f"\ncurves: {args.png}")
+    if args.json:
+        config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+        payload = {"config": config, "summary": summary, "checks": [{"check": c, "pass": ok} for c, ok in checks],
+                   "runs": [asdict(r) for r in results]}
+        args.json.write_text(json.dumps(payload, indent=1))
+    return 0
