@@ -10,6 +10,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -288,3 +289,38 @@ def test_systemd_units_run_a_registered_command_with_valid_flags(unit: str, flee
         parse(LearnerConfig, [str(a) for a in args])
     else:
         assert args == ["--config", "/etc/pvp4real/router/zenoh.json5"]  # where fleet.py's router/ is installed
+
+
+def run_actor(fleet: Path, router: str, robot_id: str, config_of: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "pvp4real.common.cli", "actor", "--driver", "fake", "--robot", robot_id,
+         "--mode", "client", "--connect", router, "--zenoh-config", str(fleet / config_of / "zenoh.json5"),
+         "--max-steps", "10", "--speedup", "5"],
+        capture_output=True, text=True, timeout=120)
+
+
+def keys_until(q: queue.Queue, enough: Callable[[list[str]], bool], timeout: float) -> list[str]:
+    """Keys of the samples received, until `enough(keys)` or `timeout` seconds."""
+    keys: list[str] = []
+    deadline = time.monotonic() + timeout
+    while not enough(keys) and time.monotonic() < deadline:
+        try:
+            keys.append(q.get(timeout=max(0.0, deadline - time.monotonic()))[0])
+        except queue.Empty:
+            break
+    return keys
+
+
+def test_the_actor_process_streams_through_the_fleet_router(fleet: Path, router: str, connect) -> None:
+    """`pvp4real actor` with robot1's fleet config: its Steps reach the learner's wildcard subscription; the
+    same process claiming to be robot2 (robot1's certificate and password) gets nothing through."""
+    learner = connect(fleet / "learner" / "zenoh.json5")
+    seen = collect(learner, "pvp4real/robot/*/**")
+    run = run_actor(fleet, router, "robot1", "robot1")
+    assert run.returncode == 0, run.stderr[-2000:]
+    keys = keys_until(seen, lambda k: k.count("pvp4real/robot/robot1/step") >= 10, 5.0)
+    assert keys.count("pvp4real/robot/robot1/step") == 10 and "pvp4real/robot/robot1/status" in keys
+    keys_until(seen, lambda k: False, 0.5)  # whatever robot1 still had in flight
+    run = run_actor(fleet, router, "robot2", "robot1")
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert keys_until(seen, lambda k: bool(k), NO_MESSAGE_S) == []
