@@ -85,7 +85,10 @@ class TerminalKeyboard(InputDevice):
         return self.state(time.monotonic())
 
     def _read(self) -> None:
-        data = os.read(self.fd, 1024)
+        try:
+            data = os.read(self.fd, 1024)
+        except OSError:  # EIO: the terminal went away
+            data = b""
         if not data:
             self.closed_input, self.key = True, ""
             return
