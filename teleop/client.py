@@ -17,7 +17,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol, TextIO
 
 import numpy as np
@@ -131,8 +131,6 @@ class ClientStats:
     sent: int = 0
     changes: int = 0
     last: Takeover | None = None
-    send_times: list[float] = field(default_factory=list)
-    keep_send_times: bool = False
 
 
 def takeover_of(state: DeviceInput, cfg: TeleopConfig, seq: int) -> Takeover:
@@ -190,8 +188,6 @@ class Client:
         self.stats.changes += int(changed)
         self.stats.last = msg
         self._next_send = msg.t + self.period
-        if self.stats.keep_send_times:
-            self.stats.send_times.append(msg.t)
 
     def _take_status(self, now: float) -> None:
         if self._status_sub is None:
