@@ -17,8 +17,13 @@ from pvp4real.actor.perception import (
 )
 from pvp4real.actor.perception.bench import cli as bench_cli
 
-data = pytest.importorskip("skimage.data", reason="scikit-image (dev extra) ships the photographs")
 W, H = 640, 360
+
+
+@pytest.fixture(scope="module")
+def data():
+    """scikit-image's bundled photographs (the dev extra); only the photo tests skip without it."""
+    return pytest.importorskip("skimage.data", reason="scikit-image (dev extra) ships the photographs")
 
 
 def grace_hopper() -> np.ndarray:
@@ -52,7 +57,7 @@ def detector() -> PersonDetector:
 
 
 @pytest.mark.parametrize(("name", "scale"), [("astronaut", 0.6), ("grace_hopper", 0.6)])
-def test_finds_the_person_in_real_photographs(detector: PersonDetector, name: str, scale: float) -> None:
+def test_finds_the_person_in_real_photographs(detector: PersonDetector, data, name: str, scale: float) -> None:
     photo = data.astronaut() if name == "astronaut" else grace_hopper()
     frame, placed = paste(photo, scale, x=120)
     found = detector.detect(frame)
@@ -65,12 +70,12 @@ def test_finds_the_person_in_real_photographs(detector: PersonDetector, name: st
 
 
 @pytest.mark.parametrize("name", ["coffee", "chelsea", "rocket"])
-def test_no_person_in_photographs_without_people(detector: PersonDetector, name: str) -> None:
+def test_no_person_in_photographs_without_people(detector: PersonDetector, data, name: str) -> None:
     frame, _ = paste(getattr(data, name)(), 0.6, x=100)
     assert detector.detect(frame) == []
 
 
-def test_tracks_a_real_person_moving_across_the_view_and_loses_them_when_gone(detector: PersonDetector) -> None:
+def test_tracks_a_real_person_moving_across_the_view_and_loses_them_when_gone(detector: PersonDetector, data) -> None:
     tracker = PersonTracker(detector, max_missed=3)
     photo, step = data.astronaut(), 24
     boxes, truth = [], []
