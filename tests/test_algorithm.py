@@ -192,3 +192,26 @@ def test_save_and_load_with_sb3_zip_and_buffers_on_request(tmp_path: Path) -> No
 def test_unknown_variant_is_rejected() -> None:
     with pytest.raises(ValueError, match="variant"):
         PVP4Real.from_spaces(BOX, ACT, variant="haco")
+
+
+def test_reward_td3_baseline_has_the_paper_networks_and_learns_from_reward() -> None:
+    from pvp4real.learner.baselines import reward_td3
+
+    model = reward_td3(ToyFollowEnv(human=False), seed=0, batch_size=16, device="cpu")
+    assert [m.out_features for m in model.actor.mu if isinstance(m, th.nn.Linear)] == [256, 256, 2]
+    assert (model.tau, model.gamma, model.learning_rate) == (0.05, 0.99, 1e-4)
+    model.learn(20)
+    assert model.replay_buffer.size() == 20 and model.replay_buffer.rewards[:20].min() < 0  # it sees the reward
+
+
+def test_offline_bc_fits_the_expert_actions() -> None:
+    from pvp4real.learner.baselines import offline_bc
+
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1, 1, (256, 4)).astype(np.float32)
+    actions = np.clip(obs[:, :2] * [1.5, -0.8], -1, 1).astype(np.float32)
+    model = offline_bc(obs, actions, BOX, epochs=150, batch_size=64, learning_rate=1e-3, seed=0, device="cpu")
+    spec, _ = model.export_policy()
+    with th.no_grad():
+        err = (model.actor(th.as_tensor(obs)) - th.as_tensor(actions)).abs().mean().item()
+    assert err < 0.05 and spec["kind"] == "mlp"
