@@ -14,6 +14,7 @@ from typing import Any
 from pvp4real.common.config import ActorConfig, parse_or_exit
 
 log = logging.getLogger("pvp4real.actor")
+SWITCH_INTERVAL_S = 0.0005
 
 
 def _install_stop_signals(stop: threading.Event) -> None:
@@ -43,6 +44,9 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
     from pvp4real.common.transport import open_session
 
     torch.set_num_threads(1)  # one core for inference: the loop must not fight the other processes
+    # A Takeover wakes the Zenoh and safety threads while the loop may hold the GIL (rendering, encoding);
+    # the default 5 ms switch interval would then be the engage latency's floor.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     stop = stop or threading.Event()
     _install_stop_signals(stop)
     with open_session(cfg) as session:

@@ -28,8 +28,12 @@ def initial_spec(task: str) -> dict[str, Any]:
     return policy_net.mlp_spec(int(np.prod(observation_shape("follow"))))
 
 
-def verified_module(msg: Weights, task: str, locked_hash: str | None) -> torch.nn.Module:
-    """The policy module of `msg`, or ValueError saying why the message is refused."""
+def verified_module(msg: Weights, task: str, locked_hash: str | None,
+                    spare: torch.nn.Module | None = None) -> torch.nn.Module:
+    """The policy module of `msg`, or ValueError saying why the message is refused.
+
+    `spare`: a module of the locked architecture not in use, filled instead of building (and randomly
+    initialising) a new one, which keeps the weights thread's hold on the GIL short."""
     if policy_net.spec_hash(msg.spec) != msg.spec_hash:
         raise ValueError(f"spec_hash {msg.spec_hash!r} does not match the spec it came with")
     if locked_hash is not None and msg.spec_hash != locked_hash:
@@ -38,7 +42,7 @@ def verified_module(msg: Weights, task: str, locked_hash: str | None) -> torch.n
     if list(spec["obs_shape"]) != list(observation_shape(task)) or spec["act_dim"] != 2:
         raise ValueError(f"spec is for observations {spec['obs_shape']} / {spec['act_dim']} actions, "
                          f"this robot has {list(observation_shape(task))} / 2")
-    module = policy_net.build_policy(spec)
+    module = spare if spare is not None and msg.spec_hash == locked_hash else policy_net.build_policy(spec)
     policy_net.load_params(module, msg.params)
     return module
 
@@ -61,6 +65,7 @@ class PolicyHolder:
         self._module = policy_net.build_policy(initial_spec(task))
         self.version = -1
         self.locked_hash: str | None = None
+        self._spare: torch.nn.Module | None = None
         self.lock = threading.Lock()
         self.stats = WeightsStats()
 
@@ -77,13 +82,16 @@ class PolicyHolder:
         if msg.version == self.version and msg.spec_hash == self.locked_hash:
             return False  # the same version again (a late-joiner query racing the live stream)
         try:
-            module = verified_module(msg, self.task, self.locked_hash)
+            module = verified_module(msg, self.task, self.locked_hash, self._spare)
         except ValueError as exc:
             self.stats.rejected += 1
             self.stats.last_reason = str(exc)
             return False
         with self.lock:
+            previous = self._module
             self._module, self.version, self.locked_hash = module, msg.version, msg.spec_hash
+        # double buffer: the module just retired (no tick uses it once the lock is released) takes the next weights
+        self._spare = previous if self.stats.accepted > 0 else None
         self.stats.accepted += 1
         self.stats.versions.append(msg.version)
         if live:

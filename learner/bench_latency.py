@@ -7,12 +7,15 @@ Step stream. Measured (all on this host's monotonic clock, so only valid on loop
 - weights published (learner's stamp) → swapped in at the actor (live samples only);
 - tick jitter: a tick's start minus its schedule;
 - Step size on the wire (nav: JPEG RGB + PNG-16 depth of the newest frame).
+On a deployment the learner runs on another machine; sharing this one, it gets one torch thread and a lower
+priority so that its training does not stand in for the robot's own CPU load.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -34,10 +37,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start(argv: list[str], log: Path) -> subprocess.Popen:
+def _start(argv: list[str], log: Path, background: bool = False) -> subprocess.Popen:
+    """A real entry point; `background`: one torch thread and a lower priority (the learner: see below)."""
+    prefix = ["nice", "-n", "10"] if background else []
+    env = {**os.environ, "OMP_NUM_THREADS": "1"} if background else None
     with open(log, "wb") as out:
-        return subprocess.Popen([sys.executable, "-m", "pvp4real.common.cli", *argv], stdout=out,
-                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        return subprocess.Popen([*prefix, sys.executable, "-m", "pvp4real.common.cli", *argv], stdout=out,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
 
 
 def _stop(proc: subprocess.Popen, timeout: float = 60.0) -> None:
@@ -109,7 +115,7 @@ def measure(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     hub = f"tcp/127.0.0.1:{_free_port()}"
     learner = _start(["learner", "--task", "nav", "--listen", hub, "--run-dir", str(tmp / "run"), "--batch-size",
                       str(args.batch_size), "--publish-every-s", str(args.publish_every_s), "--device", "cpu"],
-                     tmp / "learner.log")
+                     tmp / "learner.log", background=True)
     try:
         with open_session(NetConfig(connect=[hub])) as session:
             watch = LivelinessWatch(session, topics.learner_alive("default"))
@@ -175,10 +181,15 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--period-s", type=float, default=0.5, help="mean time between engage and release")
     parser.add_argument("--batch-size", type=int, default=16, help="learner minibatch (CPU: small)")
     parser.add_argument("--publish-every-s", type=float, default=0.5, help="learner's weights period")
+    parser.add_argument("--keep", type=Path, help="keep logs and the actor's stats in this folder")
     args = parser.parse_args(argv)
     print(f"bench latency: learner + actor (nav, CNN, fake robot at 5 Hz) on loopback for {args.duration:.0f} s")
-    with tempfile.TemporaryDirectory(prefix="pvp4real-bench-") as tmp:
-        figures = measure(args, Path(tmp))
+    if args.keep:
+        args.keep.mkdir(parents=True, exist_ok=True)
+        figures = measure(args, args.keep)
+    else:
+        with tempfile.TemporaryDirectory(prefix="pvp4real-bench-") as tmp:
+            figures = measure(args, Path(tmp))
     print(table(figures))
     if args.json:
         args.json.write_text(json.dumps({"figures": figures, "targets": TARGETS}, indent=1))
