@@ -38,6 +38,7 @@ log = logging.getLogger("pvp4real.actor")
 STATUS_PERIOD_S = 0.5
 SAFETY_POLL_S = 0.005
 QUERY_TIMEOUT_S = 2.0
+SPIN_S = 0.002
 
 
 @dataclass
@@ -125,8 +126,7 @@ class Actor:
         next_t = time.perf_counter()
         next_status = 0.0
         while not stop.is_set() and not (self.cfg.max_steps and self.stats.ticks >= self.cfg.max_steps):
-            delay = next_t - time.perf_counter()
-            if delay > 0 and stop.wait(delay):
+            if _sleep_until(next_t, stop):
                 break
             start = time.perf_counter()
             self.stats.jitter_ms.append((start - next_t) * 1000.0)
@@ -324,6 +324,17 @@ class Actor:
             "jitter_ms": self.stats.jitter_ms[-20000:], "tick_ms": list(self.stats.tick_ms),
             "driver_commands": driver_log,
         }
+
+
+def _sleep_until(deadline: float, stop: threading.Event) -> bool:
+    """Sleeps until `deadline` (perf_counter); True if `stop` was set. Wakes SPIN_S early and spins the rest,
+    so a busy CPU's wake-up delay lands in the spin, not in the tick's start (the loop's jitter)."""
+    delay = deadline - time.perf_counter() - SPIN_S
+    if delay > 0 and stop.wait(delay):
+        return True
+    while time.perf_counter() < deadline:
+        time.sleep(0)  # gives the GIL to the safety and Zenoh threads while spinning
+    return stop.is_set()
 
 
 def _temp_spool_dir(robot: str, boot: str) -> str:
