@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pvp4real.common.recording import read_records
@@ -35,4 +36,11 @@ def test_short_demo_writes_a_complete_run_folder(tmp_path: Path) -> None:
     recorded = list(read_records([run_dir / "record-0.mcap"], schema="Step"))
     assert len(recorded) >= steps
     act, spec = load_policy(run_dir / "policy.weights")
-    assert spec["kind"] == "mlp" and act(__import__("numpy").zeros(25, "float32")).shape == (2,)
+    assert spec["kind"] == "mlp" and act(np.zeros(25, np.float32)).shape == (2,)
+    for policy in (run_dir / "checkpoint.zip", run_dir):  # `pvp4real eval` on the run folder's checkpoint
+        table = tmp_path / "eval.json"
+        proc = subprocess.run([sys.executable, "-m", "pvp4real.common.cli", "eval", "--task", "follow", "--policy",
+                               str(policy), "--trials", "1", "--json", str(table)], capture_output=True, text=True,
+                              timeout=120)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        assert set(json.loads(table.read_text())["subtasks"]) == set(results["eval"])
