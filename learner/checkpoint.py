@@ -1,9 +1,10 @@
 """Atomic checkpoints of the learner (design §7): temp file, fsync, rename — a kill mid-write leaves the
 previous checkpoint loadable.
 
-A run folder holds `checkpoint.zip` (the SB3 model without its buffers: the MCAP record rebuilds them),
-`checkpoint.json` (counters at that moment) and `policy.weights` (the exported policy as an encoded
-`Weights` message: no pickle, what `pvp4real eval --policy` and the actor load).
+A run folder holds `policy.zip` (the SB3 model: actor, critics and optimisers, without the buffers, which
+the MCAP record rebuilds; what `pvp4real eval --policy` loads), `checkpoint.json` (the counters at that
+moment) and `policy.weights` (the exported policy network as an encoded `Weights` message: no pickle; what
+the actor would load).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import Any, BinaryIO
 
 from pvp4real.common.protocol import Weights, decode, encode
 
-MODEL = "checkpoint.zip"
+MODEL = "policy.zip"
 META = "checkpoint.json"
 POLICY = "policy.weights"
 

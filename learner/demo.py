@@ -209,7 +209,7 @@ def run(cfg: DemoConfig) -> dict[str, Any]:
     results["eval_detail"] = evaluation["subtasks"]
     (run_dir / "results.json").write_text(json.dumps(results, indent=1))
     print(format_table(results))
-    print(f"run folder: {run_dir}  (results.json, curves.png, checkpoint.zip, policy.weights, record-*.mcap)")
+    print(f"run folder: {run_dir}  (results.json, curves.png, policy.zip, policy.weights, record-*.mcap)")
     return results
 
 

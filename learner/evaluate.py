@@ -37,9 +37,9 @@ def model_class() -> Any:
 
 
 def load_policy(path: Path, device: str = "cpu"):
-    """A `policy_fn(obs) -> action` from an SB3 .zip (deterministic actions), or a run folder's checkpoint.zip."""
+    """A `policy_fn(obs) -> action` from an SB3 .zip (deterministic actions), or a run folder's policy.zip."""
     if path.is_dir():  # a run folder of `pvp4real learner` / `pvp4real demo`
-        path = path / "checkpoint.zip"
+        path = path / "policy.zip"
     if not path.is_file():
         raise FileNotFoundError(f"--policy {path}: no such file (or use one of {', '.join(BUILTIN)})")
     model = model_class().load(str(path), device=device)

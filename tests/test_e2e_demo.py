@@ -31,13 +31,13 @@ def test_short_demo_writes_a_complete_run_folder(tmp_path: Path) -> None:
     assert training["gaps"] == 0 and training["duplicates"] == 0 and training["weights_version_at_robot"] >= 1
     assert set(results["eval"]) >= {"straight", "sudden_stop"}
     assert all(0.0 <= v <= 1.0 for v in results["eval"].values())
-    for name in ("checkpoint.zip", "checkpoint.json", "policy.weights", "curves.png", "demo.toml", "learner.toml"):
+    for name in ("policy.zip", "checkpoint.json", "policy.weights", "curves.png", "demo.toml", "learner.toml"):
         assert (run_dir / name).is_file(), name
     recorded = list(read_records([run_dir / "record-0.mcap"], schema="Step"))
     assert len(recorded) >= steps
     act, spec = load_policy(run_dir / "policy.weights")
     assert spec["kind"] == "mlp" and act(np.zeros(25, np.float32)).shape == (2,)
-    for policy in (run_dir / "checkpoint.zip", run_dir):  # `pvp4real eval` on the run folder's checkpoint
+    for policy in (run_dir / "policy.zip", run_dir):  # `pvp4real eval` on the run folder's checkpoint
         table = tmp_path / "eval.json"
         proc = subprocess.run([sys.executable, "-m", "pvp4real.common.cli", "eval", "--task", "follow", "--policy",
                                str(policy), "--trials", "1", "--json", str(table)], capture_output=True, text=True,
