@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -56,6 +55,7 @@ class BaseSim:
             raise RuntimeError(f"episode over ({self.outcome}): call reset()")
         action = np.nan_to_num(np.asarray(action, dtype=np.float64).reshape(2), nan=0.0, posinf=0.0, neginf=0.0)
         self.robot.send(np.clip(action, -1.0, 1.0))
+        self._begin_step()
         for _ in range(SUBSTEPS):
             self._move_world(self.robot.dt)
             before = self.robot.advance()
@@ -66,10 +66,10 @@ class BaseSim:
                 break
         self.steps += 1
         self.t = self.steps * CONTROL_DT
+        self.frame = self._observe()  # first: what the robot sees now can end the episode (a lost person)
         self._after_step()
         if self.outcome is None and self.steps >= self.max_steps:
             self.outcome = "timeout"
-        self.frame = self._observe()
         return self.frame
 
     @property
@@ -102,6 +102,9 @@ class BaseSim:
     def _build(self, scenario: str) -> None:
         raise NotImplementedError
 
+    def _begin_step(self) -> None:
+        """Before the substeps of one control period (a task may precompute its collision checks here)."""
+
     def _move_world(self, dt: float) -> None:
         raise NotImplementedError
 
@@ -120,6 +123,3 @@ class BaseSim:
     def _world_state(self) -> dict[str, Any]:
         return {}
 
-
-def heading_to(dx: float, dy: float) -> float:
-    return math.atan2(dy, dx)

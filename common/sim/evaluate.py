@@ -31,7 +31,7 @@ PolicyFn = Callable[[np.ndarray], np.ndarray]
 
 def eval_seed(task: str, subtask: str, trial: int) -> int:
     """The fixed seed of one trial of one sub-task."""
-    return EVAL_SEED_BASE + 10_000 * SUBTASKS[task].index(subtask) + trial
+    return EVAL_SEED_BASE + 100_000 * tuple(SUBTASKS).index(task) + 10_000 * SUBTASKS[task].index(subtask) + trial
 
 
 class RandomPolicy:

@@ -7,6 +7,7 @@ robot made less than 0.3 m of progress in 6 s, `timeout` after 300 steps. `score
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -16,6 +17,7 @@ from .base import BaseSim
 from .camera import RGBDRenderer
 from .geometry import point_box_distance, point_segment_distance
 from .nav_world import GOAL_X, NAV_SCENARIOS, ZONE_HALF_M, ZONES_X, NavWorld, build_world
+from .profiles import CONTROL_DT
 
 STUCK_WINDOW_STEPS = 30
 STUCK_MIN_PROGRESS_M = 0.3
@@ -63,20 +65,33 @@ class NavSim(BaseSim):
         for w in self.world.walkers:
             w.update(dt, self.robot.t, xy, keep + w.radius)
 
+    def _begin_step(self) -> None:
+        # walls and obstacles farther than the robot can travel in one period need no check in its substeps
+        reach = 1.3 * max(self.profile.v_max, self.profile.v_reverse) * CONTROL_DT + 0.05
+        self._static_far = self._static_clearance() > reach
+
     def _collides(self) -> bool:
-        return self.contact_distance() < 0.0
+        if self._people_clearance() < 0.0:
+            return True
+        return not self._static_far and self._static_clearance() < 0.0
 
     def contact_distance(self) -> float:
         """Clearance between the robot's body and the nearest wall, obstacle or person (< 0: contact)."""
+        return min(self._static_clearance(), self._people_clearance())
+
+    def _static_clearance(self) -> float:
         x, y, r, w = self.robot.x, self.robot.y, self.profile.radius_m, self.world
         d = float(point_segment_distance(x, y, w.walls).min())
         if len(w.boxes):
             d = min(d, float(point_box_distance(x, y, w.boxes).min()))
         for bx, by, br, _ in w.bins:
-            d = min(d, float(np.hypot(bx - x, by - y) - br))
-        for p in w.walkers:
-            d = min(d, float(np.hypot(p.x - x, p.y - y) - p.radius))
+            d = min(d, math.hypot(bx - x, by - y) - br)
         return d - r
+
+    def _people_clearance(self) -> float:
+        x, y = self.robot.x, self.robot.y
+        d = min((math.hypot(p.x - x, p.y - y) - p.radius for p in self.world.walkers), default=math.inf)
+        return d - self.profile.radius_m
 
     def _after_step(self) -> None:
         x = self.robot.x

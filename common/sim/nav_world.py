@@ -209,8 +209,8 @@ def _estop(parts: _Parts, zone: int, x_zone: float, rng: np.random.Generator) ->
     x0 = x_zone + float(rng.uniform(-1.5, 1.0))
     side = int(rng.integers(0, 2))
     parts.recesses.append((x0, side))
-    x_p = x0 + RECESS_WIDTH_M / 2
-    y_hide = _inside_recess(side)
+    x_p = x0 + 0.3  # just behind the doorway's near jamb: out of sight of a robot coming down the corridor
+    y_hide = -0.56 if side == 0 else WIDTH_M + 0.56
     speed = float(rng.uniform(1.3, 1.7))
     path = [Waypoint(x_p, MID_Y, speed, wait_s=ESTOP_WAIT_S), Waypoint(x_p, y_hide, speed)]
     parts.walkers.append(Walker("estop", x_p, y_hide, path, trigger_x=x_p - float(rng.uniform(2.5, 3.0)),

@@ -77,7 +77,7 @@ class Robot:
         p, dt = self.profile, self.dt
         target_v, target_w = self._active
         dv = (target_v - self.v) * (1.0 - math.exp(-dt / p.tau_v))
-        self.v += float(np.clip(dv, -p.acc_max * dt, p.acc_max * dt))
+        self.v += min(max(dv, -p.acc_max * dt), p.acc_max * dt)
         self.w += (target_w - self.w) * (1.0 - math.exp(-dt / p.tau_w))
 
     def _wobble(self) -> float:

@@ -37,6 +37,7 @@ class Walker:
     vy: float = 0.0
     triggered_at: float | None = None
     arrived_at: list[float] = dataclasses.field(default_factory=list)  # sim time reaching each waypoint
+    departed_at: list[float] = dataclasses.field(default_factory=list)  # ... and leaving one after a pause
     _leg: int = 0
     _pause_left: float = 0.0
 
@@ -49,6 +50,8 @@ class Walker:
             self._trigger(t, robot_xy[1])
         if self._pause_left > 0.0:
             self._pause_left -= dt
+            if self._pause_left <= 1e-9:
+                self.departed_at.append(t + dt)
             return
         if self._leg >= len(self.path):
             return
