@@ -3,7 +3,7 @@
 Every message is one msgpack map with a type tag `k`, the protocol version `v`, the sender's
 `robot` id, its monotonic stamp `t` and its per-sender counter `seq`. numpy arrays travel as
 `{dtype, shape, data}` with raw little-endian bytes; a Step's RGB frame travels as JPEG and its
-depth frame as 16-bit PNG (millimetres), both through OpenCV.
+depth frame as 16-bit PNG (millimetres, rounded to DEPTH_QUANTUM_M), both through OpenCV.
 
 `decode(data, Type)` raises only `DecodeError`, with a readable reason, for anything that is not a
 valid message of that type: size over the type's limit, not msgpack, unknown version, missing,
@@ -25,6 +25,9 @@ import numpy as np
 
 PROTOCOL_VERSION = 1
 DEPTH_SCALE_M = 0.001  # one PNG-16 unit of depth, in metres
+# Depth is rounded to this before PNG encoding: 1 cm is still 4x finer than the observation's depth
+# channel (255 levels over the camera's range), and it keeps the RGB-D Step under 12 KB.
+DEPTH_QUANTUM_M = 0.01
 MAX_IMAGE_SIDE = 512  # frames are resized on the robot; this bounds what a decoder allocates
 MAX_STRING = 256
 MAX_SPEC_NODES = 4096
@@ -170,7 +173,9 @@ def _encode_image(codec: str, img: np.ndarray, jpeg_quality: int) -> bytes:
     if codec == "jpeg":
         ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
     else:
-        mm = np.clip(np.nan_to_num(img, nan=0.0) / DEPTH_SCALE_M, 0, 65535).round().astype(np.uint16)
+        quantum = DEPTH_QUANTUM_M / DEPTH_SCALE_M
+        depth = np.clip(np.nan_to_num(img, nan=0.0) / DEPTH_SCALE_M, 0, 65535)
+        mm = (np.round(depth / quantum) * quantum).clip(0, 65535).astype(np.uint16)
         ok, buf = cv2.imencode(".png", mm, [cv2.IMWRITE_PNG_COMPRESSION, 3])
     if not ok:
         raise ValueError(f"OpenCV could not encode a {codec} image of shape {img.shape}")

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from pvp4real.common import protocol as p
+from pvp4real.common.bench_codec import rgbd_steps
 from tests.messages import corridor_frame, examples
 
 JPEG_MEAN_ABS_ERROR = 4.0  # grey levels, at quality 90, on the fake world's frames
-DEPTH_MAX_ERROR_M = 0.0005  # half a millimetre: PNG-16 in mm is lossless up to rounding
+DEPTH_MAX_ERROR_M = p.DEPTH_QUANTUM_M / 2 + 1e-6  # PNG-16 is lossless; depth is rounded to the quantum
 
 
 def assert_same(a: p.Message, b: p.Message, skip: tuple[str, ...] = ()) -> None:
@@ -49,11 +50,9 @@ def test_rgbd_step_round_trips_within_the_stated_error() -> None:
 
 
 def test_rgbd_step_is_within_12_kb_on_fake_world_frames() -> None:
-    sizes = []
-    for seed in range(10):
-        rgb, depth = corridor_frame(seed)
-        sizes.append(len(p.encode(dataclasses.replace(examples()["Step"], rgb=rgb, depth=depth))))
-    assert max(sizes) <= 12 * 1024, sizes
+    sizes = [len(step) for step in rgbd_steps(60, seed=1, jpeg_quality=90)]  # an expert-driven episode
+    assert np.mean(sizes) <= 12_000, np.mean(sizes)
+    assert max(sizes) <= 12_000, max(sizes)
 
 
 def test_decoding_the_wrong_type_is_refused() -> None:
