@@ -86,9 +86,12 @@ def test_learner_killed_and_restarted_actor_drives_on_spool_drains_exactly_once(
             before = status.wait(lambda s: s.weights_version >= 2, 60, "trained weights at the robot")
             learner.send_signal(signal.SIGKILL)
             learner.wait(10)
+            killed_at = time.monotonic()
             during = status.wait(lambda s: s.spooled >= 10, 60, "Steps to be spooled while no learner listens")
-            assert during.steps > before.steps and during.mode != "stopped"
-            assert during.weights_version >= before.weights_version  # still the last weights received
+            outage = [s for t, s in status.history if t > killed_at + 0.5]
+            assert during.steps > before.steps and all(s.mode != "stopped" for s in outage)
+            assert len({s.weights_version for s in outage}) == 1  # driving on with the last weights received
+            assert outage[0].weights_version >= before.weights_version
             learner = start(learner_argv(hub, run_dir, "--resume"), tmp_path / "learner-2.log")
             status.wait(lambda s: s.spooled == 0 and s.steps > during.steps + 10, 120, "the spool to drain")
         finally:
