@@ -27,7 +27,7 @@ import numpy as np
 from pvp4real.common import topics, transport
 from pvp4real.common.config import LearnerConfig, parse_or_exit, to_toml
 from pvp4real.common.protocol import DecodeError, Step, Weights, decode, encode
-from pvp4real.common.recording import Recorder, read_records
+from pvp4real.common.recording import Recorder, read_records, record_step_for_foxglove
 from pvp4real.learner import checkpoint
 from pvp4real.learner.ingest import Ingest, Transition
 
@@ -185,6 +185,7 @@ class LearnerService:
             self._bad_message(key, exc)
             return
         self.recorder.write(key, "Step", data)
+        record_step_for_foxglove(self.recorder, key, data)
         try:
             transition = self.ingest.add(step)
         except ValueError as exc:
