@@ -33,6 +33,7 @@ CANDIDATES = np.array([*(CRUISE_MPS * np.array([1.0, 0.8, 0.6, 0.45, 0.3, 0.15])
 CREEP_MPS = 0.3 * CRUISE_MPS
 _CREEPING = (CANDIDATES > 0.0) & (CANDIDATES < CREEP_MPS)
 HORIZON_STEPS, HORIZON_DT = 20, 0.15
+EMERGENCY_V = 0.25  # m/s: faster than this when a stop is needed, the expert brakes hard (throttle -1)
 
 
 @dataclasses.dataclass
@@ -48,6 +49,9 @@ class Memory:
 def act(sim: NavSim) -> np.ndarray:
     mem, robot = sim.expert_memory, sim.robot
     target, mem.reach = lane_target(sim)
+    # close to a wall and off the lane: aim nearer, i.e. steer away harder (a person would, before the scrape)
+    wall_clearance = min(robot.y, WIDTH_M - robot.y) - sim.profile.radius_m
+    mem.reach = min(mem.reach, max(PURSUIT_MIN_M, 3.0 * wall_clearance))
     mem.lane_y = target if mem.lane_y is None else mem.lane_y + float(np.clip(target - mem.lane_y, -LANE_SLEW_M,
                                                                                LANE_SLEW_M))
     w = pursuit(robot.x, robot.y, robot.theta, mem.lane_y, mem.reach, sim.profile.w_max)
@@ -55,6 +59,10 @@ def act(sim: NavSim) -> np.ndarray:
     heading_error = abs(wrap(math.atan2(mem.lane_y - robot.y, mem.reach) - robot.theta))
     v = min(v, CRUISE_MPS * max(0.0, math.cos(heading_error)))  # turn first when facing away
     throttle = float(sim.profile.normalise(v, 0.0)[0])
+    if v <= 0.0 and robot.v > EMERGENCY_V:
+        # must stop while still moving: full brake, as a person would yank the stick back. (It also makes the
+        # simulated human take over from a novice that cruises on: 0.6 vs 0 is only 1.3 σ of throttle.)
+        throttle = -1.0
     throttle = min(throttle, mem.throttle + THROTTLE_RISE)
     mem.throttle = throttle
     return np.array([throttle, w / sim.profile.w_max], np.float32)
