@@ -63,7 +63,9 @@ class LinuxJoystick(InputDevice):
             self.next_reopen = time.monotonic() + REOPEN_S
             return False
         self.pending = b""
-        self.mapper.plugged()
+        # connected once the first record arrives: the kernel sends the pad's state right after open,
+        # while a reopened FIFO without a writer only gives end of file (no flicker to "connected")
+        self.mapper.unplugged(f"{self.path}: opened, no events yet")
         return True
 
     def _lost(self, why: str) -> None:
@@ -105,6 +107,8 @@ class LinuxJoystick(InputDevice):
         self._apply(self.pending + data)
 
     def _apply(self, data: bytes) -> None:
+        if not self.mapper.connected:
+            self.mapper.plugged(self.path)
         whole = len(data) - len(data) % JS_EVENT.size
         for _, value, kind, number in JS_EVENT.iter_unpack(data[:whole]):
             kind &= ~JS_EVENT_INIT
