@@ -136,11 +136,15 @@ def run_offline_bc(seed: int, args: argparse.Namespace) -> RunResult:
     start = time.perf_counter()
     obs, actions = collect_expert(args.task, args.embodiment, args.steps, seed)
     env = make_env(args.task, args.embodiment)
-    print(f"  [bc_offline seed {seed}] {len(obs)} expert steps; {args.bc_epochs} epochs of MSE ...", flush=True)
-    model = offline_bc(obs, actions, env.observation_space, epochs=args.bc_epochs, batch_size=args.batch_size,
-                       seed=seed, device=args.device)
+    print(f"  [bc_offline seed {seed}] {len(obs)} expert steps; {args.bc_epochs} epochs of MSE "
+          f"(batch {args.bc_batch_size}, lr {args.bc_lr}) ...", flush=True)
+    model = offline_bc(obs, actions, env.observation_space, epochs=args.bc_epochs, batch_size=args.bc_batch_size,
+                       learning_rate=args.bc_lr, seed=seed, device=args.device)
     env.close()
     wall = time.perf_counter() - start
+    fn = exported_policy(model)
+    mse = float(np.mean([np.sum((fn(o) - a) ** 2) for o, a in zip(obs, actions, strict=True)]))
+    print(f"  [bc_offline seed {seed}] train MSE {mse:.4f} (action variance {actions.var(0).sum():.4f})", flush=True)
     rows = evaluate_model(model, args.task, args.embodiment, args.trials)
     final = {name: row["success_rate"] for name, row in rows.items()}
     return RunResult("bc_offline", seed, final, rows, [], [(args.steps, float(np.mean(list(final.values()))))],
@@ -259,6 +263,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--curve-trials", type=int, default=5, help="trials per sub-task of a curve evaluation")
     parser.add_argument("--batch-size", type=int, default=1024, help="N (paper: 1024)")
     parser.add_argument("--bc-epochs", type=int, default=5000, help="offline BC epochs over the expert data")
+    # At PVP4Real's lr 1e-4 and N = 1024 (2 steps an epoch) the BC fit was still far from converged after
+    # 5,000 epochs (train MSE 0.13 of a 0.16 action variance, success 0 everywhere): an unfair baseline.
+    parser.add_argument("--bc-batch-size", type=int, default=256, help="offline BC minibatch size")
+    parser.add_argument("--bc-lr", type=float, default=1e-3, help="offline BC learning rate")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these nets on CPU)")
     parser.add_argument("--json", type=Path, default=None, help="write the figures to this file")
