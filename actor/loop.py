@@ -311,7 +311,7 @@ class Actor:
         driver_log = list(getattr(self.driver, "commands", []))[-5000:]
         return {
             "ticks": self.stats.ticks, "steps": self.stats.steps,
-            "sent_live": self.sender.sent_live, "spooled": self.sender.spooled,
+            "sent_live": self.sender.sent_live, "spooled": self.sender.spooled, "resent": self.sender.resent,
             "spool_delivered": self.sender.spool.delivered, "spool_dropped": self.sender.spool.dropped,
             "spool_pending": len(self.sender.spool),
             "episodes": [vars(e) for e in self.stats.episodes],
