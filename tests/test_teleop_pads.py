@@ -235,3 +235,21 @@ def test_without_pygame_the_gamepad_falls_back_to_the_linux_joystick(monkeypatch
     assert isinstance(make_device(cfg), LinuxJoystick)
     monkeypatch.setattr(gamepad, "pygame_available", lambda: True)
     assert isinstance(make_device(cfg), gamepad.SdlGamepad)
+
+
+def test_the_linux_joystick_comes_back_when_the_pad_does(sessions, hub, tmp_path) -> None:
+    pad = FifoPad(tmp_path, GamepadConfig())
+    inbox = TakeoverInbox(sessions(listen=[hub]))
+    client = ClientThread(pad.cfg, sessions(connect=[hub]), pad.device)
+    try:
+        pad.button("deadman", True)
+        inbox.wait_for(lambda m: m.engaged)
+        pad.unplug()
+        inbox.wait_for(lambda m: not m.engaged)
+        pad.fd = os.open(pad.path, os.O_RDWR)  # plugged in again: the device reopens its file by itself
+        pad.button("deadman", True)  # waits in the FIFO until then, as a kernel driver reports state on open
+        inbox.wait_for(lambda m: m.engaged)
+        assert pad.device.mapper.connected
+    finally:
+        client.stop()
+        pad.unplug()
