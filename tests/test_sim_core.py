@@ -105,7 +105,9 @@ def test_sim_state_carries_what_a_remote_simulated_human_needs() -> None:
     assert np.array_equal(state["expert_action"], sim.expert_action())
     assert state["robot"]["x"] == sim.robot.x and state["robot"]["theta"] == sim.robot.theta
     assert state["task"] == "nav" and state["step"] == 1
-    assert make_sim("follow").sim_state()["person"]["x"] > 0
+    assert state["obstacles"].shape[1] == 3 and state["people"].shape[1] == 5  # (x, y, r) and (x, y, vx, vy, r)
+    follow = make_sim("follow").sim_state()
+    assert follow["people"][0, 0] == follow["person"]["x"] > 0
 
 
 def test_gaussian_density_matches_the_formula() -> None:

@@ -168,6 +168,7 @@ class FollowSim(BaseSim):
         p = self.person
         vx, vy = p.velocity
         return {
+            "people": np.array([[p.x, p.y, vx, vy, p.half_width]], np.float64),  # the SimState message's rows
             "person": {"x": p.x, "y": p.y, "heading": p.heading, "vx": vx, "vy": vy, "height": p.height,
                        "half_width": p.half_width, "finished": p.finished},
             "distance": self.distance, "bearing": self.bearing,

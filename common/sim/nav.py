@@ -126,8 +126,11 @@ class NavSim(BaseSim):
     def _world_state(self) -> dict[str, Any]:
         w = self.world
         people = np.array([[p.x, p.y, p.vx, p.vy, p.radius] for p in w.walkers], np.float64).reshape(-1, 5)
+        # every static obstacle as a circle (x, y, radius): the SimState message's obstacle rows
+        box_circles = [((x0 + x1) / 2, (y0 + y1) / 2, math.hypot(x1 - x0, y1 - y0) / 2) for x0, y0, x1, y1 in w.boxes]
+        obstacles = np.array(box_circles + [tuple(b[:3]) for b in w.bins], np.float64).reshape(-1, 3)
         return {
-            "boxes": w.boxes.copy(), "bins": w.bins.copy(), "people": people,
+            "obstacles": obstacles, "box_extents": w.boxes.copy(), "bins": w.bins.copy(), "people": people,
             "people_kinds": [p.kind for p in w.walkers],
             "hazards": [kind for _, kind in w.hazards], "passed": list(self.passed),
         }

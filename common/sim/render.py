@@ -157,7 +157,18 @@ def draw_follow_map(ax, sim, log: list[dict], moments: list[int]) -> None:
         ax.text(log[i]["person"][0] + 0.35, log[i]["person"][1], str(n + 1), fontsize=9, color="tab:orange",
                 weight="bold")
     _draw_robot_path(ax, log, moments)
+    _frame_the_lot(ax, np.concatenate([path, np.array([e["pose"][:2] for e in log])]))
     ax.legend(loc="best", fontsize=8)
+
+
+def _frame_the_lot(ax, points: np.ndarray, pad: float = 1.0, min_ratio: float = 0.45) -> None:
+    """Axis limits around the paths, never thinner than `min_ratio` (a straight walk stays readable)."""
+    lo, hi = points.min(axis=0) - pad, points.max(axis=0) + pad
+    span = hi - lo
+    need = np.maximum(span, min_ratio * span[::-1])
+    mid = (lo + hi) / 2
+    ax.set_xlim(mid[0] - need[0] / 2, mid[0] + need[0] / 2)
+    ax.set_ylim(mid[1] - need[1] / 2, mid[1] + need[1] / 2)
 
 
 def _draw_robot_path(ax, log: list[dict], moments: list[int]) -> None:
