@@ -135,10 +135,6 @@ class Arbiter:
         self._notify(changes)
         return period
 
-    def policy_action(self) -> np.ndarray:
-        with self._lock:
-            return self._a_n.copy()
-
     # ------------------------------------------------------------------ both
     def _apply(self, mode: str, action: np.ndarray, reason: str, changes: list[tuple[str, str]]) -> None:
         """Commands the driver (lock held); clamps, maps to velocities; records a mode change."""

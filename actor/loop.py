@@ -168,8 +168,7 @@ class Actor:
             frame, obs = self.pipeline.start(raw)
         else:
             frame, obs = self.pipeline.push(raw)
-        version = self.policy.version
-        a_n = self.policy.act(obs)
+        a_n, version = self.policy.act(obs)
         self.arbiter.tick(a_n)
         self.driver.on_policy_action(a_n, self._episode, self._index)
         wire_a_n = np.clip(np.nan_to_num(a_n, nan=0.0, posinf=0.0, neginf=0.0), -1.0, 1.0).astype(np.float32)

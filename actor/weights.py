@@ -69,11 +69,12 @@ class PolicyHolder:
         self.lock = threading.Lock()
         self.stats = WeightsStats()
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """a_n = π(obs) with the weights in use (may be NaN if the weights are bad: the arbiter guards)."""
+    def act(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
+        """(a_n = π(obs), the version that computed it); a_n may be NaN if the weights are bad: the arbiter guards."""
         with self.lock, torch.inference_mode():
             out = self._module(torch.from_numpy(np.ascontiguousarray(obs)[None]))
-        return out[0].numpy().astype(np.float32)
+            version = self.version
+        return out[0].numpy().astype(np.float32), version
 
     def offer(self, msg: Weights, live: bool = True) -> bool:
         """Verifies and swaps in `msg`; False (previous weights kept) with `stats.last_reason` if refused.

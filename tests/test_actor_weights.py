@@ -23,9 +23,9 @@ def weights(version: int, spec: dict | None = None, scale: float = 0.01, seed: i
 def test_accepted_weights_change_the_policy_output() -> None:
     holder = PolicyHolder("follow")
     obs = np.full(25, 0.5, np.float32)
-    before = holder.act(obs)
+    before, _ = holder.act(obs)
     assert holder.offer(decode(encode(weights(3, scale=0.5)), Weights))
-    assert holder.version == 3 and not np.allclose(holder.act(obs), before)
+    assert holder.act(obs)[1] == 3 and not np.allclose(holder.act(obs)[0], before)
     assert holder.stats.versions == [3] and len(holder.stats.latencies_ms) == 1
 
 
@@ -33,7 +33,7 @@ def test_wrong_hash_architecture_shape_or_nan_are_rejected_and_the_previous_kept
     holder = PolicyHolder("follow")
     assert holder.offer(weights(1, scale=0.5))
     obs = np.full(25, 0.5, np.float32)
-    good = holder.act(obs)
+    good, _ = holder.act(obs)
     bad_hash = weights(2)
     bad_hash.spec_hash = "0" * 16
     other_arch = weights(3, spec=policy_net.mlp_spec(25, hidden=(64, 64)))
@@ -46,7 +46,7 @@ def test_wrong_hash_architecture_shape_or_nan_are_rejected_and_the_previous_kept
         assert not holder.offer(msg)
         assert holder.stats.last_reason
     assert holder.stats.rejected == 5 and holder.version == 1
-    np.testing.assert_array_equal(holder.act(obs), good)
+    np.testing.assert_array_equal(holder.act(obs)[0], good)
 
 
 def test_a_query_reply_is_not_timed_as_a_publication() -> None:
