@@ -163,6 +163,7 @@ def train(cfg: DemoConfig, run_dir: Path) -> dict[str, Any]:
 
     port = free_port()
     argv = commands(cfg, run_dir, port)
+    (run_dir / "commands.json").write_text(json.dumps(argv, indent=1))  # how each process was started
     started = time.monotonic()
     with Processes(run_dir) as procs, open_session(NetConfig(connect=[f"tcp/127.0.0.1:{port}"])) as session:
         procs.start("learner", argv["learner"])
