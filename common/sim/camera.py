@@ -38,6 +38,7 @@ class Look:
     ceiling_height_m: float = 2.7
     corridor_mid_y: float = 1.25
     noise_std: float = 3.0  # RGB sensor noise, 0..255 levels
+    exposure_jitter: float = 0.03  # std of the frame-to-frame brightness change
     depth_noise: float = 0.004  # depth noise std = this * Z²
     depth_dropout: float = 0.005  # fraction of depth pixels with no return (0)
 
@@ -227,7 +228,8 @@ class RGBDRenderer:
         return self._noise[start:start + size]
 
     def _sensor_rgb(self, img: np.ndarray, look: Look, rng: np.random.Generator) -> np.ndarray:
-        rgb = img * (255.0 * look.light_rgb)
+        exposure = 1.0 + look.exposure_jitter * float(rng.standard_normal())  # auto-exposure breathes a little
+        rgb = img * (255.0 * exposure * look.light_rgb)
         rgb += self._bank(rng, rgb.size).reshape(rgb.shape) * look.noise_std
         return np.clip(rgb, 0, 255).astype(np.uint8)
 

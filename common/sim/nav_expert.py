@@ -63,7 +63,7 @@ def act(sim: NavSim) -> np.ndarray:
         # must stop while still moving: full brake, as a person would yank the stick back. (It also makes the
         # simulated human take over from a novice that cruises on: 0.6 vs 0 is only 1.3 σ of throttle.)
         throttle = -1.0
-    throttle = min(throttle, mem.throttle + THROTTLE_RISE)
+    throttle = min(throttle, max(mem.throttle, 0.0) + THROTTLE_RISE)  # from a brake, back to 0 at once
     mem.throttle = throttle
     return np.array([throttle, w / sim.profile.w_max], np.float32)
 
