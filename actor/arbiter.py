@@ -11,6 +11,7 @@ The deadline is measured on the actor's own clock from the message's arrival, ne
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 import time
@@ -20,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pvp4real.actor.driver import RobotDriver
+from pvp4real.actor.inbox import history
 from pvp4real.common.protocol import Takeover
 
 ZERO = np.zeros(2, np.float32)
@@ -39,7 +41,7 @@ class ArbiterStats:
     nan_actions: int = 0
     stops: int = 0
     engages: int = 0
-    engage_latency_ms: list[float] = field(default_factory=list)  # Takeover stamp → driver command (same host)
+    engage_latency_ms: collections.deque = field(default_factory=history)  # Takeover stamp → driver command (same host)
 
 
 class Arbiter:

@@ -6,15 +6,21 @@ decoder error is counted per key and logged (at most once a second per key), nev
 
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
-from collections import Counter
 from typing import Any
 
 import zenoh
 
 log = logging.getLogger("pvp4real.actor")
+HISTORY = 20_000  # samples kept of each timing series (a robot runs for days)
+
+
+def history() -> collections.deque:
+    """A bounded series of timings (engage latency, jitter, ...)."""
+    return collections.deque(maxlen=HISTORY)
 
 
 class Latest:
@@ -51,7 +57,7 @@ class BadMessages:
     """Counts malformed messages per stream and logs why, rate-limited."""
 
     def __init__(self, logger: logging.Logger = log, every_s: float = 1.0) -> None:
-        self.counts: Counter[str] = Counter()
+        self.counts: collections.Counter[str] = collections.Counter()
         self._last_log: dict[str, float] = {}
         self._logger = logger
         self._every_s = every_s

@@ -24,7 +24,7 @@ import numpy as np
 
 from pvp4real.actor.arbiter import Arbiter, Period
 from pvp4real.actor.driver import RobotDriver
-from pvp4real.actor.inbox import BadMessages, Latest
+from pvp4real.actor.inbox import BadMessages, Latest, history
 from pvp4real.actor.observation import Frame, ObservationPipeline, normalise_frame
 from pvp4real.actor.spool import Spool
 from pvp4real.actor.steps import StepSender
@@ -64,7 +64,7 @@ class EpisodeLog:
 class LoopStats:
     ticks: int = 0
     steps: int = 0
-    jitter_ms: list[float] = field(default_factory=list)
+    jitter_ms: collections.deque = field(default_factory=history)
     tick_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=500))
     episodes: list[EpisodeLog] = field(default_factory=list)
     intervened: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))
@@ -308,6 +308,7 @@ class Actor:
     def report(self) -> dict[str, Any]:
         """Counters and timings (the stats file of tests and benchmarks)."""
         driver_log = list(getattr(self.driver, "commands", []))[-5000:]
+        arbiter, weights = self.arbiter.stats, self.policy.stats
         return {
             "ticks": self.stats.ticks, "steps": self.stats.steps,
             "sent_live": self.sender.sent_live, "spooled": self.sender.spooled, "resent": self.sender.resent,
@@ -316,11 +317,11 @@ class Actor:
             "episodes": [vars(e) for e in self.stats.episodes],
             "bad_messages": dict(self.bad.counts),
             "takeovers_received": self.takeover_box.received, "weights_received": self.weights_box.received,
-            "weights_version": self.policy.version, "weights_accepted": self.policy.stats.accepted,
-            "weights_rejected": self.policy.stats.rejected, "weights_latency_ms": self.policy.stats.latencies_ms,
-            "nan_actions": self.arbiter.stats.nan_actions, "stops": self.arbiter.stats.stops,
-            "engages": self.arbiter.stats.engages, "engage_latency_ms": self.arbiter.stats.engage_latency_ms,
-            "jitter_ms": self.stats.jitter_ms[-20000:], "tick_ms": list(self.stats.tick_ms),
+            "weights_version": self.policy.version, "weights_accepted": weights.accepted,
+            "weights_rejected": weights.rejected, "weights_latency_ms": list(weights.latencies_ms),
+            "nan_actions": arbiter.nan_actions, "stops": arbiter.stops,
+            "engages": arbiter.engages, "engage_latency_ms": list(arbiter.engage_latency_ms),
+            "jitter_ms": list(self.stats.jitter_ms), "tick_ms": list(self.stats.tick_ms),
             "driver_commands": driver_log,
         }
 

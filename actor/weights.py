@@ -8,6 +8,7 @@ version from start to end. A rejected message leaves the previous weights in use
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 from dataclasses import dataclass, field
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pvp4real.actor.inbox import history
 from pvp4real.common import policy_net
 from pvp4real.common.obs import observation_shape
 from pvp4real.common.protocol import Weights
@@ -52,8 +54,8 @@ class WeightsStats:
     accepted: int = 0
     rejected: int = 0
     last_reason: str = ""
-    latencies_ms: list[float] = field(default_factory=list)  # publisher's stamp → swapped in (same host only)
-    versions: list[int] = field(default_factory=list)  # every version swapped in, in order
+    latencies_ms: collections.deque = field(default_factory=history)  # publisher's stamp → swapped in (same host only)
+    versions: collections.deque = field(default_factory=history)  # every version swapped in, in order
 
 
 class PolicyHolder:

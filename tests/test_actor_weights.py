@@ -26,7 +26,7 @@ def test_accepted_weights_change_the_policy_output() -> None:
     before, _ = holder.act(obs)
     assert holder.offer(decode(encode(weights(3, scale=0.5)), Weights))
     assert holder.act(obs)[1] == 3 and not np.allclose(holder.act(obs)[0], before)
-    assert holder.stats.versions == [3] and len(holder.stats.latencies_ms) == 1
+    assert list(holder.stats.versions) == [3] and len(holder.stats.latencies_ms) == 1
 
 
 def test_wrong_hash_architecture_shape_or_nan_are_rejected_and_the_previous_kept() -> None:
@@ -52,4 +52,4 @@ def test_wrong_hash_architecture_shape_or_nan_are_rejected_and_the_previous_kept
 def test_a_query_reply_is_not_timed_as_a_publication() -> None:
     holder = PolicyHolder("follow")
     assert holder.offer(weights(1), live=False)
-    assert holder.stats.latencies_ms == [] and holder.version == 1
+    assert not holder.stats.latencies_ms and holder.version == 1

@@ -54,7 +54,7 @@ def test_weights_rise_transitions_arrive_in_order_takeovers_engage_and_release(h
     learner.join(60)
     service.close()
 
-    versions = actor.policy.stats.versions
+    versions = list(actor.policy.stats.versions)
     assert len(versions) >= 3 and versions == sorted(versions) and versions[-1] > versions[0]
     steps = recorded_steps(run_dir)
     assert len(steps) == actor.stats.steps == actor.sender.sent_live  # every Step went out live, exactly once
