@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import os
 import threading
 import time
 import uuid
@@ -120,6 +121,7 @@ class Actor:
 
     # ------------------------------------------------------------------ run
     def run(self, stop: threading.Event) -> LoopStats:
+        _realtime(self.cfg.realtime_priority, "control loop")
         self._start_threads()
         self._wait_for_learner(stop)
         period = 1.0 / (self.cfg.rate_hz * self.cfg.speedup)
@@ -250,6 +252,7 @@ class Actor:
 
     # ------------------------------------------------------------------ safety thread
     def _safety_loop(self) -> None:
+        _realtime(self.cfg.realtime_priority, "safety thread")
         teleop_was_alive = False
         while not self._stop.is_set():
             data = self.takeover_box.take(SAFETY_POLL_S)
@@ -324,6 +327,17 @@ class Actor:
             "jitter_ms": list(self.stats.jitter_ms), "tick_ms": list(self.stats.tick_ms),
             "driver_commands": driver_log,
         }
+
+
+def _realtime(priority: int, what: str) -> None:
+    """Puts the calling thread under SCHED_FIFO (Linux: pid 0 is this thread), as robot control loops run;
+    the loop sleeps most of each period, so it takes the CPU only for its ticks and its 2 ms spin."""
+    if priority <= 0:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        log.warning("%s: no real-time priority (%s); running with normal scheduling", what, exc)
 
 
 def _sleep_until(deadline: float, stop: threading.Event) -> bool:

@@ -314,6 +314,8 @@ class ActorConfig(NetConfig):
     record: str = option("", "MCAP file recording what this process sends and receives (empty: none)")
     stats_file: str = option("", "write counters and timings as JSON here at exit (tests, benchmarks)")
     wait_learner_s: float = option(0.0, "before the first tick, wait up to this long for a learner (0: don't)")
+    realtime_priority: int = option(0, "SCHED_FIFO priority of the control and safety threads (0: normal; "
+                                       "Linux, needs CAP_SYS_NICE)")
     camera: CameraConfig = option(CameraConfig(), "camera of real-robot drivers")
     ros2: Ros2Config = option(Ros2Config(), "ros2 driver: topics, namespace, type hashes")
     go2: Go2Config = option(Go2Config(), "go2 driver: network interface and limits")

@@ -124,8 +124,8 @@ def measure(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             watch.close()
             sizes, teleop = StepSizes(session), Teleop(session, "robot0", args.period_s)
             actor = _start(["actor", "--driver", "fake", "--task", "nav", "--connect", hub, "--wait-learner-s", "60",
-                            "--stats-file", str(tmp / "actor.json"), "--spool-dir", str(tmp / "spool")],
-                           tmp / "actor.log")
+                            "--stats-file", str(tmp / "actor.json"), "--spool-dir", str(tmp / "spool"),
+                            "--realtime-priority", str(args.realtime_priority)], tmp / "actor.log")
             teleop.thread.start()
             _progress(args.duration, sizes)
             teleop.close()
@@ -181,9 +181,12 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--period-s", type=float, default=0.5, help="mean time between engage and release")
     parser.add_argument("--batch-size", type=int, default=16, help="learner minibatch (CPU: small)")
     parser.add_argument("--publish-every-s", type=float, default=0.5, help="learner's weights period")
+    parser.add_argument("--realtime-priority", type=int, default=0,
+                        help="the actor's SCHED_FIFO priority (0: normal scheduling, as by default)")
     parser.add_argument("--keep", type=Path, help="keep logs and the actor's stats in this folder")
     args = parser.parse_args(argv)
-    print(f"bench latency: learner + actor (nav, CNN, fake robot at 5 Hz) on loopback for {args.duration:.0f} s")
+    print(f"bench latency: learner + actor (nav, CNN, fake robot at 5 Hz) on loopback for {args.duration:.0f} s, "
+          f"actor {'SCHED_FIFO ' + str(args.realtime_priority) if args.realtime_priority else 'normal scheduling'}")
     if args.keep:
         args.keep.mkdir(parents=True, exist_ok=True)
         figures = measure(args, args.keep)
@@ -192,5 +195,6 @@ def cli(argv: list[str]) -> int:
             figures = measure(args, Path(tmp))
     print(table(figures))
     if args.json:
-        args.json.write_text(json.dumps({"figures": figures, "targets": TARGETS}, indent=1))
+        args.json.write_text(json.dumps({"figures": figures, "targets": TARGETS,
+                                         "actor_realtime_priority": args.realtime_priority}, indent=1))
     return 0
