@@ -178,7 +178,7 @@ def cli(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="pvp4real bench latency", description=__doc__.splitlines()[0])
     parser.add_argument("--json", type=Path, help="write the figures here")
     parser.add_argument("--duration", type=float, default=40.0, help="seconds of measurement")
-    parser.add_argument("--period-s", type=float, default=0.5, help="mean time between engage and release")
+    parser.add_argument("--period-s", type=float, default=0.25, help="mean time between engage and release")
     parser.add_argument("--batch-size", type=int, default=16, help="learner minibatch (CPU: small)")
     parser.add_argument("--publish-every-s", type=float, default=0.5, help="learner's weights period")
     parser.add_argument("--realtime-priority", type=int, default=0,
