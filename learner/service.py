@@ -79,7 +79,9 @@ class LearnerService:
         self._latest_weights: bytes | None = None
         self._to_publish: tuple[dict, dict, int] | None = None
         self._weights_event = threading.Event()
-        self._stop_threads = threading.Event()
+        self._publish_lock = threading.Lock()
+        self._stop_training = threading.Event()
+        self._stop_weights = threading.Event()
         self._checkpoint_due = False
         self._published_at_updates = 0
         self.model = self._load_or_create()
@@ -153,12 +155,12 @@ class LearnerService:
             self.work.notify_all()
         while self._behind() and threads[1].is_alive():
             time.sleep(0.05)
-        self._stop_threads.set()
+        self._stop_training.set()
         with self.work:
             self.work.notify_all()
         threads[1].join()
-        self._queue_weights()
-        self._weights_event.set()
+        self._queue_weights()  # the final weights, then the weights thread may go
+        self._stop_weights.set()
         threads[2].join(10.0)
         self.save_checkpoint()
         self.write_stats()
@@ -217,7 +219,7 @@ class LearnerService:
         return self._owed() > 0 and self.ingest.stats.transitions > 0
 
     def _train_loop(self) -> None:
-        while not self._stop_threads.is_set():
+        while not self._stop_training.is_set():
             with self.work:
                 if not self._behind():
                     self.work.wait(0.1)
@@ -240,8 +242,9 @@ class LearnerService:
     def _queue_weights(self) -> None:
         with self.model_lock:
             spec, params = self.model.export_policy()
-        self._to_publish = (spec, params, self.version)
-        self.version += 1
+        with self._publish_lock:
+            self._to_publish = (spec, params, self.version)
+            self.version += 1
         self._published_at_updates = self.updates
         self._last_publish = time.monotonic()
         self._weights_event.set()
@@ -251,11 +254,12 @@ class LearnerService:
         while True:
             self._weights_event.wait(0.05)
             self._weights_event.clear()
-            item, self._to_publish = self._to_publish, None
+            with self._publish_lock:
+                item, self._to_publish = self._to_publish, None
             if item is not None:
                 self._publish(*item)
             self._answer_queries()
-            if self._stop_threads.is_set() and self._to_publish is None:
+            if self._stop_weights.is_set() and self._to_publish is None:
                 return
 
     def _publish(self, spec: dict, params: dict, version: int) -> None:
