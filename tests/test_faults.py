@@ -145,3 +145,35 @@ def test_garbage_on_every_key_is_counted_and_nothing_is_lost(hub: str, tmp_path:
     expected, _ = expected_transitions(tmp_path / "actor.mcap", TASK)
     assert learner_stats["transitions"] == expected and learner_stats["gaps"] == 0
     assert actor_stats["weights_version"] == learner_stats["weights_version"] or actor_stats["weights_accepted"] > 1
+
+
+def test_actor_killed_and_restarted_new_episodes_and_the_learner_keeps_its_buffers(hub: str, tmp_path: Path) -> None:
+    run_dir, first, second = tmp_path / "run", tmp_path / "a1", tmp_path / "a2"
+    first.mkdir()
+    second.mkdir()
+    with open_session(NetConfig(connect=[hub])) as session:
+        status = StatusWatch(session)
+        learner = start(learner_argv(hub, run_dir), tmp_path / "learner.log")
+        teleop = start(teleop_argv(hub), tmp_path / "teleop.log")
+        actor = start(actor_argv(hub, first, wait_learner_s="60"), first / "actor.log")
+        try:
+            wait_for(lambda: read_json(run_dir / "stats.json").get("transitions", 0) >= 30, 120, "30 transitions")
+            actor.send_signal(signal.SIGKILL)
+            actor.wait(10)
+            first_episode = status.latest.episode
+            before = read_json(run_dir / "stats.json")["transitions"]
+            actor = start(actor_argv(hub, second, wait_learner_s="60"), second / "actor.log")
+            status.wait(lambda s: s.episode != first_episode and s.steps >= 30, 120, "the new actor driving")
+        finally:
+            assert interrupt(actor) == 0
+            interrupt(teleop)
+            status.close()
+        sent = read_json(second / "actor.json")["steps"]
+        wait_for(lambda: read_json(run_dir / "stats.json").get("steps", 0) >= before + sent, 60, "the new Steps")
+        assert interrupt(learner, 120) == 0
+    expected_second, second_keys = expected_transitions(second / "actor.mcap", TASK)
+    stats = read_json(run_dir / "stats.json")
+    assert stats["transitions"] >= before + expected_second and stats["duplicates"] == 0
+    boot = {e.rsplit("-", 1)[0] for e, _ in second_keys}
+    first_boots = {s.episode.rsplit("-", 1)[0] for s in recorded_steps(run_dir)} - boot
+    assert len(boot) == 1 and len(first_boots) == 1  # the restarted actor's episodes are new ones
