@@ -56,8 +56,17 @@ def _windowed(values: list[bool], window: int) -> tuple[np.ndarray, np.ndarray]:
     return np.arange(window, len(v) + 1), means
 
 
+def _trailing(values: list[bool], window: int) -> np.ndarray:
+    """Mean of the last `window` values at each point (fewer at the start)."""
+    v = np.asarray(values, dtype=float)
+    sums = np.cumsum(np.concatenate([[0.0], v]))
+    idx = np.arange(1, len(v) + 1)
+    lo = np.maximum(idx - window, 0)
+    return (sums[idx] - sums[lo]) / (idx - lo)
+
+
 def plot(curves: Curves, path: str | Path, title: str) -> None:
-    """Two panels: takeover rate over Steps (window 100) and episode success over Steps (window 10 episodes)."""
+    """Two panels: takeover rate over Steps (window 100) and episode success over Steps (last 10 episodes)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -68,11 +77,11 @@ def plot(curves: Curves, path: str | Path, title: str) -> None:
     ax1.plot(x, y, color="tab:red")
     ax1.set(xlabel="training steps", ylabel="takeover rate (last 100 steps)", ylim=(0, 1), title="takeover rate")
     ax1.grid(alpha=0.3)
-    idx, success = _windowed(curves.episode_success, 10)
-    ends = np.asarray(curves.episode_end_step)
-    if len(idx):
-        ax2.plot(ends[idx - 1], success, color="tab:green", marker=".")
-    ax2.set(xlabel="training steps", ylabel="success (last 10 episodes)", ylim=(0, 1.05), title="training success")
+    success = _trailing(curves.episode_success, 10)
+    if len(success):
+        ax2.plot(curves.episode_end_step, success, color="tab:green", marker=".")
+    ax2.set(xlabel="training steps", ylabel="episodes without a failure (last 10)", ylim=(0, 1.05),
+            title="training success")
     ax2.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
