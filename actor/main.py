@@ -50,8 +50,8 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
     stop = stop or threading.Event()
     _install_stop_signals(stop)
     with open_session(cfg) as session:
-        driver = make_driver(cfg, session)
         try:
+            driver = make_driver(cfg, session)
             driver.connect()
         except DriverUnavailableError as exc:
             print(f"pvp4real actor: {exc}", file=sys.stderr)

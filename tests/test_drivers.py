@@ -43,6 +43,13 @@ def test_actor_command_prints_one_line_and_no_traceback() -> None:
     assert len([line for line in run.stderr.splitlines() if "pvp4real actor:" in line]) == 1
 
 
+def test_unknown_driver_name_prints_one_line_and_no_traceback() -> None:
+    run = subprocess.run([sys.executable, "-m", "pvp4real.common.cli", "actor", "--driver", "hovercraft",
+                          "--max-steps", "1"], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2, run.stderr
+    assert "Traceback" not in run.stderr and "driver 'hovercraft': unknown (known: fake, go2, ros2)" in run.stderr
+
+
 @pytest.mark.skipif(HAS_REALSENSE, reason="pyrealsense2 is installed here")
 def test_realsense_without_its_extra_names_it() -> None:
     with pytest.raises(DriverUnavailableError, match=r"'realsense' extra is not installed.*pvp4real\[realsense\]"):
