@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -14,15 +13,6 @@ from stable_baselines3.common.callbacks import BaseCallback
 from pvp4real.learner import PVP4Real
 from pvp4real.learner.networks import twin_q
 from tests.pvp_toy_env import ToyFollowEnv, ToyImageEnv
-
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Iterator[None]:
-    # Small networks run faster on one thread, and far faster while other processes share the cores.
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 ACT = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
 BOX = spaces.Box(-np.inf, np.inf, (4,), dtype=np.float32)

@@ -3,23 +3,12 @@
 from __future__ import annotations
 
 import pickle
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
-import torch as th
 from gymnasium import spaces
 
 from pvp4real.learner.buffers import HumanNoviceBuffers
-
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Iterator[None]:
-    # Small networks run faster on one thread, and far faster while other processes share the cores.
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 BOX = spaces.Box(-np.inf, np.inf, (3,), dtype=np.float32)
 ACT = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)

@@ -7,11 +7,8 @@ a 2-core CPU (about 15 s here); `pvp4real bench learning` runs the paper's N = 1
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import numpy as np
 import pytest
-import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 from pvp4real.learner import PVP4Real
@@ -19,15 +16,6 @@ from pvp4real.learner.baselines import make_env
 
 STEPS = 600
 BATCH = 256
-
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Iterator[None]:
-    # Small networks run faster on one thread, and far faster while other processes share the cores.
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 class Takeovers(BaseCallback):

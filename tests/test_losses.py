@@ -2,21 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
 import torch as th
 
 from pvp4real.learner import losses as L
-
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Iterator[None]:
-    # Small networks run faster on one thread, and far faster while other processes share the cores.
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 def make_batch(interventions: list[float], dones: list[float] | None = None) -> L.TransitionBatch:

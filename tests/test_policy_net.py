@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -13,15 +13,6 @@ from gymnasium import spaces
 
 from pvp4real.common import policy_net as pn
 from pvp4real.learner import PVP4Real
-
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Iterator[None]:
-    # Small networks run faster on one thread, and far faster while other processes share the cores.
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 ACT = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
 
