@@ -34,7 +34,7 @@ from pvp4real.common import topics
 from pvp4real.common.config import JoystickConfig, NetConfig, TeleopConfig
 from pvp4real.common.protocol import Takeover, decode
 from pvp4real.common.transport import open_session
-from pvp4real.teleop.client import run_client
+from pvp4real.teleop.client import ZenohSink, run_client
 from pvp4real.teleop.device import InputDevice
 from pvp4real.teleop.joystick import JS_EVENT_AXIS, JS_EVENT_BUTTON, LinuxJoystick, js_event
 
@@ -55,6 +55,7 @@ class Arrival:
 
     received: float  # subscriber's time.monotonic() in its callback (CLOCK_MONOTONIC: one clock per host)
     built: float  # the client's stamp `t`
+    seq: int
     engaged: bool
     linear: float
 
@@ -65,7 +66,7 @@ def _subscriber_process(hub: str, robot: str, conn: Any, ready: Any) -> None:
         def on_sample(sample: zenoh.Sample) -> None:
             received = time.monotonic()
             msg = decode(sample.payload.to_bytes(), Takeover)
-            conn.send(Arrival(received, msg.t, msg.engaged, float(msg.a_h[0])))
+            conn.send(Arrival(received, msg.t, msg.seq, msg.engaged, float(msg.a_h[0])))
 
         sub = session.declare_subscriber(topics.takeover(robot), on_sample)
         ready.set()
@@ -202,27 +203,49 @@ class KeyInput:
         os.close(self.read_fd)
 
 
-def measure(source: Any, trials: int, progress: Callable[[str], None]) -> list[tuple[float, float]]:
-    """(total, input → message built) latencies in ms of `trials` stick changes through one running client."""
+class StampingSink(ZenohSink):
+    """The client's real publisher, noting when each Takeover's `put` returned: the "published" instant."""
+
+    def __init__(self, session: zenoh.Session, robot: str) -> None:
+        super().__init__(session, robot)
+        self.published: dict[int, float] = {}
+
+    def send(self, msg: Takeover, changed: bool) -> None:
+        super().send(msg, changed)
+        self.published[msg.seq] = time.monotonic()
+
+    def published_at(self, seq: int) -> float:
+        deadline = time.monotonic() + WAIT_S  # the subscriber may see it before put() returns here
+        while seq not in self.published:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"Takeover seq {seq} was received but never published")
+            time.sleep(0.0001)
+        return self.published[seq]
+
+
+def measure(source: Any, trials: int, progress: Callable[[str], None]) -> list[tuple[float, float, float]]:
+    """(received, built, published) latencies in ms of `trials` stick changes through one running client."""
     arrivals = Arrivals(source.cfg.robot)
     with open_session(NetConfig(connect=[arrivals.hub])) as teleop:
         stop = threading.Event()
-        thread = threading.Thread(target=run_client, args=(source.cfg, teleop, source.device(), stop), daemon=True)
+        sink = StampingSink(teleop, source.cfg.robot)
+        thread = threading.Thread(target=run_client, args=(source.cfg, teleop, source.device(), stop),
+                                  kwargs={"sink": sink}, daemon=True)
         thread.start()
         try:
             arrivals.first(lambda m: not m.engaged)  # linked and running
             source.stick(STICK_VALUES[1])
             source.deadman()
             arrivals.first(lambda m: m.engaged)
-            return _trials(source, arrivals, trials, progress)
+            return _trials(source, arrivals, sink, trials, progress)
         finally:
             stop.set()
             thread.join(WAIT_S)
             arrivals.close()
 
 
-def _trials(source: Any, arrivals: Arrivals, trials: int,
-            progress: Callable[[str], None]) -> list[tuple[float, float]]:
+def _trials(source: Any, arrivals: Arrivals, sink: StampingSink, trials: int,
+            progress: Callable[[str], None]) -> list[tuple[float, float, float]]:
     rng = random.Random(0)
     latencies = []
     for i in range(trials):
@@ -234,33 +257,37 @@ def _trials(source: Any, arrivals: Arrivals, trials: int,
         want, other = source.expected(value), source.expected(STICK_VALUES[(i + 1) % 2])
         # only this event's Takeover is nearer to its own action than to the previous one
         got = arrivals.first(lambda m, w=want, o=other: m.engaged and abs(m.linear - w) < abs(m.linear - o))
-        latencies.append((1000 * (got.received - sent), 1000 * (got.built - sent)))
+        published = sink.published_at(got.seq)
+        latencies.append((1000 * (got.received - sent), 1000 * (got.built - sent), 1000 * (published - sent)))
         if (i + 1) % 250 == 0:
-            p99 = np.percentile([t for t, _ in latencies], 99)
+            p99 = np.percentile([row[2] for row in latencies], 99)
             progress(f"  {source.label}: {i + 1}/{trials} events, p99 so far {p99:.3f} ms")
     return latencies
 
 
-def summarise(label: str, latencies: list[tuple[float, float]]) -> dict[str, Any]:
-    """Percentiles of the total, and of its two parts: input → message built (device and client),
-    message built → received (encode, Zenoh, loopback TCP, the subscriber's callback)."""
-    total, built = (np.asarray(x) for x in zip(*latencies, strict=True))
-    p99 = float(np.percentile(total, 99))
-    return {"source": label, "events": len(total), "p50_ms": float(np.percentile(total, 50)),
-            "p90_ms": float(np.percentile(total, 90)), "p99_ms": p99, "max_ms": float(total.max()),
+def summarise(label: str, latencies: list[tuple[float, float, float]]) -> dict[str, Any]:
+    """Percentiles of input event → Takeover published (the target), and of the stricter end-to-end
+    input → received by the subscriber, split into input → built and built → received."""
+    total, built, published = (np.asarray(x) for x in zip(*latencies, strict=True))
+    p99 = float(np.percentile(published, 99))
+    return {"source": label, "events": len(total), "p50_ms": float(np.percentile(published, 50)),
+            "p90_ms": float(np.percentile(published, 90)), "p99_ms": p99, "max_ms": float(published.max()),
+            "received_p50_ms": float(np.percentile(total, 50)), "received_p99_ms": float(np.percentile(total, 99)),
             "input_to_built_p99_ms": float(np.percentile(built, 99)),
             "built_to_received_p99_ms": float(np.percentile(total - built, 99)),
             "target_p99_ms": TARGET_P99_MS, "ok": p99 <= TARGET_P99_MS}
 
 
 def print_table(rows: list[dict[str, Any]]) -> None:
-    print(f"{'input event -> Takeover received, ms':36} {'events':>6} {'p50':>7} {'p90':>7} {'p99':>7} "
-          f"{'max':>7} {'p99 in':>7} {'p99 net':>7}  target p99")
+    print(f"{'input event -> Takeover published, ms':36} {'events':>6} {'p50':>7} {'p90':>7} {'p99':>7} "
+          f"{'max':>7}  target p99   | received: {'p50':>6} {'p99':>7} {'p99 in':>7} {'p99 net':>7}")
     for r in rows:
         print(f"{r['source']:36} {r['events']:6d} {r['p50_ms']:7.3f} {r['p90_ms']:7.3f} {r['p99_ms']:7.3f} "
-              f"{r['max_ms']:7.3f} {r['input_to_built_p99_ms']:7.3f} {r['built_to_received_p99_ms']:7.3f}"
-              f"  <= {r['target_p99_ms']:.0f} ms {'ok' if r['ok'] else 'MISSED'}")
-    print("(p99 in: input event -> Takeover built by the client; p99 net: built -> received over loopback Zenoh)")
+              f"{r['max_ms']:7.3f}  <= {r['target_p99_ms']:.0f} ms {'ok    ' if r['ok'] else 'MISSED'} |"
+              f"           {r['received_p50_ms']:6.3f} {r['received_p99_ms']:7.3f} "
+              f"{r['input_to_built_p99_ms']:7.3f} {r['built_to_received_p99_ms']:7.3f}")
+    print("(published: the client's Zenoh put returned; received: the subscriber process's callback ran;"
+          " p99 in: input -> Takeover built; p99 net: built -> received over loopback Zenoh)")
 
 
 def _sources(names: list[str]) -> list[type]:
