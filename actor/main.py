@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import json
 import logging
-import os
 import signal
 import sys
 import threading
-from pathlib import Path
 from typing import Any
 
 from pvp4real.common.config import ActorConfig, parse_or_exit
+from pvp4real.common.files import write_json_atomic
 
 log = logging.getLogger("pvp4real.actor")
 SWITCH_INTERVAL_S = 0.0005
@@ -24,14 +22,6 @@ def _install_stop_signals(stop: threading.Event) -> None:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, handler)
-
-
-def write_json_atomic(path: str | Path, data: Any) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data))
-    os.replace(tmp, path)
 
 
 def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:

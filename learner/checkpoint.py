@@ -10,51 +10,17 @@ the actor would load).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
+from pvp4real.common.files import write_atomic, write_bytes_atomic, write_json_atomic
 from pvp4real.common.protocol import Weights, decode, encode
+
+__all__ = ["load_meta", "load_policy_weights", "save", "write_atomic", "write_bytes_atomic", "write_json_atomic"]
 
 MODEL = "policy.zip"
 META = "checkpoint.json"
 POLICY = "policy.weights"
-
-
-def _fsync_dir(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def write_atomic(path: str | Path, write: Callable[[BinaryIO], Any]) -> None:
-    """Calls `write(file)` on a temp file next to `path`, fsyncs it, then renames it over `path`."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a checkpoint is meant to be read
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-
-
-def write_bytes_atomic(path: str | Path, data: bytes) -> None:
-    write_atomic(path, lambda f: f.write(data))
-
-
-def write_json_atomic(path: str | Path, data: Any) -> None:
-    write_bytes_atomic(path, json.dumps(data, indent=1).encode())
 
 
 def save(run_dir: Path, model: Any, weights: Weights, meta: dict[str, Any]) -> None:
