@@ -13,6 +13,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
 
 SIGMA = np.array([0.46, 0.14], dtype=np.float32)  # (throttle, steer), docs/contracts.md
 
@@ -92,3 +93,15 @@ class ToyImageEnv(ToyFollowEnv):
         else:
             self.stack = [*self.stack[1:], frame]
         return np.concatenate(self.stack, axis=0)
+
+
+class TakeoverLog(BaseCallback):
+    """SB3 callback: the `info["takeover"]` flag of every step `learn()` takes."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.takeovers: list[bool] = []
+
+    def _on_step(self) -> bool:
+        self.takeovers.append(bool(self.locals["infos"][0]["takeover"]))
+        return True

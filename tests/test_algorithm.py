@@ -8,24 +8,13 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.callbacks import BaseCallback
 
 from pvp4real.learner import PVP4Real
 from pvp4real.learner.networks import twin_q
-from tests.pvp_toy_env import ToyFollowEnv, ToyImageEnv
+from tests.pvp_toy_env import TakeoverLog, ToyFollowEnv, ToyImageEnv
 
 ACT = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
 BOX = spaces.Box(-np.inf, np.inf, (4,), dtype=np.float32)
-
-
-class TakeoverLog(BaseCallback):
-    def __init__(self) -> None:
-        super().__init__()
-        self.takeovers: list[bool] = []
-
-    def _on_step(self) -> bool:
-        self.takeovers.append(bool(self.locals["infos"][0]["takeover"]))
-        return True
 
 
 def params_of(module: th.nn.Module) -> list[th.Tensor]:

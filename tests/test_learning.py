@@ -9,32 +9,22 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from stable_baselines3.common.callbacks import BaseCallback
 
 from pvp4real.learner import PVP4Real
 from pvp4real.learner.baselines import make_env
+from tests.pvp_toy_env import TakeoverLog
 
 STEPS = 600
 BATCH = 256
-
-
-class Takeovers(BaseCallback):
-    def __init__(self) -> None:
-        super().__init__()
-        self.flags: list[bool] = []
-
-    def _on_step(self) -> bool:
-        self.flags.append(bool(self.locals["infos"][0]["takeover"]))
-        return True
 
 
 @pytest.mark.slow
 def test_takeover_rate_falls_while_pvp4real_learns_to_follow() -> None:
     env = make_env("follow", "coco")
     model = PVP4Real("MlpPolicy", env, batch_size=BATCH, seed=0, device="cpu")
-    log = Takeovers()
+    log = TakeoverLog()
     model.learn(STEPS, callback=log)
-    flags = np.asarray(log.flags, dtype=float)
+    flags = np.asarray(log.takeovers, dtype=float)
     first, last = flags[:200].mean(), flags[-200:].mean()
     assert len(flags) == STEPS
     assert first >= 0.1, f"the simulated human barely took over at first ({first:.2f}): nothing to learn from"
