@@ -90,6 +90,8 @@ class Step(Message):
     terminal_reason: str = ""
     weights_version: int = -1
     tick_ms: float = 0.0
+    teleop: str = ""  # the teleop whose Takeover drove the period's end ("" unless intervened)
+    takeover_seq: int = -1  # that Takeover's seq (-1 unless intervened): the learner checks it against its own copy
     rgb: np.ndarray | None = _image("jpeg")
     depth: np.ndarray | None = _image("png16")
     box: np.ndarray | None = _array("float32", 5, optional=True)
@@ -105,6 +107,7 @@ class Takeover(Message):
     a_h: np.ndarray = _array("float32", 2)
     device: str = ""
     estop: bool = False
+    teleop: str = ""  # the sending teleop process's identity (unique per process start): who owns the robot
 
 
 @dataclasses.dataclass
@@ -135,6 +138,9 @@ class Status(Message):
     steps: int = 0
     episode: str = ""
     spooled: int = 0
+    owner: str = ""  # the teleop in control ("" when none)
+    warning: str = ""  # what a person must know (insecure link, ignored teleop, refused weights), "" when none
+    weights_refused: int = 0  # Weights refused so far (older version, bad spec, bad arrays)
 
 
 @dataclasses.dataclass

@@ -44,6 +44,12 @@ def robot_alive(robot_id: str, role: str) -> str:
     return f"{robot(robot_id)}/alive/{role}"
 
 
+def teleop_alive(robot_id: str, teleop_id: str) -> str:
+    """Liveliness token of one teleop process serving a robot (`*` for any teleop of it)."""
+    tid = teleop_id if teleop_id == ANY else _check_id("teleop", teleop_id)
+    return f"{robot(robot_id)}/alive/teleop/{tid}"
+
+
 def policy(name: str) -> str:
     return f"{ROOT}/policy/{name if name == ANY else _check_id('policy', name)}"
 
@@ -55,6 +61,12 @@ def weights(name: str) -> str:
 def learner_alive(name: str) -> str:
     """Liveliness token of the learner training policy `name`."""
     return f"{policy(name)}/alive/learner"
+
+
+def durable(name: str, robot_id: str) -> str:
+    """The learner's durable watermark for one robot: the highest Step seq recorded with all before it."""
+    rid = robot_id if robot_id == ANY else _check_id("robot", robot_id)
+    return f"{policy(name)}/durable/{rid}"
 
 
 def robot_of(key: str) -> str | None:
