@@ -21,8 +21,16 @@ import numpy as np
 import torch
 from torch import nn
 
-SPEC_VERSION = 1
-KINDS = ("mlp", "cnn")
+from pvp4real.common.netspec import (  # noqa: F401 - re-exported: the spec's checks live in plain Python
+    DEFAULT_LIMITS,
+    KINDS,
+    SPEC_VERSION,
+    SpecLimits,
+    check_spec,
+    mac_count,
+    param_count,
+    tensor_count,
+)
 
 # The paper's CNN: channels 16-32-64-128 (design §5). Kernels and strides follow the Nature-DQN
 # pattern; one forward+backward at N = 1024 then costs about 1.7 s on the 2-core CPU (design §10).
@@ -118,40 +126,18 @@ class PolicyNet(nn.Module):
         return self.mu(self.features_extractor(x))
 
 
-def _require(ok: bool, message: str) -> None:
-    if not ok:
-        raise ValueError(f"policy spec: {message}")
-
-
-def validate_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
-    """Checks a spec's fields (it may come from the network); returns a plain-dict copy."""
-    _require(isinstance(spec, Mapping), "must be a mapping")
-    spec = json.loads(json.dumps(spec))  # a deep, JSON-only copy: nothing but plain data survives
-    _require(spec.get("version") == SPEC_VERSION, f"version must be {SPEC_VERSION}, got {spec.get('version')!r}")
-    _require(spec.get("kind") in KINDS, f"kind must be one of {KINDS}, got {spec.get('kind')!r}")
-    _require(_positive_ints(spec.get("hidden"), allow_empty=True), "hidden must be a list of positive ints")
-    _require(_positive_ints([spec.get("act_dim")]), "act_dim must be a positive int")
-    shape = spec.get("obs_shape")
-    if spec["kind"] == "cnn":
-        _require(_positive_ints(shape) and len(shape) == 3, "obs_shape of a cnn must be [H, W, C]")
-        cnn = spec.get("cnn")
-        _require(isinstance(cnn, dict), "cnn section missing")
-        for key in ("channels", "kernels", "strides"):
-            _require(_positive_ints(cnn.get(key)), f"cnn.{key} must be a list of positive ints")
-        _require(_positive_ints([cnn.get("features_dim")]), "cnn.features_dim must be a positive int")
-    else:
-        _require(_positive_ints(shape), "obs_shape must be a list of positive ints")
-    return spec
-
-
-def _positive_ints(values: Any, allow_empty: bool = False) -> bool:
-    return (isinstance(values, list) and (allow_empty or len(values) > 0)
-            and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in values))
+def validate_spec(spec: Mapping[str, Any], limits: SpecLimits = DEFAULT_LIMITS) -> dict[str, Any]:
+    """Checks a spec's fields and bounds its size (it may come from the network); returns a plain-dict copy."""
+    return check_spec(spec, limits)
 
 
 def build_policy(spec: Mapping[str, Any]) -> PolicyNet:
-    """The policy module for `spec`, in eval mode, with random initial weights."""
-    return PolicyNet(spec).eval()
+    """The policy module for `spec`, in eval mode, with random initial weights; ValueError if it cannot be built
+    (invalid or over DEFAULT_LIMITS, or torch fails: out of memory), never another exception."""
+    try:  # PolicyNet checks and sizes the spec (validate_spec) before torch allocates anything
+        return PolicyNet(spec).eval()
+    except (RuntimeError, MemoryError, TypeError, OverflowError) as exc:
+        raise ValueError(f"policy spec: torch could not build it ({type(exc).__name__}: {exc})") from None
 
 
 def load_params(module: nn.Module, params: Mapping[str, np.ndarray]) -> None:
@@ -172,4 +158,7 @@ def load_params(module: nn.Module, params: Mapping[str, np.ndarray]) -> None:
         if not np.isfinite(value).all():
             raise ValueError(f"params: {name!r} holds NaN or inf")
         tensors[name] = torch.from_numpy(np.array(value, copy=True))
-    module.load_state_dict(tensors)
+    try:
+        module.load_state_dict(tensors)
+    except RuntimeError as exc:  # all was checked above; a torch error still means "refused", not a crash
+        raise ValueError(f"params: torch refused them ({exc})") from None

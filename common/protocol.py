@@ -3,25 +3,32 @@
 Every message is one msgpack map with a type tag `k`, the protocol version `v`, the sender's
 `robot` id, its monotonic stamp `t` and its per-sender counter `seq`. numpy arrays travel as
 `{dtype, shape, data}` with raw little-endian bytes; a Step's RGB frame travels as JPEG and its
-depth frame as 16-bit PNG (millimetres, rounded to DEPTH_QUANTUM_M), both through OpenCV.
+depth frame as 16-bit PNG (millimetres, rounded to DEPTH_QUANTUM_M), both through OpenCV
+(`common.images`, imported only when a Step is encoded or decoded: this module loads neither cv2 nor torch).
 
 `decode(data, Type)` raises only `DecodeError`, with a readable reason, for anything that is not a
 valid message of that type: size over the type's limit, not msgpack, unknown version, missing,
-unknown or mistyped fields, wrong shapes or dtypes, non-finite numbers. Nothing is unpickled, and
-no array is allocated before its declared size has been checked against the limit.
+unknown or mistyped fields, wrong shapes or dtypes, non-finite numbers. Nothing is unpickled.
+
+Parsing is bounded by the schema, checked before allocation (docs/contracts.md, "Wire limits"): the
+payload by its type's MAX_BYTES; then the map is read field by field, each value with an object budget
+and a nesting depth derived from its field's type (a scalar is one object, an array map 7 plus its
+rank, ...), strings and binaries by their length header, so no payload makes the unpacker build more
+objects than the schema allows, whatever its size. A Weights message is further bounded, before its
+arrays are read, by the parameter count its spec implies (`common.netspec`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import struct
 from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
-import cv2
 import msgpack
 import numpy as np
+
+from pvp4real.common import netspec
 
 PROTOCOL_VERSION = 1
 DEPTH_SCALE_M = 0.001  # one PNG-16 unit of depth, in metres
@@ -29,9 +36,15 @@ DEPTH_SCALE_M = 0.001  # one PNG-16 unit of depth, in metres
 # channel (255 levels over the camera's range), and it keeps the RGB-D Step under 12 KB.
 DEPTH_QUANTUM_M = 0.01
 MAX_IMAGE_SIDE = 512  # frames are resized on the robot; this bounds what a decoder allocates
-MAX_STRING = 256
-MAX_SPEC_NODES = 4096
+MAX_JPEG_BYTES = 1 << 20  # one compressed RGB frame (a 512x512 one of noise at quality 95 is 0.55 MB)
+MAX_PNG_BYTES = 3 << 18  # one compressed depth frame (512x512 of noise: 0.53 MB)
+MAX_STRING = 256  # bytes of UTF-8 of any string, map keys included
+MAX_SPEC_NODES = 512  # msgpack objects of a Weights spec, keys included (the RGB-D spec has 43)
+MAX_SPEC_DEPTH = 4  # nesting of a spec (spec -> cnn -> channels is 2)
 MAX_PARAM_DIMS = 6
+# A Weights message past its spec: the names and array headers of its tensors, beside 4 bytes a parameter.
+WEIGHTS_TENSOR_OVERHEAD = MAX_STRING + 64
+WEIGHTS_FIELDS_OVERHEAD = 4096
 
 
 class DecodeError(ValueError):
@@ -78,7 +91,7 @@ class Message:
 class Step(Message):
     """One actor tick: the newest frame and what was done there (actor → learner)."""
 
-    MAX_BYTES: ClassVar[int] = 1 << 21
+    MAX_BYTES: ClassVar[int] = 1 << 21  # both frames at their limits plus 256 KiB for the rest
 
     episode: str = ""
     index: int = 0
@@ -101,7 +114,7 @@ class Step(Message):
 class Takeover(Message):
     """The person's intent, re-sent at >= 20 Hz while the teleop runs (teleop → actor)."""
 
-    MAX_BYTES: ClassVar[int] = 1024
+    MAX_BYTES: ClassVar[int] = 1024  # every string at MAX_STRING bytes still fits (tests/test_protocol.py)
 
     engaged: bool = False
     a_h: np.ndarray = _array("float32", 2)
@@ -114,7 +127,8 @@ class Takeover(Message):
 class Weights(Message):
     """A versioned policy network: architecture spec, its hash, named float32 arrays (learner → actor)."""
 
-    MAX_BYTES: ClassVar[int] = 1 << 27
+    # the largest spec netspec.DEFAULT_LIMITS allows; each message is then bounded by its own spec's parameters
+    MAX_BYTES: ClassVar[int] = 4 * netspec.DEFAULT_LIMITS.max_params + (1 << 20)
 
     policy: str = ""
     version: int = 0
@@ -127,7 +141,7 @@ class Weights(Message):
 class Status(Message):
     """What the robot is doing, 1-5 Hz (actor → all)."""
 
-    MAX_BYTES: ClassVar[int] = 4096
+    MAX_BYTES: ClassVar[int] = 4096  # every string at MAX_STRING bytes still fits, with room for new fields
 
     mode: str = "agent"
     reason: str = ""
@@ -175,24 +189,13 @@ def encode_array(a: np.ndarray) -> dict[str, Any]:
     return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.tobytes()}
 
 
-def _encode_image(codec: str, img: np.ndarray, jpeg_quality: int) -> bytes:
-    if codec == "jpeg":
-        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-    else:
-        quantum = DEPTH_QUANTUM_M / DEPTH_SCALE_M
-        depth = np.clip(np.nan_to_num(img, nan=0.0) / DEPTH_SCALE_M, 0, 65535)
-        mm = (np.round(depth / quantum) * quantum).clip(0, 65535).astype(np.uint16)
-        ok, buf = cv2.imencode(".png", mm, [cv2.IMWRITE_PNG_COMPRESSION, 3])
-    if not ok:
-        raise ValueError(f"OpenCV could not encode a {codec} image of shape {img.shape}")
-    return buf.tobytes()
-
-
 def _encode_value(spec: Any, value: Any, jpeg_quality: int) -> Any:
     if value is None:
         return None
     if isinstance(spec, Image):
-        return _encode_image(spec.codec, value, jpeg_quality)
+        from pvp4real.common.images import encode_image  # OpenCV only where frames are
+
+        return encode_image(spec.codec, value, jpeg_quality)
     if isinstance(spec, Array):
         return encode_array(np.asarray(value, dtype=spec.dtype))
     if isinstance(value, dict):  # Weights.params
@@ -268,68 +271,28 @@ def decode_array(name: str, value: Any, dtype: str, shape: tuple[int | None, ...
     return array
 
 
-def _image_size(codec: str, data: bytes) -> tuple[int, int]:
-    """(height, width) read from the header, so an image is sized before it is decoded."""
-    if codec == "png16":
-        if len(data) < 26 or data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
-            raise DecodeError("depth: not a PNG image")
-        width, height, bits, colour = struct.unpack(">IIBB", data[16:26])
-        if bits != 16 or colour != 0:
-            raise DecodeError(f"depth: PNG must be 16-bit greyscale, got {bits}-bit colour type {colour}")
-        return height, width
-    return _jpeg_size(data)
-
-
-def _jpeg_size(data: bytes) -> tuple[int, int]:
-    if data[:2] != b"\xff\xd8":
-        raise DecodeError("rgb: not a JPEG image")
-    pos = 2
-    while pos + 9 <= len(data):
-        if data[pos] != 0xFF:
-            raise DecodeError("rgb: corrupt JPEG marker stream")
-        marker = data[pos + 1]
-        length = struct.unpack(">H", data[pos + 2 : pos + 4])[0]
-        if marker in (0xC0, 0xC1, 0xC2):
-            height, width = struct.unpack(">HH", data[pos + 5 : pos + 9])
-            return height, width
-        pos += 2 + length
-    raise DecodeError("rgb: JPEG without a frame header")
-
-
-def _decode_image(name: str, codec: str, data: Any) -> np.ndarray:
-    if not isinstance(data, bytes):
-        raise DecodeError(f"{name}: expected compressed image bytes")
-    height, width = _image_size(codec, data)
-    if not (0 < height <= MAX_IMAGE_SIDE and 0 < width <= MAX_IMAGE_SIDE):
-        raise DecodeError(f"{name}: image of {width}x{height} exceeds {MAX_IMAGE_SIDE} per side")
-    flags = cv2.IMREAD_COLOR if codec == "jpeg" else cv2.IMREAD_UNCHANGED
-    try:
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
-    except cv2.error:
-        img = None
-    want = (np.uint8, 3) if codec == "jpeg" else (np.uint16, 2)
-    if img is None or img.shape[:2] != (height, width) or (img.dtype, img.ndim) != want:
-        raise DecodeError(f"{name}: corrupt {codec} image")
-    if codec == "jpeg":
-        return np.ascontiguousarray(img[..., ::-1])
-    return img.astype(np.float32) * np.float32(DEPTH_SCALE_M)
-
-
-def _check_spec(name: str, value: Any, budget: list[int], depth: int = 0) -> Any:
-    """A JSON-like architecture spec: bounded nesting and size, finite numbers, string keys."""
-    budget[0] -= 1
-    if budget[0] < 0 or depth > 8:
-        raise DecodeError(f"{name}: too large or too deeply nested")
+def _check_spec(name: str, value: Any) -> Any:
+    """A JSON-like architecture spec (size and nesting already bounded by the reader): finite numbers, no bytes."""
     if isinstance(value, dict):
-        return {_check_str(f"{name} key", k): _check_spec(f"{name}.{k}", v, budget, depth + 1)
-                for k, v in value.items()}
+        return {_check_str(f"{name} key", k): _check_spec(f"{name}.{k}", v) for k, v in value.items()}
     if isinstance(value, list):
-        return [_check_spec(f"{name}[{i}]", v, budget, depth + 1) for i, v in enumerate(value)]
+        return [_check_spec(f"{name}[{i}]", v) for i, v in enumerate(value)]
     if isinstance(value, float):
         return _check_float(name, value)
     if value is None or isinstance(value, bool | int):
         return value
     return _check_str(name, value)
+
+
+def _decode_spec(value: Any) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise DecodeError("spec: expected a map")
+    spec = _check_spec("spec", value)
+    try:
+        netspec.check_spec(spec)  # a valid architecture within the limits: its parameter count is known
+    except ValueError as exc:
+        raise DecodeError(f"spec: {exc}") from None
+    return spec
 
 
 def _decode_params(value: Any, limit: int) -> dict[str, np.ndarray]:
@@ -343,6 +306,7 @@ def _decode_params(value: Any, limit: int) -> dict[str, np.ndarray]:
             raise DecodeError(f"params[{key!r}]: expected an array of 1 to {MAX_PARAM_DIMS} dimensions")
         shape = (None,) * ndim
         params[key] = decode_array(f"params[{key!r}]", arr, "float32", shape, limit)
+        limit -= params[key].nbytes
     return params
 
 
@@ -360,46 +324,200 @@ def _decode_field(cls: type[Message], f: dataclasses.Field, value: Any) -> Any:
         if value is None and spec.optional:
             return None
         if isinstance(spec, Image):
-            return _decode_image(f.name, spec.codec, value)
+            from pvp4real.common.images import decode_image  # OpenCV only where frames are
+
+            return decode_image(f.name, spec.codec, value)
         return decode_array(f.name, value, spec.dtype, spec.shape, cls.MAX_BYTES)
     if f.name == "spec":
-        if not isinstance(value, dict):
-            raise DecodeError("spec: expected a map")
-        return _check_spec("spec", value, [MAX_SPEC_NODES])
-    if f.name == "params":
-        return _decode_params(value, cls.MAX_BYTES)
+        return _decode_spec(value)
     return _SCALARS[f.type](f.name, value)
 
 
-def _unpack(data: Any, limit: int) -> dict[str, Any]:
+# ---------------------------------------------------------------------------------------------------
+# The bounded reader
+
+_MAP_TAGS = frozenset([*range(0x80, 0x90), 0xDE, 0xDF])
+_ARRAY_TAGS = frozenset([*range(0x90, 0xA0), 0xDC, 0xDD])
+_EXT_TAGS = frozenset([0xC7, 0xC8, 0xC9, *range(0xD4, 0xD9)])
+_LENGTH_BYTES = {0xD9: ("string", 1), 0xDA: ("string", 2), 0xDB: ("string", 4),
+                 0xC4: ("binary", 1), 0xC5: ("binary", 2), 0xC6: ("binary", 4)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Bound:
+    """What one field's value may be on the wire: msgpack objects in all (keys included), nesting, binary bytes."""
+
+    objects: int
+    depth: int
+    binary: int
+
+
+def field_bound(cls: type[Message], f: dataclasses.Field, tensors: int = 0) -> Bound:
+    """A field's bound, from its type in the schema (`tensors`: the named arrays a Weights spec implies)."""
+    spec = f.metadata.get("spec")
+    if isinstance(spec, Image):
+        return Bound(1, 0, MAX_JPEG_BYTES if spec.codec == "jpeg" else MAX_PNG_BYTES)
+    if isinstance(spec, Array):  # {dtype: str, shape: [d0, ...], data: bin}
+        return Bound(7 + len(spec.shape), 2, cls.MAX_BYTES)
+    if f.name == "spec":
+        return Bound(MAX_SPEC_NODES, MAX_SPEC_DEPTH, 0)
+    if f.name == "params":  # {name: array map} with one entry per tensor of the spec
+        return Bound(1 + tensors * (1 + 7 + MAX_PARAM_DIMS), 3, cls.MAX_BYTES)
+    return Bound(1, 0, 0)
+
+
+class _Reader:
+    """One msgpack payload read object by object: each container's length is checked against the budget
+    left before any of its entries is built, each string and binary's length before it is copied."""
+
+    def __init__(self, data: bytes, max_bin: int) -> None:
+        self.data = data
+        # the unpacker's own limits: a second guard behind the budgets (ext types are no part of the protocol)
+        self._u = msgpack.Unpacker(None, raw=False, use_list=True, max_buffer_size=max(len(data), 1),
+                                   max_str_len=MAX_STRING, max_bin_len=max_bin, max_array_len=MAX_SPEC_NODES,
+                                   max_map_len=MAX_SPEC_NODES, max_ext_len=0)
+        self._u.feed(data)
+
+    def tell(self) -> int:
+        return self._u.tell()
+
+    def map_header(self, name: str, most: int) -> int:
+        if self._tag(name) not in _MAP_TAGS:
+            raise DecodeError(f"{name}: expected a map")
+        n = self._call(name, self._u.read_map_header)
+        if n > most:
+            raise DecodeError(f"{name}: map of {n} entries, at most {most} expected")
+        return n
+
+    def key(self, name: str) -> str:
+        tag = self._tag(name)
+        if not (0xA0 <= tag <= 0xBF or tag in (0xD9, 0xDA, 0xDB)):
+            raise DecodeError(f"{name}: map keys must be strings")
+        return self._scalar(name, tag, 0)
+
+    def value(self, name: str, bound: Bound) -> Any:
+        """One value of at most `bound.objects` objects nested at most `bound.depth` deep."""
+        return self._read(name, [bound.objects], bound.depth, bound.binary)
+
+    def end(self) -> None:
+        if self.tell() != len(self.data):
+            raise DecodeError(f"payload: {len(self.data) - self.tell()} bytes after the message")
+
+    def _read(self, name: str, left: list[int], depth: int, max_bin: int) -> Any:
+        left[0] -= 1
+        if left[0] < 0:
+            raise DecodeError(f"{name}: more msgpack objects than its schema allows")
+        tag = self._tag(name)
+        if tag not in _MAP_TAGS and tag not in _ARRAY_TAGS:
+            return self._scalar(name, tag, max_bin)
+        if depth <= 0:
+            raise DecodeError(f"{name}: nested deeper than its schema allows")
+        is_map = tag in _MAP_TAGS
+        n = self._call(name, self._u.read_map_header if is_map else self._u.read_array_header)
+        if n * (2 if is_map else 1) > left[0]:
+            raise DecodeError(f"{name}: a container of {n} entries exceeds what its schema allows")
+        if not is_map:
+            return [self._read(f"{name}[{i}]", left, depth - 1, max_bin) for i in range(n)]
+        out: dict[str, Any] = {}
+        for _ in range(n):
+            left[0] -= 1
+            key = self.key(name)
+            if key in out:
+                raise DecodeError(f"{name}: duplicate key {key!r}")
+            out[key] = self._read(f"{name}.{key}", left, depth - 1, max_bin)
+        return out
+
+    def _scalar(self, name: str, tag: int, max_bin: int) -> Any:
+        if tag in _EXT_TAGS:
+            raise DecodeError(f"{name}: msgpack extension types are not part of the protocol")
+        kind, n = ("string", tag & 0x1F) if 0xA0 <= tag <= 0xBF else self._length(tag)
+        if kind == "string" and n > MAX_STRING:
+            raise DecodeError(f"{name}: string of {n} bytes exceeds {MAX_STRING}")
+        if kind == "binary" and n > max_bin:
+            raise DecodeError(f"{name}: binary of {n} bytes exceeds {max_bin}")
+        return self._call(name, self._u.unpack)
+
+    def _length(self, tag: int) -> tuple[str, int]:
+        kind, width = _LENGTH_BYTES.get(tag, ("", 0))
+        pos = self.tell() + 1
+        return kind, int.from_bytes(self.data[pos : pos + width], "big")
+
+    def _tag(self, name: str) -> int:
+        pos = self.tell()
+        if pos >= len(self.data):
+            raise DecodeError(f"{name}: payload truncated")
+        return self.data[pos]
+
+    def _call(self, name: str, read: Callable[[], Any]) -> Any:
+        try:
+            return read()
+        except Exception as exc:  # msgpack raises a handful of types for malformed input
+            raise DecodeError(f"{name}: not msgpack ({type(exc).__name__}: {exc})") from None
+
+
+def _payload(data: Any, limit: int) -> bytes:
     if not isinstance(data, bytes | bytearray | memoryview):
         raise DecodeError(f"payload: expected bytes, got {type(data).__name__}")
     if len(data) > limit:
         raise DecodeError(f"payload: {len(data)} bytes exceeds the limit of {limit}")
-    try:
-        obj = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, use_list=True)
-    except Exception as exc:  # msgpack raises a handful of types for malformed input
-        raise DecodeError(f"payload: not a msgpack message ({type(exc).__name__}: {exc})") from None
-    if not isinstance(obj, dict):
-        raise DecodeError(f"payload: expected a map, got {type(obj).__name__}")
+    return bytes(data)
+
+
+def _check_header(cls: type[Message], key: str, value: Any) -> None:
+    if key == "v" and value != PROTOCOL_VERSION:
+        raise DecodeError(f"v: unknown protocol version {value!r} (this side speaks {PROTOCOL_VERSION})")
+    if key == "k" and value != cls.__name__:
+        raise DecodeError(f"k: expected a {cls.__name__} message, got {value!r}")
+
+
+def _params_bound(cls: type[Message], f: dataclasses.Field, obj: dict[str, Any], reader: _Reader) -> Bound:
+    """Before any array of a Weights message is read: its spec must have come, and the bytes left must fit
+    the parameters that spec implies (4 bytes each) plus the tensors' names and headers."""
+    if "spec" not in obj:
+        raise DecodeError("params: must follow spec (the spec bounds them)")
+    params, tensors = netspec.param_count(obj["spec"]), netspec.tensor_count(obj["spec"])
+    most = 4 * params + tensors * WEIGHTS_TENSOR_OVERHEAD + WEIGHTS_FIELDS_OVERHEAD
+    left = len(reader.data) - reader.tell()
+    if left > most:
+        raise DecodeError(f"params: {left} bytes for a spec of {params} parameters in {tensors} arrays "
+                          f"(at most {most})")
+    return dataclasses.replace(field_bound(cls, f, tensors), binary=4 * params)
+
+
+def _read_fields(cls: type[Message], reader: _Reader) -> dict[str, Any]:
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    # More entries than fields: a key repeats or is unknown, and that ends the read at once (so the
+    # first entries, "k" among them, still say when it is another type of message).
+    n = reader.map_header("payload", MAX_SPEC_NODES)
+    obj: dict[str, Any] = {}
+    header: dict[str, Any] = {}
+    for _ in range(n):
+        key = reader.key("payload")
+        if key in obj or key in header:
+            raise DecodeError(f"{key}: duplicate field")
+        if key in ("k", "v"):
+            header[key] = reader.value(key, Bound(1, 0, 0))
+            _check_header(cls, key, header[key])
+            continue
+        f = fields.get(key)
+        if f is None:
+            raise DecodeError(f"{key}: unknown field of {cls.__name__}")
+        bound = _params_bound(cls, f, obj, reader) if key == "params" else field_bound(cls, f)
+        value = reader.value(key, bound)
+        obj[key] = _decode_params(value, bound.binary) if key == "params" else _decode_field(cls, f, value)
+    reader.end()
+    for key in ("v", "k"):
+        _check_header(cls, key, header.get(key))
+    missing = [name for name in fields if name not in obj]
+    if missing:
+        raise DecodeError(f"{missing[0]}: missing field of {cls.__name__}")
     return obj
 
 
 def decode(data: Any, cls: type[M]) -> M:
     """Bytes → a validated message of type `cls`, or `DecodeError` saying why not."""
-    obj = _unpack(data, cls.MAX_BYTES)
-    if obj.get("v") != PROTOCOL_VERSION:
-        raise DecodeError(f"v: unknown protocol version {obj.get('v')!r} (this side speaks {PROTOCOL_VERSION})")
-    if obj.get("k") != cls.__name__:
-        raise DecodeError(f"k: expected a {cls.__name__} message, got {obj.get('k')!r}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(obj) - set(fields) - {"k", "v"}, key=str)
-    if unknown:
-        raise DecodeError(f"{unknown[0]}: unknown field of {cls.__name__}")
-    missing = [name for name in fields if name not in obj]
-    if missing:
-        raise DecodeError(f"{missing[0]}: missing field of {cls.__name__}")
-    msg = cls(**{name: _decode_field(cls, f, obj[name]) for name, f in fields.items()})
+    obj = _read_fields(cls, _Reader(_payload(data, cls.MAX_BYTES), cls.MAX_BYTES))
+    msg = cls(**obj)
     _check_semantics(msg)
     return msg
 

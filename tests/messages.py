@@ -5,6 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from pvp4real.common import protocol as p
+from pvp4real.common.policy_net import mlp_spec, spec_hash
+
+SMALL_SPEC = mlp_spec(25, hidden=(8,))  # a valid box-task spec, small enough for thousands of fuzz examples
 
 
 def corridor_frame(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -32,10 +35,11 @@ def examples() -> dict[str, p.Message]:
         "Takeover": p.Takeover(robot="r0", t=3.0, seq=77, engaged=True, a_h=np.array([0.5, -1.0], np.float32),
                                device="gamepad:0", estop=False),
         "Weights": p.Weights(robot="learner", t=2.0, seq=3, policy="default", version=12,
-                             spec={"kind": "mlp", "obs_shape": [25], "hidden": [256, 256], "scale": 1.5},
-                             spec_hash="0123abcd",
-                             params={"0.weight": rng.standard_normal((8, 25)).astype(np.float32),
-                                     "0.bias": rng.standard_normal(8).astype(np.float32)}),
+                             spec=SMALL_SPEC, spec_hash=spec_hash(SMALL_SPEC),
+                             params={"mu.0.weight": rng.standard_normal((8, 25)).astype(np.float32),
+                                     "mu.0.bias": rng.standard_normal(8).astype(np.float32),
+                                     "mu.2.weight": rng.standard_normal((2, 8)).astype(np.float32),
+                                     "mu.2.bias": rng.standard_normal(2).astype(np.float32)}),
         "Status": p.Status(robot="r0", t=5.0, seq=10, mode="human", reason="takeover", weights_version=3,
                            takeover_rate=0.25, tick_hz=5.0, tick_p99_ms=1.5, steps=100, episode="e", spooled=2),
         "SimState": p.SimState(robot="r0", t=1.0, seq=2, task="nav", episode="e", index=3,

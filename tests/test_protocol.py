@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import zlib
 
 import msgpack
 import numpy as np
@@ -102,7 +103,7 @@ def test_oversized_payload_is_refused_before_parsing() -> None:
 
 def test_huge_declared_array_is_refused_without_allocating() -> None:
     obj = msgpack.unpackb(p.encode(examples()["Weights"]))
-    obj["params"]["0.weight"]["shape"] = [2**31, 2**31]
+    obj["params"]["mu.0.weight"]["shape"] = [2**31, 2**31]
     with pytest.raises(p.DecodeError, match="exceeds the limit"):
         p.decode(msgpack.packb(obj), p.Weights)
 
@@ -111,6 +112,7 @@ def test_image_claiming_huge_dimensions_is_refused_before_decoding() -> None:
     obj = msgpack.unpackb(p.encode(examples()["Step"]))
     png = bytearray(obj["depth"])
     png[16:24] = (60000).to_bytes(4, "big") * 2
+    png[29:33] = zlib.crc32(png[12:29]).to_bytes(4, "big")  # a well-formed chunk: only its size is wrong
     obj["depth"] = bytes(png)
     with pytest.raises(p.DecodeError, match="exceeds 512 per side"):
         p.decode(msgpack.packb(obj), p.Step)
