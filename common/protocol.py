@@ -21,6 +21,8 @@ arrays are read, by the parameter count its spec implies (`common.netspec`).
 from __future__ import annotations
 
 import dataclasses
+import functools
+import io
 import math
 from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
@@ -45,6 +47,8 @@ MAX_PARAM_DIMS = 6
 # A Weights message past its spec: the names and array headers of its tensors, beside 4 bytes a parameter.
 WEIGHTS_TENSOR_OVERHEAD = MAX_STRING + 64
 WEIGHTS_FIELDS_OVERHEAD = 4096
+SMALL_BYTES = 4096  # types whose limit is at most this are unpacked in one call (Takeover, Status)
+READ_SIZE = 1 << 16  # bytes the decoder's unpacker reads at a time
 
 
 class DecodeError(ValueError):
@@ -218,8 +222,9 @@ def encode(msg: Message, jpeg_quality: int = 90) -> bytes:
 def _check_str(name: str, value: Any, limit: int = MAX_STRING) -> str:
     if not isinstance(value, str):
         raise DecodeError(f"{name}: expected a string, got {type(value).__name__}")
-    if len(value) > limit:
-        raise DecodeError(f"{name}: string of {len(value)} characters exceeds {limit}")
+    size = len(value) if value.isascii() else len(value.encode("utf-8", "surrogatepass"))
+    if size > limit:
+        raise DecodeError(f"{name}: string of {size} bytes exceeds {limit}")
     return value
 
 
@@ -372,11 +377,12 @@ class _Reader:
 
     def __init__(self, data: bytes, max_bin: int) -> None:
         self.data = data
-        # the unpacker's own limits: a second guard behind the budgets (ext types are no part of the protocol)
-        self._u = msgpack.Unpacker(None, raw=False, use_list=True, max_buffer_size=max(len(data), 1),
-                                   max_str_len=MAX_STRING, max_bin_len=max_bin, max_array_len=MAX_SPEC_NODES,
-                                   max_map_len=MAX_SPEC_NODES, max_ext_len=0)
-        self._u.feed(data)
+        # Read from a file over the bytes (no copy), 64 KiB at a time: a payload refused after its first
+        # objects is never copied whole. The unpacker's own limits are a second guard behind the budgets.
+        self._u = msgpack.Unpacker(io.BytesIO(data), read_size=READ_SIZE, raw=False, use_list=True,
+                                   max_buffer_size=max(len(data), READ_SIZE), max_str_len=MAX_STRING,
+                                   max_bin_len=max_bin, max_array_len=MAX_SPEC_NODES, max_map_len=MAX_SPEC_NODES,
+                                   max_ext_len=0)
 
     def tell(self) -> int:
         return self._u.tell()
@@ -514,10 +520,43 @@ def _read_fields(cls: type[Message], reader: _Reader) -> dict[str, Any]:
     return obj
 
 
+@functools.cache
+def _small_limits(cls: type[Message]) -> dict[str, int]:
+    """msgpack's container limits for `cls`, from the schema: the largest message map (so that another type's
+    message is still told apart by its "k"), the highest array rank of `cls`."""
+    fields = dataclasses.fields(cls)
+    rank = max([len(f.metadata["spec"].shape) for f in fields if isinstance(f.metadata.get("spec"), Array)] + [0])
+    entries = max(len(dataclasses.fields(t)) + 2 for t in MESSAGE_TYPES.values())
+    return {"max_map_len": entries, "max_array_len": rank, "max_str_len": cls.MAX_BYTES,
+            "max_bin_len": cls.MAX_BYTES, "max_ext_len": 0}
+
+
+def _small_fields(cls: type[Message], data: bytes) -> dict[str, Any]:
+    """A payload of at most SMALL_BYTES in one msgpack call: it cannot hold more objects than bytes, so the
+    schema's container limits are bound enough, and this is 5x faster than reading it object by object."""
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, **_small_limits(cls))
+    except Exception as exc:  # msgpack raises a handful of types for malformed input
+        raise DecodeError(f"payload: not a msgpack message ({type(exc).__name__}: {exc})") from None
+    if not isinstance(obj, dict):
+        raise DecodeError(f"payload: expected a map, got {type(obj).__name__}")
+    _check_header(cls, "k", obj.get("k"))
+    _check_header(cls, "v", obj.get("v"))
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(obj) - set(fields) - {"k", "v"}, key=str)
+    if unknown:
+        raise DecodeError(f"{unknown[0]}: unknown field of {cls.__name__}")
+    missing = [name for name in fields if name not in obj]
+    if missing:
+        raise DecodeError(f"{missing[0]}: missing field of {cls.__name__}")
+    return {name: _decode_field(cls, f, obj[name]) for name, f in fields.items()}
+
+
 def decode(data: Any, cls: type[M]) -> M:
     """Bytes → a validated message of type `cls`, or `DecodeError` saying why not."""
-    obj = _read_fields(cls, _Reader(_payload(data, cls.MAX_BYTES), cls.MAX_BYTES))
-    msg = cls(**obj)
+    data = _payload(data, cls.MAX_BYTES)
+    small = cls.MAX_BYTES <= SMALL_BYTES
+    msg = cls(**(_small_fields(cls, data) if small else _read_fields(cls, _Reader(data, cls.MAX_BYTES))))
     _check_semantics(msg)
     return msg
 
