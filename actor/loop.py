@@ -278,13 +278,18 @@ class Actor:
     def _weights_loop(self) -> None:
         learner_was_alive = False
         while not self._stop.is_set():
-            alive = bool(self.learner_watch.alive())
-            if alive and not learner_was_alive:
-                self._query_weights()  # a learner (re)appeared: ask for its newest weights
-            learner_was_alive = alive
-            data = self.weights_box.take(0.1)
-            if data is not None:
-                self._take_weights(data)
+            try:
+                alive = bool(self.learner_watch.alive())
+                if alive and not learner_was_alive:
+                    self._query_weights()  # a learner (re)appeared: ask for its newest weights
+                learner_was_alive = alive
+                data = self.weights_box.take(0.1)
+                if data is not None:
+                    self._take_weights(data)
+            except Exception as exc:  # never a dead weights thread: the robot would drive on old weights for good
+                log.exception("weights thread: unexpected error (counted; the thread goes on)")
+                self.bad.add("weights-thread", f"{type(exc).__name__}: {exc}")
+                time.sleep(0.1)  # an error that repeats every pass does not spin the CPU
 
     def _query_weights(self) -> None:
         try:
@@ -300,11 +305,13 @@ class Actor:
             msg = decode(data, Weights)
         except DecodeError as exc:
             self.bad.add("weights", exc)
+            self.policy.note_bad(str(exc))
+            self.policy.stats.last_reason = ""  # logged (rate-limited) by `bad` already
             return
         if self.policy.offer(msg, live):
             log.info("weights v%d in use", msg.version)
         elif self.policy.stats.last_reason:
-            log.warning("weights v%d rejected: %s", msg.version, self.policy.stats.last_reason)
+            log.warning("%s", self.policy.stats.last_reason)
             self.policy.stats.last_reason = ""
 
     # ------------------------------------------------------------------ report
@@ -322,6 +329,7 @@ class Actor:
             "takeovers_received": self.takeover_box.received, "weights_received": self.weights_box.received,
             "weights_version": self.policy.version, "weights_accepted": weights.accepted,
             "weights_rejected": weights.rejected, "weights_latency_ms": list(weights.latencies_ms),
+            "weights_refused": self.policy.weights_refused, "weights_versions": list(weights.versions),
             "nan_actions": arbiter.nan_actions, "stops": arbiter.stops,
             "engages": arbiter.engages, "engage_latency_ms": list(arbiter.engage_latency_ms),
             "jitter_ms": list(self.stats.jitter_ms), "tick_ms": list(self.stats.tick_ms),

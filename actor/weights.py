@@ -4,6 +4,11 @@ Received `Weights` are verified off the control thread — the hash matches the 
 architecture for this task's observation, every array has the right name, shape and dtype and is finite
 — and only then swapped in, under the lock the tick holds while it infers, so a tick always runs one
 version from start to end. A rejected message leaves the previous weights in use.
+
+Versions only go up: a message whose version is lower than the one in use (replayed, or from a learner
+that restarted without its epoch) is refused and counted (`stats.refused`); the same version again is a
+duplicate (a query reply racing the live stream), ignored. Every refusal or rejection is counted in
+`weights_refused` and described by `warning()` for a while, for the Status a person sees.
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ def initial_spec(task: str) -> dict[str, Any]:
 
 def verified_module(msg: Weights, task: str, locked_hash: str | None,
                     spare: torch.nn.Module | None = None) -> torch.nn.Module:
-    """The policy module of `msg`, or ValueError saying why the message is refused.
+    """The policy module of `msg`, or ValueError saying why the message is refused (torch errors included).
 
     `spare`: a module of the locked architecture not in use, filled instead of building (and randomly
     initialising) a new one, which keeps the weights thread's hold on the GIL short."""
@@ -49,11 +54,18 @@ def verified_module(msg: Weights, task: str, locked_hash: str | None,
     return module
 
 
+WARNING_HOLD_S = 60.0  # a refusal stays in `warning()` this long after the last one
+
+
 @dataclass
 class WeightsStats:
     accepted: int = 0
-    rejected: int = 0
-    last_reason: str = ""
+    rejected: int = 0  # invalid: hash, architecture, arrays, undecodable (see `note_bad`)
+    refused: int = 0  # valid but not newer than the version in use
+    duplicates: int = 0  # the version in use again (ignored, not counted as refused)
+    last_reason: str = ""  # the last refusal or rejection not yet logged (the weights thread clears it)
+    last_refusal: str = ""  # the last refusal or rejection, for Status.warning
+    last_refusal_t: float = -1e9  # its time.monotonic()
     latencies_ms: collections.deque = field(default_factory=history)  # publisher's stamp → swapped in (same host only)
     versions: collections.deque = field(default_factory=history)  # every version swapped in, in order
 
@@ -78,17 +90,35 @@ class PolicyHolder:
             version = self.version
         return out[0].numpy().astype(np.float32), version
 
+    @property
+    def weights_refused(self) -> int:
+        """Weights refused so far, for Status.weights_refused: older versions, invalid ones, undecodable ones."""
+        return self.stats.refused + self.stats.rejected
+
+    def warning(self, now: float | None = None) -> str:
+        """The last refusal (for Status.warning) if it is under WARNING_HOLD_S old, else ""."""
+        now = time.monotonic() if now is None else now
+        return self.stats.last_refusal if now - self.stats.last_refusal_t < WARNING_HOLD_S else ""
+
+    def note_bad(self, reason: str) -> None:
+        """Counts a Weights payload refused before it became a message (DecodeError) as a rejection."""
+        self._refuse("rejected", f"undecodable weights: {reason}")
+
     def offer(self, msg: Weights, live: bool = True) -> bool:
         """Verifies and swaps in `msg`; False (previous weights kept) with `stats.last_reason` if refused.
 
         `live`: it came on the weights stream just now (its stamp then dates the publication), not from a query."""
-        if msg.version == self.version and msg.spec_hash == self.locked_hash:
-            return False  # the same version again (a late-joiner query racing the live stream)
+        if msg.version == self.version:
+            self.stats.duplicates += 1  # the same version again (a late-joiner query racing the live stream)
+            return False
+        if msg.version < self.version:
+            self._refuse("refused", f"weights v{msg.version} refused: v{msg.version} is not newer than "
+                                    f"v{self.version} in use")
+            return False
         try:
             module = verified_module(msg, self.task, self.locked_hash, self._spare)
-        except ValueError as exc:
-            self.stats.rejected += 1
-            self.stats.last_reason = str(exc)
+        except Exception as exc:  # ValueError from the checks, anything torch raises: a refusal, never a crash
+            self._refuse("rejected", f"weights v{msg.version} rejected: {exc}")
             return False
         with self.lock:
             previous = self._module
@@ -100,3 +130,8 @@ class PolicyHolder:
         if live:
             self.stats.latencies_ms.append((time.monotonic() - msg.t) * 1000.0)
         return True
+
+    def _refuse(self, counter: str, reason: str) -> None:
+        setattr(self.stats, counter, getattr(self.stats, counter) + 1)
+        self.stats.last_reason = self.stats.last_refusal = reason[:200]
+        self.stats.last_refusal_t = time.monotonic()

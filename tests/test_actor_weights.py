@@ -53,3 +53,34 @@ def test_a_query_reply_is_not_timed_as_a_publication() -> None:
     holder = PolicyHolder("follow")
     assert holder.offer(weights(1), live=False)
     assert not holder.stats.latencies_ms and holder.version == 1
+
+
+def test_versions_only_go_up_older_refused_and_counted_same_ignored() -> None:
+    holder = PolicyHolder("follow")
+    assert holder.offer(weights(5, scale=0.5, seed=1))
+    obs = np.full(25, 0.5, np.float32)
+    in_use, _ = holder.act(obs)
+    assert not holder.offer(weights(3, scale=0.5, seed=2))  # replayed / from a learner that lost its epoch
+    assert holder.stats.refused == 1 and holder.weights_refused == 1
+    assert holder.warning() == "weights v3 refused: v3 is not newer than v5 in use"
+    assert not holder.offer(weights(5, scale=0.5, seed=3))  # the version in use again: never re-installed
+    assert holder.stats.duplicates == 1 and holder.weights_refused == 1
+    np.testing.assert_array_equal(holder.act(obs)[0], in_use)
+    assert holder.act(obs)[1] == 5
+    assert holder.offer(weights(6, scale=0.5, seed=4))
+    assert holder.act(obs)[1] == 6 and list(holder.stats.versions) == [5, 6]
+    assert holder.warning(now=time.monotonic() + 61.0) == ""  # the warning fades once refusals stop
+
+
+def test_any_exception_while_verifying_is_a_counted_rejection_not_a_crash() -> None:
+    holder = PolicyHolder("follow")
+    broken = weights(1)
+    broken.params = None  # type: ignore[assignment] - what no decoder would pass: load_params raises TypeError
+    assert not holder.offer(broken)
+    over = weights(2)
+    over.spec = policy_net.mlp_spec(25, hidden=(4096, 4096, 4096))  # 33.6 M parameters: refused before building
+    over.spec_hash = policy_net.spec_hash(over.spec)
+    assert not holder.offer(over)
+    assert "parameters exceed" in holder.warning()
+    holder.note_bad("payload: not a msgpack message")
+    assert holder.stats.rejected == 3 and holder.weights_refused == 3 and holder.version == -1

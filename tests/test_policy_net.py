@@ -111,3 +111,57 @@ def test_policy_net_does_not_load_stable_baselines3_and_learner_package_is_cheap
     subprocess.run([sys.executable, "-c", code], check=True)
     cheap = "import sys, pvp4real.learner; assert 'torch' not in sys.modules, 'learner package pulled in torch'"
     subprocess.run([sys.executable, "-c", cheap], check=True)
+
+
+@pytest.mark.parametrize("spec", [
+    pn.mlp_spec(25), pn.mlp_spec(25, hidden=()), pn.mlp_spec(7, act_dim=3, hidden=(5, 9, 2)), pn.cnn_spec(),
+    pn.cnn_spec((64, 48, 4), hidden=(32,), channels=(8, 16), kernels=(5, 3), strides=(2, 2), features_dim=64),
+])
+def test_param_count_from_the_spec_equals_the_built_network(spec: dict) -> None:
+    net = pn.build_policy(spec)
+    assert pn.param_count(spec) == sum(p.numel() for p in net.parameters())
+    assert pn.tensor_count(spec) == len(net.state_dict())
+
+
+@pytest.mark.parametrize(("bad", "reason"), [
+    ({"hidden": [20_000, 20_000]}, "hidden must be"),
+    ({"hidden": [4096] * 4}, "parameters exceed"),
+    ({"hidden": [64] * 9}, "hidden must be at most 8"),
+    ({"obs_shape": [10**6]}, "obs_shape must be"),
+    ({"obs_shape": [1024, 1024, 3]}, "obs_shape must be"),
+    ({"act_dim": 10**9}, "act_dim must be"),
+    ({"hidden": [2**63]}, "hidden must be"),
+    ({"hidden": [True]}, "hidden must be"),
+])
+def test_check_spec_bounds_the_network_before_anything_is_built(bad: dict, reason: str) -> None:
+    spec = {**pn.mlp_spec(1000), **bad}
+    with pytest.raises(ValueError, match=reason):
+        pn.check_spec(spec)
+    with pytest.raises(ValueError, match=reason):
+        pn.build_policy(spec)
+
+
+@pytest.mark.parametrize(("cnn", "reason"), [
+    ({"channels": [256] * 4, "kernels": [1] * 4, "strides": [1] * 4, "features_dim": 1}, "multiply-adds"),
+    ({"channels": [16], "kernels": [100], "strides": [4]}, "kernels must be"),
+    ({"channels": [16], "kernels": [8], "strides": [4], "features_dim": 10**7}, "features_dim"),
+    ({"channels": [16, 32], "kernels": [8], "strides": [4, 2]}, "of one length"),
+])
+def test_check_spec_bounds_the_cnn(cnn: dict, reason: str) -> None:
+    spec = pn.cnn_spec()
+    spec["cnn"] = {**spec["cnn"], **cnn}
+    with pytest.raises(ValueError, match=reason):
+        pn.build_policy(spec)
+
+
+def test_a_hostile_spec_allocates_nothing() -> None:
+    """hidden [20000, 20000] on 1000 inputs was a 1.6 GB network built before any check: now refused first."""
+    code = ("import resource, torch\nfrom pvp4real.common import policy_net as pn\n"
+            "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+            "for hidden in ([4096, 4096, 4096], [20000, 20000], [2**40]):\n"
+            "    try:\n        pn.build_policy(pn.mlp_spec(1000, hidden=hidden))\n"
+            "    except ValueError:\n        pass\n    else:\n        raise SystemExit('built')\n"
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before)")
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, timeout=120)
+    assert int(out.stdout.split()[-1]) < 20_000, out.stdout  # KiB: nothing near the 1.6 GB it would have taken
+
