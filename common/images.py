@@ -103,6 +103,8 @@ def jpeg_size(data: bytes) -> tuple[int, int]:
 
 def _jpeg_marker(data: bytes, pos: int) -> tuple[int, int]:
     """(marker code, position after it): a marker is 0xFF, any number of 0xFF fill bytes, then its code."""
+    if pos >= len(data):
+        raise DecodeError("rgb: JPEG truncated before its first scan")
     fill = _FILL.match(data, pos)
     if fill is None:
         raise DecodeError(f"rgb: corrupt JPEG marker stream at byte {pos}")
@@ -159,7 +161,7 @@ def png_size(data: bytes) -> tuple[int, int]:
         elif kind == b"IEND":
             if pos != len(data):
                 raise DecodeError("depth: PNG has data after IEND")
-            _check_idat(b"".join(idat), *size)
+            _check_idat(idat, *size)
             return size
         else:
             _check_other_chunk(kind)
@@ -167,7 +169,7 @@ def png_size(data: bytes) -> tuple[int, int]:
     raise DecodeError(f"depth: PNG with more than {MAX_PNG_CHUNKS} chunks")
 
 
-def _png_chunk(data: bytes, pos: int) -> tuple[bytes, bytes, int]:
+def _png_chunk(data: bytes, pos: int) -> tuple[bytes, memoryview, int]:
     """(type, body, position of the next chunk) of the chunk at `pos`, its CRC checked."""
     if pos + 12 > len(data):
         raise DecodeError("depth: PNG truncated (no IEND chunk)")
@@ -175,13 +177,13 @@ def _png_chunk(data: bytes, pos: int) -> tuple[bytes, bytes, int]:
     end = pos + 8 + length
     if length > 0x7FFFFFFF or end + 4 > len(data):
         raise DecodeError(f"depth: PNG chunk {kind!r} of {length} bytes overruns the data")
-    body = data[pos + 8 : end]
+    body = memoryview(data)[pos + 8 : end]  # a view: the image data is never copied here
     if zlib.crc32(body, zlib.crc32(kind)) != int.from_bytes(data[end : end + 4], "big"):
         raise DecodeError(f"depth: PNG chunk {kind!r} fails its CRC")
     return kind, body, end + 4
 
 
-def _png_header(body: bytes) -> tuple[int, int]:
+def _png_header(body: memoryview) -> tuple[int, int]:
     if len(body) != 13:
         raise DecodeError("depth: PNG IHDR must be 13 bytes")
     width, height, bits, colour, compression, filtering, interlace = struct.unpack(">IIBBBBB", body)
@@ -203,13 +205,16 @@ def _check_other_chunk(kind: bytes) -> None:
         raise DecodeError(f"depth: PNG chunk {kind!r} (compressed) is not allowed")
 
 
-def _check_idat(stream: bytes, height: int, width: int) -> None:
+def _check_idat(parts: list[memoryview], height: int, width: int) -> None:
     """The zlib stream must inflate to exactly the filtered image (a filter byte and 2 bytes a pixel per row):
     inflating at most one byte more than that bounds the work whatever the stream claims."""
     raw = height * (1 + 2 * width)
-    inflater = zlib.decompressobj()
+    inflater, got = zlib.decompressobj(), 0
     try:
-        got = len(inflater.decompress(stream, raw + 1))
+        for part in parts:
+            got += len(inflater.decompress(part, raw + 1 - got))
+            if got > raw or inflater.unconsumed_tail:
+                break
     except zlib.error as exc:
         raise DecodeError(f"depth: PNG image data is not a zlib stream ({exc})") from None
     if got != raw or not inflater.eof or inflater.unused_data or inflater.unconsumed_tail:

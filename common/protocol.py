@@ -38,7 +38,7 @@ DEPTH_SCALE_M = 0.001  # one PNG-16 unit of depth, in metres
 # channel (255 levels over the camera's range), and it keeps the RGB-D Step under 12 KB.
 DEPTH_QUANTUM_M = 0.01
 MAX_IMAGE_SIDE = 512  # frames are resized on the robot; this bounds what a decoder allocates
-MAX_JPEG_BYTES = 1 << 20  # one compressed RGB frame (a 512x512 one of noise at quality 95 is 0.55 MB)
+MAX_JPEG_BYTES = 1 << 20  # one compressed RGB frame (512x512 of noise at quality 100: 0.52 MB)
 MAX_PNG_BYTES = 3 << 18  # one compressed depth frame (512x512 of noise: 0.53 MB)
 MAX_STRING = 256  # bytes of UTF-8 of any string, map keys included
 MAX_SPEC_NODES = 512  # msgpack objects of a Weights spec, keys included (the RGB-D spec has 43)

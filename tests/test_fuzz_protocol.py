@@ -1,8 +1,10 @@
 """Fuzzing the decoder: whatever arrives, it returns a valid message or raises DecodeError.
 
 Each message type gets >= 2,000 examples: random bytes, and valid messages with fields removed,
-retyped, resized, NaN/inf injected, huge lengths, truncated or bit-flipped. Allocation is measured
-with tracemalloc and must stay proportional to the input, never to what the input claims.
+retyped, resized, NaN/inf injected, huge lengths, truncated or bit-flipped, or with a field replaced by a
+container bomb, deep nesting or a map of many keys. Allocation is measured with tracemalloc and must
+stay proportional to the input, never to what the input claims. The hostile payloads at each key's
+limit (common/hostile.py: up to 33 MB) are refused with a peak allocation under 4 MB.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from pvp4real.common import hostile
 from pvp4real.common import protocol as p
 from tests.messages import examples
 
@@ -92,8 +95,27 @@ def damaged(draw: st.DrawFn, name: str) -> bytes:
     return draw(st.binary(min_size=1, max_size=8)) + bytes(data)
 
 
+BOMB_UNITS = {"bomb": (b"\x90", b"\xdd"), "nest": (b"\x91", b""), "keys": (b"\xa1a\xc0", b"\xdf")}
+
+
+@st.composite
+def bombed(draw: st.DrawFn, name: str) -> bytes:
+    """A valid message with one field (at its place in the map) replaced by a container bomb, deep nesting
+    or a map of many keys, of up to min(the type's limit, 256 KB)."""
+    obj = msgpack.unpackb(BASES[name], raw=False)
+    key = draw(st.sampled_from(sorted(obj)))
+    what = draw(st.sampled_from(sorted(BOMB_UNITS)))
+    unit, header = BOMB_UNITS[what]
+    size = draw(st.integers(1, min(TYPES[name].MAX_BYTES, 1 << 18) // len(unit)))
+    bomb = (unit * size + b"\x90") if what == "nest" else header + size.to_bytes(4, "big") + unit * size
+    before, after = {k: v for k, v in obj.items() if k < key}, {k: v for k, v in obj.items() if k > key}
+    head = b"\xdf" + len(obj).to_bytes(4, "big")
+    pack = lambda d: b"".join(msgpack.packb(k) + msgpack.packb(v, use_bin_type=True) for k, v in d.items())  # noqa: E731
+    return head + pack(before) + msgpack.packb(key) + bomb + pack(after)
+
+
 def payloads(name: str) -> st.SearchStrategy[bytes]:
-    return st.one_of(st.binary(max_size=512), mutated(name), damaged(name))
+    return st.one_of(st.binary(max_size=512), mutated(name), damaged(name), bombed(name))
 
 
 def decode_within_budget(data: bytes, cls: type[p.Message]) -> None:
@@ -142,3 +164,22 @@ def test_box_step_fuzz() -> None:
         decode_within_budget(data, p.Step)
 
     run()
+
+
+@pytest.mark.parametrize("name", sorted(hostile.payloads()))
+def test_hostile_payloads_at_each_keys_limit_are_refused_without_building_them(name: str) -> None:
+    cls, data = HOSTILE[name]
+    assert len(data) <= cls.MAX_BYTES
+    tracemalloc.start()
+    try:
+        with pytest.raises(p.DecodeError):
+            p.decode(data, cls)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    # proportional to what arrived, and never 4 MB: the 33 MB Weights bombs are not even copied whole
+    # (an unbounded unpack of them built tens of millions of objects: gigabytes, seconds)
+    assert peak <= min(4 * len(data) + 200_000, 4 << 20), (name, peak, len(data))
+
+
+HOSTILE = hostile.payloads()
