@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 import zlib
 
 import msgpack
@@ -123,3 +125,65 @@ def test_rgb_without_depth_is_refused() -> None:
     obj["depth"] = None
     with pytest.raises(p.DecodeError, match="both frames"):
         p.decode(msgpack.packb(obj), p.Step)
+
+
+LIGHT = """
+import sys
+import numpy as np
+from pvp4real.common.protocol import decode, encode, Status, Takeover
+for msg in (Takeover(engaged=True, a_h=np.zeros(2, np.float32), teleop="t"), Status(mode="human")):
+    assert decode(encode(msg), type(msg)).seq == 0
+print("HEAVY", sorted(m for m in sys.modules if m.split(".")[0] in ("cv2", "torch")))
+"""
+
+
+def test_decoding_takeovers_loads_neither_opencv_nor_torch() -> None:
+    """The guard process decodes Takeovers: it must stay light (the image codec is imported by Steps only)."""
+    out = subprocess.run([sys.executable, "-c", LIGHT], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "HEAVY []", out.stdout + out.stderr
+
+
+@pytest.mark.parametrize("cls", [p.Takeover, p.Status])
+def test_the_largest_valid_small_message_fits_its_limit(cls: type[p.Message]) -> None:
+    """Every string at MAX_STRING bytes of 4-byte characters, every number at its widest encoding."""
+    big = "\U0001f600" * (p.MAX_STRING // 4)
+    values = {"str": big, "int": -(2**63), "float": 1e300, "bool": True}
+    fields = {f.name: values[f.type] for f in dataclasses.fields(cls) if f.type in values}
+    if cls is p.Status:
+        fields["mode"] = "stopped"
+    msg = cls(**fields, **({"a_h": np.array([1.0, -1.0], np.float32)} if cls is p.Takeover else {}))
+    data = p.encode(msg)
+    assert len(data) <= cls.MAX_BYTES, (len(data), cls.MAX_BYTES)
+    assert p.decode(data, cls).robot == big
+
+
+def test_weights_params_before_their_spec_are_refused() -> None:
+    obj = msgpack.unpackb(p.encode(examples()["Weights"]))
+    reordered = {k: obj[k] for k in obj if k != "spec"} | {"spec": obj["spec"]}
+    with pytest.raises(p.DecodeError, match="params: must follow spec"):
+        p.decode(msgpack.packb(reordered), p.Weights)
+
+
+def test_weights_bigger_than_their_spec_implies_are_refused_before_reading_arrays() -> None:
+    msg = examples()["Weights"]
+    msg.params["mu.0.weight"] = np.zeros((8, 25 * 400), np.float32)  # 320 KB for a spec of 226 parameters
+    with pytest.raises(p.DecodeError, match=r"params: \d+ bytes for a spec of 226 parameters in 4 arrays"):
+        p.decode(p.encode(msg), p.Weights)
+
+
+def test_weights_with_a_spec_over_the_limits_are_refused_at_decode() -> None:
+    msg = examples()["Weights"]
+    msg.spec = {**msg.spec, "hidden": [4096, 4096, 4096]}
+    with pytest.raises(p.DecodeError, match=r"spec: policy spec: \d+ parameters exceed"):
+        p.decode(p.encode(msg), p.Weights)
+
+
+def test_duplicate_keys_and_trailing_bytes_are_refused() -> None:
+    data = p.encode(examples()["StepBox"])
+    with pytest.raises(p.DecodeError, match="bytes after the message"):
+        p.decode(data + b"\xc0", p.Step)
+    obj = msgpack.unpackb(data)
+    body = b"".join(msgpack.packb(k) + msgpack.packb(v) for k, v in obj.items())
+    dup = b"\xdf" + (len(obj) + 1).to_bytes(4, "big") + body + msgpack.packb("robot") + msgpack.packb("x")
+    with pytest.raises(p.DecodeError, match="robot: duplicate field"):
+        p.decode(dup, p.Step)
