@@ -84,3 +84,45 @@ def test_any_exception_while_verifying_is_a_counted_rejection_not_a_crash() -> N
     assert "parameters exceed" in holder.warning()
     holder.note_bad("payload: not a msgpack message")
     assert holder.stats.rejected == 3 and holder.weights_refused == 3 and holder.version == -1
+
+
+def test_the_weights_thread_survives_an_unexpected_error_logs_counts_and_goes_on(hub, sessions, tmp_path,
+                                                                                  caplog) -> None:
+    """An error nobody foresaw (here: injected into the holder) is logged with its traceback and counted;
+    the thread then installs the next weights, on real Zenoh sessions."""
+    import pvp4real.actor.drivers  # noqa: F401 - registers the fake driver
+    from pvp4real.actor.driver import make_driver
+    from pvp4real.actor.loop import Actor
+    from pvp4real.common import topics, transport
+    from pvp4real.common.config import ActorConfig
+    from tests.system_helpers import wait_for
+
+    cfg = ActorConfig(task="follow", connect=[hub], spool_dir=str(tmp_path / "spool"))
+    learner = sessions(listen=[hub])
+    session = sessions(connect=[hub])
+    driver = make_driver(cfg, session)
+    driver.connect()
+    actor = Actor(cfg, session, driver)
+    real_offer, calls = actor.policy.offer, []
+
+    def offer_failing_once(msg: Weights, live: bool = True) -> bool:
+        calls.append(msg.version)
+        if len(calls) == 1:
+            raise RuntimeError("injected: a bug in the weights path")
+        return real_offer(msg, live)
+
+    actor.policy.offer = offer_failing_once  # type: ignore[method-assign]
+    pub = transport.declare_publisher(learner, topics.weights(cfg.policy), transport.WEIGHTS)
+    try:
+        actor._start_threads()
+        assert transport.wait_matching(pub, 10)
+        with caplog.at_level("ERROR", logger="pvp4real.actor"):
+            pub.put(encode(weights(1)))
+            wait_for(lambda: actor.bad.counts["weights-thread"] == 1, 20, "the error to be counted")
+            pub.put(encode(weights(2)))
+            wait_for(lambda: actor.policy.version == 2, 20, "the next weights in use")
+    finally:
+        actor.close()
+        driver.close()
+    assert calls == [1, 2]
+    assert any(r.exc_info and "injected" in str(r.exc_info[1]) for r in caplog.records)  # with its traceback
