@@ -1,11 +1,12 @@
 """PVP4Real as a stable-baselines3 algorithm: a `TD3` subclass (design §5, paper §III).
 
 Two ways to use it:
-- `PVP4Real("MlpPolicy" | "CnnPolicy", env).learn(n)` on a Gymnasium env whose `info` carries
-  `takeover` (bool), `raw_action` (the applied action) and optionally `takeover_start`; the novice
-  action is the one the model passed to `env.step`. No reward is used.
+- `PVP4Real("MlpPolicy" | "CnnPolicy" | "MultiInputPolicy", env).learn(n)` on a Gymnasium env (or a
+  VecEnv of several, each with its own human; VecNormalize too) whose `info` carries `takeover`
+  (bool) and `raw_action` (the applied action) on every step, and optionally `takeover_start`; the
+  novice action is the one the model passed to `env.step`. No reward is used.
 - the feed API of the learner service: `PVP4Real.from_spaces(obs_space, act_space)`,
-  `add_transition(...)`, `train(gradient_steps)`, `export_policy()`.
+  `add_transition(..., source=robot)`, `train(gradient_steps)`, `export_policy()`.
 
 `train()` keeps SB3's TD3 order: no-grad target, critic step, delayed actor step, Polyak update.
 """
@@ -26,7 +27,7 @@ from stable_baselines3.common.vec_env import VecTransposeImage
 
 from pvp4real.common.policy_net import build_policy
 from pvp4real.learner import losses
-from pvp4real.learner.buffers import HumanNoviceBuffers
+from pvp4real.learner.buffers import HumanNoviceBuffers, Obs
 from pvp4real.learner.networks import default_policy_kwargs, policy_spec, twin_q
 
 
@@ -63,7 +64,7 @@ class PVP4Real(TD3):
         """A model with no env, fed by `add_transition`; channel-last image spaces are accepted as is."""
         if is_image_space(observation_space) and not is_image_space_channels_first(observation_space):
             observation_space = VecTransposeImage.transpose_space(observation_space)  # what SB3 does to envs
-        policy = policy or ("CnnPolicy" if is_image_space(observation_space) else "MlpPolicy")
+        policy = policy or _default_policy(observation_space)
         model = cls(policy, None, _init_setup_model=False, **kwargs)
         model.observation_space, model.action_space, model.n_envs = observation_space, action_space, 1
         model._setup_model()
@@ -87,7 +88,7 @@ class PVP4Real(TD3):
         critic_parts, actor_parts = [], []
         for _ in range(gradient_steps):
             self._n_updates += 1
-            batch = self.replay_buffer.sample(batch_size or self.batch_size)
+            batch = self.replay_buffer.sample(batch_size or self.batch_size, env=self._vec_normalize_env)
             critic_parts.append(self._critic_step(batch))
             if self._n_updates % self.policy_delay == 0:
                 actor_parts.append(self._actor_step(batch))
@@ -143,11 +144,13 @@ class PVP4Real(TD3):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
 
     # ---------------------------------------------------------------- feed API
-    def add_transition(self, obs: np.ndarray, next_obs: np.ndarray, a_n: np.ndarray, a_h: np.ndarray | None,
+    def add_transition(self, obs: Obs, next_obs: Obs, a_n: np.ndarray, a_h: np.ndarray | None,
                        intervened: bool, takeover_start: bool = False, done: bool = False,
-                       timeout: bool = False) -> None:
-        """One transition `(s, a_n, a_h, I, s')` as the actor built it (channel-last uint8 images are fine)."""
-        self.replay_buffer.add_transition(obs, next_obs, a_n, a_h, intervened, takeover_start, done, timeout)
+                       timeout: bool = False, source: str = "") -> None:
+        """One transition `(s, a_n, a_h, I, s')` as the actor built it (channel-last uint8 images are fine);
+        `source` is the robot that sent it (frames are deduplicated per source)."""
+        self.replay_buffer.add_transition(obs, next_obs, a_n, a_h, intervened, takeover_start, done, timeout,
+                                          source=source)
         self.num_timesteps += 1
 
     def export_policy(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -156,3 +159,9 @@ class PVP4Real(TD3):
         state = self.actor.state_dict()
         names = build_policy(spec).state_dict().keys()
         return spec, {name: state[name].detach().cpu().numpy().astype(np.float32, copy=True) for name in names}
+
+
+def _default_policy(space: spaces.Space) -> str:
+    if isinstance(space, spaces.Dict):
+        return "MultiInputPolicy"
+    return "CnnPolicy" if is_image_space(space) else "MlpPolicy"

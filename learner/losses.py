@@ -4,7 +4,9 @@ Critic (twin Q, reward-free TD3):
     J_Q = E[I·(|Q(s,a_h) − B|² + |Q(s,a_n) + B|²)] + E[|Q(s,a) − γ·min_j Q̂_j(s', π̂(s')+ε)·(1−done)|²]
 with `a` the applied action (a_h where I = 1), summed over the twin critics as SB3's TD3 does.
 Policy:
-    J_π = −E[Q₁(s, π(s))] + λ_BC · E_I[|π(s) − a_h|²]      (BC averaged over intervened samples only)
+    J_π = −E[Q₁(s, π(s))] + λ_BC · E_I[mean_d (π(s) − a_h)²]   (BC averaged over intervened samples only)
+The BC term averages over action dimensions, as the reference code's `mse(...).mean(-1)` does, so
+λ_BC weighs the same whatever the action size.
 Variants: `pvp` drops the BC term (λ_BC = 0), `bc` keeps only it; the critic loss is the same for all.
 """
 
@@ -19,15 +21,16 @@ VARIANTS = ("pvp4real", "pvp", "bc")
 
 Policy = Callable[[th.Tensor], th.Tensor]
 Critic = Callable[[th.Tensor, th.Tensor], Sequence[th.Tensor]]
+Observations = th.Tensor | dict[str, th.Tensor]  # a dict for Dict observation spaces (MultiInputPolicy)
 
 
 class TransitionBatch(NamedTuple):
     """N transitions `(s, a_n, a_h, I, s', done)`; row tensors are [N, ...], flags are float [N, 1]."""
 
-    observations: th.Tensor
+    observations: Observations
     actions: th.Tensor  # the applied action: a_h where intervened, a_n elsewhere
     novice_actions: th.Tensor  # a_n, the policy's own action, kept even while the human drove
-    next_observations: th.Tensor
+    next_observations: Observations
     dones: th.Tensor  # 1 where s' is terminal: no bootstrap from it
     interventions: th.Tensor  # I
     intervened_rows: th.Tensor  # long [K]: the rows with I = 1 (precomputed by the sampler, no device sync)
@@ -42,7 +45,7 @@ class CriticLossParts(NamedTuple):
 
 class ActorLossParts(NamedTuple):
     q: th.Tensor  # −E[Q1(s, π(s))] (0 for the bc variant)
-    bc: th.Tensor  # E_I[|π(s) − a_h|²] before weighting (0 when no row is intervened)
+    bc: th.Tensor  # E_I[mean_d (π(s) − a_h)²] before weighting (0 when no row is intervened)
 
 
 def check_variant(variant: str) -> str:
@@ -51,7 +54,7 @@ def check_variant(variant: str) -> str:
     return variant
 
 
-def smoothed_target_actions(actor_target: Policy, next_observations: th.Tensor, noise_std: float,
+def smoothed_target_actions(actor_target: Policy, next_observations: Observations, noise_std: float,
                             noise_clip: float) -> th.Tensor:
     """TD3's target policy smoothing: π̂(s') + clip(ε, ±c), ε ~ N(0, σ²), clamped to [-1, 1]."""
     actions = actor_target(next_observations)
@@ -74,7 +77,7 @@ def critic_loss(batch: TransitionBatch, q_applied: Sequence[th.Tensor], q_novice
     `q_applied[j]` is critic j's Q(s, a) on all N rows; `q_novice[j]` its Q(s, a_n) on
     `batch.intervened_rows` only. The proxy terms are E[I·(...)] over the whole batch.
     """
-    n = batch.observations.shape[0]
+    n = batch.actions.shape[0]  # not observations: they may be a dict (MultiInputPolicy)
     rows = batch.intervened_rows
     td = sum(((q - target) ** 2).mean() for q in q_applied)
     proxy = sum((((q[rows] - proxy_value) ** 2).sum() + ((qn + proxy_value) ** 2).sum()) / n
@@ -102,8 +105,8 @@ def actor_loss(batch: TransitionBatch, policy_actions: th.Tensor, q1_policy: th.
 
 
 def bc_term(policy_actions: th.Tensor, human_actions: th.Tensor) -> th.Tensor:
-    """Mean over rows of the squared distance |π(s) − a_h|² (summed over action dimensions)."""
-    return ((policy_actions - human_actions) ** 2).sum(dim=1).mean()
+    """Mean over rows of the mean squared error over action dimensions (the reference's `.mean(-1)`)."""
+    return ((policy_actions - human_actions) ** 2).mean(dim=-1).mean()
 
 
 def _mean_or_zero(values: th.Tensor) -> th.Tensor:

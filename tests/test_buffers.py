@@ -34,7 +34,7 @@ def test_sb3_add_routes_by_takeover_and_takeover_start() -> None:
     cases = [({"takeover": False, "raw_action": novice[0]}, "novice"),
              ({"takeover": True, "raw_action": np.array([0.9, -0.9])}, "human"),
              ({"takeover": False, "takeover_start": True, "raw_action": novice[0]}, "human"),
-             ({}, "novice")]
+             ({"takeover": False, "raw_action": np.array([0.7, 0.7])}, "novice")]
     for info, _ in cases:
         buf.add(obs, obs, novice, np.zeros(1), np.array([False]), [info])
     assert (buf.human.size(), buf.novice.size()) == (2, 2)
@@ -54,11 +54,30 @@ def test_raw_action_in_env_units_is_scaled_to_the_buffer_range() -> None:
     np.testing.assert_allclose(buf.human.actions[0, 0], [1.0, -0.5])
 
 
-def test_takeover_without_raw_action_is_an_error() -> None:
+def test_raw_action_outside_the_action_space_is_clipped_to_it() -> None:
+    wide = spaces.Box(np.array([0.0, -2.0], dtype=np.float32), np.array([1.0, 2.0], dtype=np.float32))
+    buf = HumanNoviceBuffers(10, BOX, wide, device="cpu")
+    obs = np.zeros((1, 3), dtype=np.float32)
+    for raw in ([1.5, -3.0], [-0.5, 2.5]):
+        buf.add(obs, obs, np.zeros((1, 2), dtype=np.float32), np.zeros(1), np.array([False]),
+                [{"takeover": True, "raw_action": np.array(raw)}])
+    # clipped to [0, 1] x [-2, 2] first, then scaled to [-1, 1]
+    np.testing.assert_allclose(buf.human.actions[:2, 0], [[1.0, -1.0], [-1.0, 1.0]])
+    buf.add_transition(obs[0], obs[0], np.zeros(2), np.array([1.7, -0.3]), intervened=True)  # feed API: a_h in [-1, 1]
+    np.testing.assert_allclose(buf.human.actions[2, 0], [1.0, -0.3], rtol=1e-6)
+
+
+@pytest.mark.parametrize(("info", "missing"), [
+    ({"raw_action": np.zeros(2)}, "takeover"),
+    ({"takeover": False}, "raw_action"),
+    ({"takeover": True}, "raw_action"),
+])
+def test_info_without_takeover_or_raw_action_is_a_clear_error(info: dict, missing: str) -> None:
     buf = box_buffers()
     obs = np.zeros((1, 3), dtype=np.float32)
-    with pytest.raises(ValueError, match="raw_action"):
-        buf.add(obs, obs, np.zeros((1, 2)), np.zeros(1), np.array([False]), [{"takeover": True}])
+    with pytest.raises(ValueError, match=f"env info has no '{missing}'"):
+        buf.add(obs, obs, np.zeros((1, 2)), np.zeros(1), np.array([False]), [info])
+    assert buf.size() == 0
     with pytest.raises(ValueError, match="a_h"):
         buf.add_transition(obs[0], obs[0], np.zeros(2), None, intervened=True)
 
@@ -66,8 +85,9 @@ def test_takeover_without_raw_action_is_an_error() -> None:
 def test_time_limit_ends_bootstrap_but_terminal_ends_do_not() -> None:
     buf = box_buffers()
     obs = np.zeros((1, 3), dtype=np.float32)
+    base = {"takeover": False, "raw_action": np.zeros(2)}
     for info, done in (({"TimeLimit.truncated": True}, True), ({}, True), ({}, False)):
-        buf.add(obs, obs, np.zeros((1, 2), dtype=np.float32), np.zeros(1), np.array([done]), [info])
+        buf.add(obs, obs, np.zeros((1, 2), dtype=np.float32), np.zeros(1), np.array([done]), [{**base, **info}])
     assert buf.novice.rows(np.arange(3))["dones"][:, 0].tolist() == [0.0, 1.0, 0.0]
 
 
@@ -122,13 +142,11 @@ def test_sample_carries_novice_and_applied_actions_row_by_row() -> None:
 
 
 # ------------------------------------------------------------------------------------------ RGB-D frames
-def episode_stacks(rng: np.random.Generator, steps: int) -> list[np.ndarray]:
+def episode_stacks(rng: np.random.Generator, steps: int, frame_shape: tuple[int, ...] = (4, 12, 12),
+                   stack: int = 5) -> list[np.ndarray]:
     """Channel-first stacks of one episode: the reset stack repeats its frame, then one new frame a step."""
-    frames = [rng.integers(0, 256, (4, 12, 12), dtype=np.uint8) for _ in range(steps + 1)]
-    stacks = []
-    for t in range(steps + 1):
-        stacks.append(np.concatenate([frames[max(0, t - 4 + k)] for k in range(5)]))
-    return stacks
+    frames = [rng.integers(0, 256, frame_shape, dtype=np.uint8) for _ in range(steps + 1)]
+    return [np.concatenate([frames[max(0, t - stack + 1 + k)] for k in range(stack)]) for t in range(steps + 1)]
 
 
 def feed_episodes(buf: HumanNoviceBuffers, episodes: int, steps: int, seed: int = 0,
@@ -226,3 +244,159 @@ def test_pickle_round_trip_keeps_frames_and_sampling() -> None:
     assert np.array_equal(obs[0], stored[0][0])
     feed_episodes(back, episodes=1, steps=5, seed=9)  # still usable: it grows again as needed
     assert back.sample(8).observations.shape == (8, 20, 12, 12)
+
+
+# ------------------------------------------------------------------------------------------ ring contents
+def assert_rings_hold_the_newest(buf: HumanNoviceBuffers, stored: list[tuple[np.ndarray, np.ndarray, bool]]) -> None:
+    """Each of D_h / D_n holds exactly the newest transitions routed to it, in ring order, frames intact."""
+    for part, flag in (("human", True), ("novice", False)):
+        b = getattr(buf, part)
+        routed = [(s, n) for s, n, i in stored if i == flag]
+        assert b.size() == min(len(routed), b.buffer_size)
+        if b.size() == 0:
+            continue
+        obs, nxt = all_rows(buf, part)
+        order = np.roll(np.arange(b.size()), -b.pos) if b.full else np.arange(b.size())  # oldest first
+        for k, (s, n) in zip(order, routed[-b.size():], strict=True):
+            assert np.array_equal(obs[k], s) and np.array_equal(nxt[k], n), f"{part} row {k} corrupted"
+
+
+def test_capacity_1_buffers_hold_their_last_transition_intact_after_every_add() -> None:
+    # At capacity 1 a step's obs frames come from the transition it is overwriting: they must survive it.
+    buf = HumanNoviceBuffers(1, IMAGE, ACT, device="cpu")
+    rng = np.random.default_rng(5)
+    stored: list[tuple[np.ndarray, np.ndarray, bool]] = []
+    for episode in range(3):
+        stacks = episode_stacks(rng, 6)
+        for t in range(6):
+            intervened = (t + episode) % 3 == 0
+            buf.add_transition(stacks[t], stacks[t + 1], np.zeros(2), np.ones(2) if intervened else None, intervened)
+            stored.append((stacks[t], stacks[t + 1], intervened))
+            assert_rings_hold_the_newest(buf, stored)
+    # both live transitions plus the linker's pin: never more than their 2·(5+5) frame slots
+    assert buf.frames.frames_in_use <= 20
+    sample = buf.sample(2)
+    assert np.array_equal(sample.observations[0].numpy(), [s for s, _, i in stored if i][-1])
+    assert np.array_equal(sample.next_observations[1].numpy(), [n for _, n, i in stored if not i][-1])
+
+
+@pytest.mark.parametrize(("frame_shape", "stack", "frame_channels"), [
+    ((3, 10, 10), 1, None),  # one RGB image
+    ((1, 10, 10), 1, None),  # one grey image
+    ((1, 10, 10), 5, None),  # 5 grey frames: 1-channel frames by default
+    ((3, 10, 10), 4, 3),  # 4 RGB frames (12 channels, which 4-channel frames would also divide): say so
+    ((1, 10, 10), 4, 1),  # 4 grey frames, as VecFrameStack makes them
+])
+def test_any_image_channel_count_is_stored_once_per_frame(frame_shape: tuple[int, ...], stack: int,
+                                                         frame_channels: int | None) -> None:
+    channels = frame_shape[0] * stack
+    space = spaces.Box(0, 255, (channels, *frame_shape[1:]), dtype=np.uint8)
+    buf = HumanNoviceBuffers(100, space, ACT, device="cpu", frame_channels=frame_channels)
+    assert buf.frames.frame_shape == frame_shape and buf.stack == stack
+    rng = np.random.default_rng(1)
+    stored = []
+    for _ in range(2):
+        stacks = episode_stacks(rng, 10, frame_shape, stack)
+        for t in range(10):
+            buf.add_transition(stacks[t], stacks[t + 1], np.zeros(2), np.ones(2) if t % 2 else None, t % 2 == 1)
+            stored.append((stacks[t], stacks[t + 1], t % 2 == 1))
+    assert buf.frames.frames_in_use == 2 * 11  # the reset frame and one frame a step, per episode
+    assert_rings_hold_the_newest(buf, stored)
+
+
+def test_a_stack_that_is_no_whole_number_of_frames_is_refused() -> None:
+    space = spaces.Box(0, 255, (10, 8, 8), dtype=np.uint8)
+    with pytest.raises(ValueError, match="10 image channels are not a whole number of 4-channel frames"):
+        HumanNoviceBuffers(10, space, ACT, device="cpu", frame_channels=4)
+
+
+# ------------------------------------------------------------------------------------------ robots (sources)
+def feed_interleaved(buf: HumanNoviceBuffers, sources: int, steps: int, frame_shape: tuple[int, ...],
+                     channel_last: bool = False, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, bool]]:
+    """`sources` robots' episodes, one step of each in turn (as a fleet's Steps reach one learner)."""
+    rng = np.random.default_rng(seed)
+    episodes = [episode_stacks(rng, steps, frame_shape) for _ in range(sources)]
+    stored = []
+    for t in range(steps):
+        for robot, stacks in enumerate(episodes):
+            intervened = (t + robot) % 5 < 2
+            obs, nxt = stacks[t], stacks[t + 1]
+            if channel_last:
+                obs, nxt = np.moveaxis(obs, 0, -1), np.moveaxis(nxt, 0, -1)
+            buf.add_transition(obs, nxt, np.zeros(2), np.ones(2) if intervened else None, intervened,
+                               source=f"robot{robot}")
+            stored.append((stacks[t], stacks[t + 1], intervened))
+    return stored
+
+
+def test_four_interleaved_robots_on_nav_cost_at_most_30_kb_a_step_and_sample_what_they_added() -> None:
+    space = spaces.Box(0, 255, (20, 84, 84), dtype=np.uint8)  # nav: uint8[84, 84, 20] from the actor
+    buf = HumanNoviceBuffers(1000, space, ACT, device="cpu")
+    stored = feed_interleaved(buf, sources=4, steps=60, frame_shape=(4, 84, 84), channel_last=True)
+    per_step = buf.storage_bytes() / buf.size()
+    assert buf.size() == 240 and per_step <= 30_000, per_step
+    assert buf.frames.frames_in_use == 4 * 61  # each robot: its reset frame, then one frame a step
+    assert_rings_hold_the_newest(buf, stored)
+    added = {s.tobytes() for s, _, _ in stored}
+    added_next = {n.tobytes() for _, n, _ in stored}
+    sample = buf.sample(64)
+    assert all(o.numpy().tobytes() in added for o in sample.observations)
+    assert all(o.numpy().tobytes() in added_next for o in sample.next_observations)
+
+
+def test_robots_overwriting_each_other_in_small_rings_keep_every_stored_stack_intact() -> None:
+    # 4 robots, rings of 2: a robot's last transition is overwritten by the others' before its next step,
+    # and its next step's obs still uses that transition's frames
+    buf = HumanNoviceBuffers(2, IMAGE, ACT, device="cpu")
+    stored = feed_interleaved(buf, sources=4, steps=30, frame_shape=(4, 12, 12), seed=2)
+    assert_rings_hold_the_newest(buf, stored)
+    assert buf.frames.frames_in_use <= 2 * 2 * 10 + 4 * 10  # the live rows, plus each robot's pinned stacks
+
+
+def test_the_number_of_robot_links_is_bounded_and_the_idle_one_goes_first() -> None:
+    buf = HumanNoviceBuffers(1000, IMAGE, ACT, device="cpu", max_sources=2)
+    rng = np.random.default_rng(4)
+    stacks = {name: episode_stacks(rng, 6) for name in ("a", "b", "c")}
+    stored = []
+    for t, name in enumerate("ababcbcb"):  # "a" is idle from t = 3 on and goes when "c" comes
+        k = t // 2
+        buf.add_transition(stacks[name][k], stacks[name][k + 1], np.zeros(2), None, False, source=name)
+        stored.append((stacks[name][k], stacks[name][k + 1], False))
+        assert len(buf.linkers) <= 2
+    assert list(buf.linkers) == ["c", "b"]
+    assert_rings_hold_the_newest(buf, stored)
+
+
+def test_sb3_add_links_frames_per_env_of_a_vec_env() -> None:
+    buf = HumanNoviceBuffers(100, IMAGE, ACT, device="cpu", n_envs=3)
+    rng = np.random.default_rng(6)
+    episodes = [episode_stacks(rng, 8) for _ in range(3)]
+    info = {"takeover": False, "raw_action": np.zeros(2)}
+    for t in range(8):
+        buf.add(np.stack([e[t] for e in episodes]), np.stack([e[t + 1] for e in episodes]),
+                np.zeros((3, 2), dtype=np.float32), np.zeros(3), np.zeros(3, dtype=bool), [info] * 3)
+    assert sorted(buf.linkers) == ["env0", "env1", "env2"]
+    assert buf.frames.frames_in_use == 3 * 9
+
+
+# ------------------------------------------------------------------------------------------ Dict observations
+DICT = spaces.Dict({"pose": spaces.Box(-np.inf, np.inf, (3,), dtype=np.float32),
+                    "scan": spaces.Box(0.0, 10.0, (5,), dtype=np.float32)})
+
+
+def test_dict_observations_are_stored_per_key_and_sampled_as_dicts() -> None:
+    buf = HumanNoviceBuffers(10, DICT, ACT, device="cpu")
+    for i in range(6):
+        obs = {"pose": np.full(3, i, np.float32), "scan": np.full(5, i / 10, np.float32)}
+        nxt = {"pose": obs["pose"] + 1, "scan": obs["scan"] + 1}
+        buf.add_transition(obs, nxt, np.zeros(2), np.ones(2) if i < 2 else None, i < 2)
+    assert buf.human.observations["pose"][:2, 0, 0].tolist() == [0.0, 1.0]
+    np.testing.assert_allclose(buf.novice.next_observations["scan"][:4, 0, 0], [1.2, 1.3, 1.4, 1.5])
+    sample = buf.sample(8)
+    assert set(sample.observations) == {"pose", "scan"} and sample.observations["scan"].shape == (8, 5)
+    np.testing.assert_allclose(sample.next_observations["pose"][:, 0].numpy(),
+                               sample.observations["pose"][:, 0].numpy() + 1)
+    assert (sample.observations["pose"][:4, 0] < 2).all() and (sample.observations["pose"][4:, 0] >= 2).all()
+    assert buf.storage_bytes() == 6 * (2 * (3 + 5) * 4 + 2 * 2 * 4 + 4 * 4)
+    with pytest.raises(ValueError, match="keys"):
+        buf.add_transition({"pose": np.zeros(3)}, {"pose": np.zeros(3)}, np.zeros(2), None, False)

@@ -129,21 +129,32 @@ Q1_PI = th.tensor([[1.0], [2.0], [3.0], [6.0]])
 def test_bc_term_averages_over_intervened_rows_only() -> None:
     batch = make_batch([1, 0, 1, 0])
     _, parts = L.actor_loss(batch, POLICY_ACTIONS, Q1_PI, bc_weight=1.0, variant="pvp4real")
-    # row 0: |(0,0) − (0.5,−0.5)|² = 0.5; row 2: |(0.5,0.25) − (0,0.25)|² = 0.25; rows 1 and 3 ignored
-    assert parts.bc.item() == pytest.approx((0.5 + 0.25) / 2)
+    # mean over the 2 action dimensions: row 0: ((0 − 0.5)² + (0 + 0.5)²) / 2 = 0.25;
+    # row 2: ((0.5 − 0)² + (0.25 − 0.25)²) / 2 = 0.125; rows 1 and 3 ignored
+    assert parts.bc.item() == pytest.approx((0.25 + 0.125) / 2)
     assert parts.q.item() == pytest.approx(-3.0)
 
 
+@pytest.mark.parametrize("act_dim", [1, 2, 6])
+def test_bc_term_is_the_mean_over_action_dimensions_so_it_does_not_grow_with_them(act_dim: int) -> None:
+    # every dimension off by 0.5 (and one by 1.5): the reference's mse(...).mean(-1), not a sum
+    policy = th.zeros(3, act_dim)
+    human = th.full((3, act_dim), 0.5)
+    human[1, 0] = 1.5
+    expected = ((act_dim - 1) * 0.25 + 2.25) / act_dim  # row 1 only; rows 0 and 2 give 0.25
+    assert L.bc_term(policy, human).item() == pytest.approx((0.25 + expected + 0.25) / 3)
+
+
 @pytest.mark.parametrize(("variant", "expected"), [
-    ("pvp4real", -3.0 + 2.0 * 0.375),  # −E[Q1] + λ·BC, λ = 2
+    ("pvp4real", -3.0 + 2.0 * 0.1875),  # −E[Q1] + λ·BC, λ = 2
     ("pvp", -3.0),  # λ_BC = 0
-    ("bc", 0.375),  # BC only (weight not applied: it is the whole loss)
+    ("bc", 0.1875),  # BC only (weight not applied: it is the whole loss)
 ])
 def test_each_variant_changes_exactly_its_terms(variant: str, expected: float) -> None:
     batch = make_batch([1, 0, 1, 0])
     loss, parts = L.actor_loss(batch, POLICY_ACTIONS, Q1_PI, bc_weight=2.0, variant=variant)
     assert loss.item() == pytest.approx(expected)
-    assert parts.bc.item() == pytest.approx(0.375)
+    assert parts.bc.item() == pytest.approx(0.1875)
 
 
 def test_bc_variant_needs_no_q_and_survives_batches_without_human_rows() -> None:
