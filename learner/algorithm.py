@@ -36,6 +36,7 @@ class PVP4Real(TD3):
 
     Paper defaults: N = 1024, lr 1e-4, B = `proxy_value` = 1, λ_BC = `bc_weight` = 1, γ = 0.99,
     τ = 0.05, no exploration noise (the human is the exploration), training from the first step.
+    λ_BC weighs the BC error averaged over action dimensions, as the reference code does.
     `buffer_size` is the capacity of each of D_h and D_n. `policy_delay` is 1, not TD3's 2: the paper
     updates the policy at every interaction, and on the Follow task with the simulated human the
     takeover rate over steps 400-600 was 0.05 with 1 against 0.21 with 2 (N = 256, mean of 3 seeds).

@@ -144,6 +144,7 @@ def test_a_vec_env_of_three_envs_routes_each_envs_takeovers_by_env_index() -> No
     log = VecLog()
     model.learn(90, callback=log)
     assert model.n_envs == 3 and len(log.steps) == 90
+    assert model._n_updates == 30  # SB3's train_freq: one update per VecEnv step of 3 transitions
     assert {i for i, _, _ in log.steps} == {0, 1, 2}
     for part, flag in (("human", True), ("novice", False)):
         expected = sorted(obs.tobytes() for _, obs, info in log.steps if info["takeover"] == flag)
