@@ -280,8 +280,9 @@ class HumanNoviceBuffers(ReplayBuffer):
 
         Env i of a VecEnv is source `env<i>`: its own frame links, its own takeovers routed to D_h.
         """
-        for i, info in enumerate(infos):
+        for info in infos:  # all before any is stored: a bad env of a VecEnv leaves no half-added step
             check_info(info)
+        for i, info in enumerate(infos):
             takeover = bool(info["takeover"])
             # a = a_n while the novice drives (paper, Algorithm 1); the env's applied action while the human does
             applied = self._scale(np.asarray(info["raw_action"], dtype=np.float32)) if takeover else action[i]

@@ -73,11 +73,12 @@ def test_raw_action_outside_the_action_space_is_clipped_to_it() -> None:
     ({"takeover": True}, "raw_action"),
 ])
 def test_info_without_takeover_or_raw_action_is_a_clear_error(info: dict, missing: str) -> None:
-    buf = box_buffers()
-    obs = np.zeros((1, 3), dtype=np.float32)
-    with pytest.raises(ValueError, match=f"env info has no '{missing}'"):
-        buf.add(obs, obs, np.zeros((1, 2)), np.zeros(1), np.array([False]), [info])
-    assert buf.size() == 0
+    buf = HumanNoviceBuffers(10, BOX, ACT, device="cpu", n_envs=2)
+    obs = np.zeros((2, 3), dtype=np.float32)
+    good = {"takeover": False, "raw_action": np.zeros(2)}
+    with pytest.raises(ValueError, match=f"env info has no '{missing}'"):  # env 1 of a VecEnv of 2
+        buf.add(obs, obs, np.zeros((2, 2)), np.zeros(2), np.array([False, False]), [good, info])
+    assert buf.size() == 0  # env 0's step was not stored either: no half-added VecEnv step
     with pytest.raises(ValueError, match="a_h"):
         buf.add_transition(obs[0], obs[0], np.zeros(2), None, intervened=True)
 
