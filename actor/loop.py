@@ -27,7 +27,7 @@ from pvp4real.actor.arbiter import Arbiter, Period
 from pvp4real.actor.driver import RobotDriver
 from pvp4real.actor.inbox import BadMessages, Latest, history
 from pvp4real.actor.observation import Frame, ObservationPipeline, normalise_frame
-from pvp4real.actor.spool import Spool
+from pvp4real.actor.spool import Spool, default_spool_dir
 from pvp4real.actor.steps import StepSender
 from pvp4real.actor.weights import PolicyHolder
 from pvp4real.common import topics, transport
@@ -104,8 +104,8 @@ class Actor:
         self.teleop_watch = transport.LivelinessWatch(s, topics.robot_alive(cfg.robot, "teleop"))
         self.learner_watch = transport.LivelinessWatch(s, topics.learner_alive(cfg.policy))
         self.token = transport.declare_token(s, topics.robot_alive(cfg.robot, "actor"))
-        spool_dir = cfg.spool_dir or _temp_spool_dir(cfg.robot, self.boot)
-        self.sender = StepSender(self.step_pub, Spool(spool_dir, cfg.spool_max_mb << 20))
+        spool = Spool(cfg.spool_dir or default_spool_dir(cfg.robot), cfg.spool_max_mb << 20)
+        self.sender = StepSender(self.step_pub, spool, s, cfg.policy, cfg.robot)
 
     def close(self) -> None:
         self._stop.set()
@@ -217,7 +217,7 @@ class Actor:
 
     def _send(self, step: Step) -> None:
         data = encode(step, self.cfg.jpeg_quality)
-        self.sender.submit(data)
+        self.sender.submit(data, step.intervened)
         self.stats.steps += 1
         self.stats.episodes[-1].published += 1
         if self.recorder is not None:
@@ -316,7 +316,8 @@ class Actor:
             "ticks": self.stats.ticks, "steps": self.stats.steps,
             "sent_live": self.sender.sent_live, "spooled": self.sender.spooled, "resent": self.sender.resent,
             "spool_delivered": self.sender.spool.delivered, "spool_dropped": self.sender.spool.dropped,
-            "spool_pending": len(self.sender.spool),
+            "spool_pending": len(self.sender.spool), "spool_dropped_human": self.sender.spool.dropped_human,
+            "spool_replayed": self.sender.spool.replayed, "durable_watermark": self.sender.watermark,
             "episodes": [vars(e) for e in self.stats.episodes],
             "bad_messages": dict(self.bad.counts),
             "takeovers_received": self.takeover_box.received, "weights_received": self.weights_box.received,
@@ -349,10 +350,3 @@ def _sleep_until(deadline: float, stop: threading.Event) -> bool:
     while time.perf_counter() < deadline:
         time.sleep(0)  # gives the GIL to the safety and Zenoh threads while spinning
     return stop.is_set()
-
-
-def _temp_spool_dir(robot: str, boot: str) -> str:
-    import tempfile
-    from pathlib import Path
-
-    return str(Path(tempfile.gettempdir()) / f"pvp4real-spool-{robot}-{boot}")

@@ -1,95 +1,204 @@
-"""Step delivery (design §4.5): live to the learner while one matches, into the on-disk spool otherwise.
+"""Step delivery (design §3, §4.5, §7): acknowledged, in order, exactly once, across restarts of either side.
 
-The control loop only enqueues encoded Steps; this thread owns the publisher and the spool, so a slow
-link or a missing learner never delays a tick. Order is kept: while the spool holds anything, it is
-drained (oldest first) before a new Step goes out live.
+The control loop only hands encoded Steps to `submit`; this thread owns the Step publisher (BLOCK, DATA)
+and the durable spool, so a slow link or a missing learner never delays a tick. Every Step is stored in
+the spool first, then sent; it leaves the spool only when the learner's durable watermark on
+`topics.durable(policy, robot)` covers its delivery seq (the learner publishes it once the Step is in its
+flushed MCAP record). No time window decides what is kept.
 
-A learner that dies takes with it the Steps it had received but not yet recorded, and those sent to it
-before its loss was noticed. So when the learner stops matching, the Steps sent live in the last
-`RESEND_WINDOW_S` go back into the spool (in order, ahead of the new ones): the next learner gets them
-again and drops the ones it already has by (episode, index). No Step is lost; none is used twice.
+Sending is go-back-N: at most `WINDOW` Steps are in flight (sent, not acknowledged). The learner takes a
+robot's Steps in seq order only, so when the watermark does not move for `RESEND_AFTER_S` while Steps
+are in flight, or a learner (re)appears (matching, or its liveliness token), the in-flight Steps are
+sent again from the oldest; the learner drops the ones it already has. On a learner's appearance the
+sender also asks it for its watermark (a query on the durable key).
 """
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 import time
-from collections import deque
 from typing import Any
 
-from pvp4real.actor.spool import Spool
+import msgpack
 
+from pvp4real.actor.spool import Entry, Spool
+from pvp4real.common import topics
+from pvp4real.common.protocol import DecodeError, Message, decode
+
+log = logging.getLogger("pvp4real.actor")
 IDLE_WAIT_S = 0.05
-RESEND_WINDOW_S = 2.0
-RECENT_MAX = 1024
+RESEND_AFTER_S = 1.0
+WINDOW = 128  # Steps in flight at most: the learner's per-robot queue holds more (learner.delivery)
+QUERY_TIMEOUT_S = 1.0
+SEND_BATCH = 32  # Steps sent per pass before the sender looks at new Steps and acknowledgements again
+
+
+def with_seq(data: bytes, seq: int) -> bytes:
+    """The encoded Step with its delivery seq (a msgpack map rewritten; images are copied, never re-coded)."""
+    obj = msgpack.unpackb(data, raw=False)
+    obj["seq"] = seq
+    return msgpack.packb(obj, use_bin_type=True)
 
 
 class StepSender:
-    """Owns the Step publisher and the spool; `submit` from the loop, `close` at exit."""
+    """Owns the Step publisher, the durable spool and the watermark subscription; `submit` from the loop."""
 
-    def __init__(self, publisher: Any, spool: Spool) -> None:
-        self.publisher = publisher
-        self.spool = spool
-        self.sent_live = 0
-        self.spooled = 0
-        self.resent = 0  # Steps sent live, then spooled again because the learner vanished
-        self._recent: deque[tuple[float, bytes]] = deque(maxlen=RECENT_MAX)
+    def __init__(self, publisher: Any, spool: Spool, session: Any = None, policy: str = "default",
+                 robot: str = "robot0") -> None:
+        self.publisher, self.spool, self.session = publisher, spool, session
+        self.durable_key = topics.durable(policy, robot)
+        self.sent_live = 0  # first transmissions
+        self.spooled = 0  # Steps that waited in the spool because no learner matched when they were made
+        self.resent = 0  # transmissions again of Steps in flight (learner returned or silent)
+        self.bad_watermarks = 0
+        self.watermark = -1  # the newest watermark heard for this robot (-1: none yet)
+        self.acked_at: dict[int, float] = {}  # seq -> monotonic time the watermark covered it (bench)
+        self.sent_at: dict[int, float] = {}  # seq -> monotonic time of its first transmission (bench)
+        self.keep_timings = False
+        self._queue: queue.SimpleQueue[tuple[bytes, bool] | None] = queue.SimpleQueue()
+        self._wake = threading.Event()
+        self._marks: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        self._cursor = 0  # index in spool.inflight of the next Step to (re)send
         self._was_matching = False
-        self._queue: queue.Queue[bytes | None] = queue.Queue()
+        self._last_progress = time.monotonic()
+        self._closing = False
+        self._sub = session.declare_subscriber(self.durable_key, self._on_watermark) if session is not None else None
         self._thread = threading.Thread(target=self._run, name="step-sender", daemon=True)
         self._thread.start()
 
-    def submit(self, data: bytes) -> None:
-        self._queue.put(data)
+    # ------------------------------------------------------------------ loop side
+    def submit(self, data: bytes, human: bool = False) -> None:
+        self._queue.put((data, human))
+        self._wake.set()
 
     @property
     def pending(self) -> int:
-        """Steps not yet delivered: queued plus spooled."""
+        """Steps not yet acknowledged: queued plus in the spool."""
         return self._queue.qsize() + len(self.spool)
 
-    def _matching(self) -> bool:
-        return bool(self.publisher.matching_status.matching)
+    def _on_watermark(self, sample: Any) -> None:  # Zenoh callback: store and signal, nothing more
+        self._marks.put(sample.payload.to_bytes())
+        self._wake.set()
 
+    # ------------------------------------------------------------------ sender thread
     def _run(self) -> None:
         while True:
+            self._wake.wait(IDLE_WAIT_S)
+            self._wake.clear()
             try:
-                data = self._queue.get(timeout=IDLE_WAIT_S)
-            except queue.Empty:
-                data = b""
-            if data is None:
-                return
-            self._deliver(data)
+                if not self._pass():
+                    return
+            except Exception:  # a full disk, a closing session: log, keep every Step, try again
+                log.exception("step sender: pass failed; Steps stay in the spool")
+                time.sleep(IDLE_WAIT_S)
 
-    def _deliver(self, data: bytes) -> None:
-        matching = self._matching()
-        if self._was_matching and not matching:
-            self._respool_recent()
+    def _pass(self) -> bool:
+        """One pass: store new Steps, take acknowledgements, (re)send; False once closed and stored."""
+        running = self._store_submitted()
+        self._take_watermarks()
+        matching = bool(self.publisher.matching_status.matching)
+        if matching and not self._was_matching:
+            self._on_learner_appeared()
         self._was_matching = matching
-        if matching and len(self.spool):
-            self.spool.drain(self._put)
-        if not data:
-            return
         if matching:
-            self._put(data)
+            self._resend_if_stalled()
+            self._send_some()
+        return running
+
+    def _store_submitted(self) -> bool:
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return True
+            if item is None:
+                return False
+            self.spool.append(*item)
+            if not self._was_matching:
+                self.spooled += 1
+
+    def _take_watermarks(self) -> None:
+        while True:
+            try:
+                data = self._marks.get_nowait()
+            except queue.Empty:
+                return
+            self._take_watermark(data)
+
+    def _take_watermark(self, data: bytes) -> None:
+        try:
+            msg = decode(data, Message)
+        except DecodeError as exc:
+            self.bad_watermarks += 1
+            log.warning("dropped a malformed durable watermark (%d so far): %s", self.bad_watermarks, exc)
+            return
+        if msg.seq != self.watermark:
+            self._last_progress = time.monotonic()
+        self.watermark = msg.seq
+        if self.keep_timings:
+            now = time.monotonic()
+            for entry in self.spool.inflight:
+                if entry.seq > msg.seq:
+                    break
+                self.acked_at.setdefault(entry.seq, now)
+        done = self.spool.acknowledge(msg.seq)
+        self._cursor = max(0, self._cursor - done)
+
+    def _on_learner_appeared(self) -> None:
+        """A learner (re)appeared: ask for its watermark, then send every Step in flight again."""
+        if self.session is not None:
+            try:
+                for reply in self.session.get(self.durable_key, timeout=QUERY_TIMEOUT_S):
+                    if reply.ok is not None:
+                        self._take_watermark(reply.ok.payload.to_bytes())
+            except Exception as exc:  # a closing session: the periodic watermark will do
+                log.warning("durable watermark query failed: %s", exc)
+        self._rewind()
+
+    def _resend_if_stalled(self) -> None:
+        if self.spool.inflight and time.monotonic() - self._last_progress > RESEND_AFTER_S:
+            self._rewind()
+
+    def _rewind(self) -> None:
+        self.resent += self._cursor
+        self._cursor = 0
+        self._last_progress = time.monotonic()
+
+    def _send_some(self) -> None:
+        for _ in range(SEND_BATCH):
+            entry = self._next_entry()
+            if entry is None:
+                return
+            self.publisher.put(with_seq(self.spool.read(entry), entry.seq))
+            self._cursor += 1
+
+    def _next_entry(self) -> Entry | None:
+        if self._cursor < len(self.spool.inflight):
+            return self.spool.inflight[self._cursor]
+        if len(self.spool.inflight) >= WINDOW:
+            return None
+        entry = self.spool.next_to_send()
+        if entry is not None:
             self.sent_live += 1
-        else:
-            self.spool.append(data)
-            self.spooled += 1
+            if len(self.spool.inflight) == 1:
+                self._last_progress = time.monotonic()  # the stall clock starts with the first in flight
+            if self.keep_timings:
+                self.sent_at[entry.seq] = time.monotonic()
+        return entry
 
-    def _put(self, data: bytes) -> None:
-        self.publisher.put(data)
-        self._recent.append((time.monotonic(), data))
-
-    def _respool_recent(self) -> None:
-        horizon = time.monotonic() - RESEND_WINDOW_S
-        for sent_at, data in self._recent:
-            if sent_at >= horizon:
-                self.spool.append(data)
-                self.resent += 1
-        self._recent.clear()
-
-    def close(self, flush_timeout_s: float = 30.0) -> None:
-        """Delivers what is queued (spooling it if no learner listens) and stops the thread."""
+    # ------------------------------------------------------------------ exit
+    def close(self, flush_timeout_s: float = 5.0) -> None:
+        """Stores what is queued (nothing is lost: the spool is durable), then waits up to `flush_timeout_s`
+        for a matching learner to acknowledge it, and stops the thread."""
+        deadline = time.monotonic() + flush_timeout_s
+        while (self._queue.qsize() or len(self.spool)) and time.monotonic() < deadline and self._was_matching:
+            self._wake.set()
+            time.sleep(IDLE_WAIT_S)
         self._queue.put(None)
+        self._wake.set()
         self._thread.join(flush_timeout_s)
+        if self._sub is not None:
+            self._sub.undeclare()
+        self.spool.close()

@@ -308,8 +308,10 @@ class ActorConfig(NetConfig):
     takeover_deadline_s: float = option(0.3, "a Takeover older than this (actor's clock) no longer counts")
     seed: int = option(0, "seed of the fake world and of the random initial policy")
     max_steps: int = option(0, "stop after this many ticks (0: run until interrupted)")
-    spool_dir: str = option("", "where Steps wait while no learner listens (empty: a temp folder)")
-    spool_max_mb: int = option(512, "bound of the on-disk spool; the oldest Steps go first past it")
+    spool_dir: str = option("", "durable Step spool, kept until the learner acks "
+                                    "(empty: $XDG_STATE_HOME/pvp4real/spool/<robot>)")
+    spool_max_mb: int = option(512, "spool bound: past it the oldest never-sent novice Steps go first, "
+                                        "human ones last")
     jpeg_quality: int = option(90, "JPEG quality of the RGB frame in each Step")
     record: str = option("", "MCAP file recording what this process sends and receives (empty: none)")
     stats_file: str = option("", "write counters and timings as JSON here at exit (tests, benchmarks)")
@@ -346,9 +348,9 @@ class LearnerConfig(NetConfig):
     tau: float = option(0.05, "Polyak coefficient of the target networks")
     proxy_value: float = option(1.0, "B: proxy value of human (+B) and intervened novice (-B) actions")
     bc_weight: float = option(1.0, "lambda_BC: weight of behaviour cloning on intervened samples")
-    utd: float = option(1.0, "updates per received transition (at least one per step)")
-    publish_every_updates: int = option(10, "publish weights after this many updates ...")
-    publish_every_s: float = option(1.0, "... or after this many seconds, whichever first")
+    utd_max: float = option(1.0, "train while updates < utd_max x transitions (training never paces ingest)")
+    publish_every_updates: int = option(0, "also publish changed weights after this many updates (0: time only)")
+    publish_every_s: float = option(0.2, "publish changed weights at most this often (seconds)")
     checkpoint_every_steps: int = option(500, "write an atomic checkpoint every this many transitions")
     buffer_size: int = option(100_000, "capacity of each replay buffer")
     run_dir: str = option("", "run folder (empty: runs/<time>-<task>)")
@@ -359,8 +361,10 @@ class LearnerConfig(NetConfig):
         super().validate()
         if self.batch_size < 2:
             raise ConfigError(f"batch_size: must be >= 2, got {self.batch_size}")
-        if self.utd < 1:
-            raise ConfigError(f"utd: at least one update per received step, got {self.utd}")
+        if self.utd_max <= 0:
+            raise ConfigError(f"utd_max: must be > 0, got {self.utd_max}")
+        if self.publish_every_s <= 0:
+            raise ConfigError(f"publish_every_s: must be > 0, got {self.publish_every_s}")
         if not 0 < self.tau <= 1:
             raise ConfigError(f"tau: must be in (0, 1], got {self.tau}")
         if not 0 <= self.gamma < 1:

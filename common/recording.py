@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import base64
 import json
+import os
 import threading
 import time
 from collections.abc import Iterable, Iterator
@@ -101,6 +102,13 @@ class Recorder:
                                      sequence=self.count)
             self._file.flush()
             self.count += 1
+
+    def sync(self) -> None:
+        """Makes every message written so far durable on disk (fsync), not only handed to the OS."""
+        with self._lock:
+            if not self._closed:
+                self._file.flush()
+                os.fsync(self._file.fileno())
 
     def close(self) -> None:
         with self._lock:

@@ -68,7 +68,7 @@ def commands(cfg: DemoConfig, run_dir: Path, port: int) -> dict[str, list[str]]:
     base = [sys.executable, "-m", "pvp4real.common.cli"]
     return {
         "learner": [*base, "learner", "--task", cfg.task, "--listen", hub, "--run-dir", str(run_dir),
-                    "--batch-size", str(_batch(cfg)), "--utd", str(cfg.utd), "--variant", cfg.variant,
+                    "--batch-size", str(_batch(cfg)), "--utd-max", str(cfg.utd), "--variant", cfg.variant,
                     "--seed", str(cfg.seed), "--device", cfg.device],
         "teleop": [*base, "teleop", "--device", "simulated", "--connect", hub],
         "actor": [*base, "actor", "--driver", "fake", "--task", cfg.task, "--embodiment", cfg.embodiment,

@@ -1,21 +1,36 @@
 """`pvp4real learner`: the training service (design §1, §3, §5, §7, §8).
 
 Threads:
-- the Zenoh Step callback only enqueues the payload (a FIFO nobody can fill up: it never blocks Zenoh);
-- the drain thread decodes, records to MCAP, rebuilds transitions (`Ingest`) and feeds `PVP4Real`;
-- the training thread runs updates whenever fewer than `utd` × transitions have been made, publishes
-  weights every `publish_every_updates` updates or `publish_every_s` seconds, and checkpoints atomically
-  every `checkpoint_every_steps` transitions;
-- the weights thread encodes and publishes (BLOCK, DATA_LOW) and answers late joiners' queries on the
-  weights key with the newest weights.
-`--resume` loads the run folder's checkpoint and replays its MCAP records into fresh buffers.
+- the Zenoh Step callback only puts the payload into its robot's bounded queue (`delivery.RobotInbox`);
+- the drain thread takes the queues round robin: decodes, drops what it already has (by robot seq and by
+  (episode, index)) *before* recording, records the rest to MCAP (flushed), publishes each robot's durable
+  watermark on `topics.durable(policy, robot)` (after an fsync), then rebuilds transitions (`Ingest`) and
+  hands them to training through a queue. It never waits for the model: training never paces ingest;
+- the training thread moves ready transitions into the buffers, runs updates whenever fewer than
+  `utd_max` × transitions have been made, publishes weights at most every `publish_every_s` seconds when
+  they changed, and writes a checkpoint set every `checkpoint_every_steps` transitions;
+- the weights thread encodes and publishes (BLOCK, DATA_LOW) and answers queries: the newest weights on
+  the weights key, each robot's watermark on the durable key (a returning actor asks).
+
+Weights versions only go up, across restarts: version = epoch · 2^24 + counter, where the epoch is
+max(wall-clock seconds at start, the last epoch used + 1), written into the run folder (`epoch.json`) before
+anything is published and kept in every checkpoint set. Bound: 2^24 publications per epoch (at 5 Hz, 38
+days; past it the epoch goes up by one), and the version fits an int64 until the year 2^39 s.
+
+`--resume` loads the run folder's current checkpoint set and replays its MCAP records into fresh buffers
+(and the watermarks). The run folder is created only once the model exists (a learner that fails at start
+leaves none).
 """
 
 from __future__ import annotations
 
+import collections
+import contextlib
+import json
 import logging
 import queue
 import re
+import shutil
 import signal
 import threading
 import time
@@ -23,18 +38,28 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from pvp4real.common import topics, transport
 from pvp4real.common.config import LearnerConfig, parse_or_exit, to_toml
-from pvp4real.common.protocol import DecodeError, Step, Weights, decode, encode
+from pvp4real.common.protocol import DecodeError, Message, Step, Weights, decode, encode
 from pvp4real.common.recording import Recorder, read_records, record_step_for_foxglove
 from pvp4real.learner import checkpoint
-from pvp4real.learner.ingest import Ingest, Transition
+from pvp4real.learner.delivery import RobotInbox, Watermarks
+from pvp4real.learner.ingest import Ingest, Transition, frame_of
 
 log = logging.getLogger("pvp4real.learner")
 STATS = "stats.json"
+EPOCH = "epoch.json"
 STATS_EVERY_S = 1.0
-MAX_CHUNK = 4  # updates per train() call: the drain thread waits at most this long for the model lock
+MAX_CHUNK = 4  # updates per train() call, between which ready transitions join the buffers
+COUNTER_BITS = 24
+DRAIN_WAIT_S = 0.05
+MARK_EVERY_S = 0.02  # under a steady stream, watermarks go out at least this often (batched fsync)
+MARK_REPEAT_S = 1.0  # every watermark again this often (a lost one, an actor that just came back)
+MAX_QUERIES = 64
+DURABLE_LOG = 5000
+DURABLE = transport.StreamQoS(zenoh.Priority.DATA, zenoh.CongestionControl.DROP)
 
 
 def default_run_dir(task: str) -> Path:
@@ -62,18 +87,23 @@ class LearnerService:
 
     def __init__(self, cfg: LearnerConfig, session: Any, run_dir: Path) -> None:
         self.cfg, self.session, self.run_dir = cfg, session, run_dir
-        run_dir.mkdir(parents=True, exist_ok=True)
         self.ingest = Ingest(cfg.task)
+        self.marks = Watermarks()
+        self.inbox = RobotInbox()
+        self.ready: collections.deque[Transition] = collections.deque()  # drain → training
         self.model_lock = threading.Lock()
         self.work = threading.Condition()
-        self.inbox: queue.Queue[tuple[str, bytes] | None] = queue.Queue()
-        self.queries: queue.Queue[Any] = queue.Queue()
+        self.queries: queue.Queue[tuple[str, Any]] = queue.Queue(MAX_QUERIES)
         self.bad = 0
+        self.errors = 0  # unexpected exceptions caught in a loop (logged with their traceback)
+        self.queries_dropped = 0
         self.updates = 0
-        self.version = 0
+        self.fed = 0  # transitions in the buffers
+        self.epoch, self.counter = 0, 0
         self.published_version = -1
         self.resumed_from: dict[str, Any] | None = None
         self.takeovers: list[bool] = []
+        self.durable_log: collections.deque[tuple[str, int, float, float]] = collections.deque(maxlen=DURABLE_LOG)
         self._last_publish = time.monotonic()
         self._last_checkpoint_at = 0
         self._latest_weights: bytes | None = None
@@ -82,16 +112,20 @@ class LearnerService:
         self._publish_lock = threading.Lock()
         self._stop_training = threading.Event()
         self._stop_weights = threading.Event()
-        self._checkpoint_due = False
-        self._published_at_updates = 0
-        self.model = self._load_or_create()
+        self._published_at_updates = -1
+        self._marks_sent_at = 0.0
+        self._marks_repeated_at = 0.0
+        stored_epoch, self.model = self._load_or_create()
+        run_dir.mkdir(parents=True, exist_ok=True)  # only now: the model exists
+        self._start_epoch(stored_epoch)
         self.recorder = Recorder(run_dir / f"record-{len(record_files(run_dir))}.mcap")
         (run_dir / "learner.toml").write_text(to_toml(cfg))
         self._declare()
 
     # ------------------------------------------------------------------ setup
-    def _load_or_create(self) -> Any:
+    def _load_or_create(self) -> tuple[int, Any]:
         meta = checkpoint.load_meta(self.run_dir) if self.cfg.resume else None
+        stored_epoch = -1
         if meta is None:
             if self.cfg.resume:
                 log.warning("--resume: no checkpoint in %s, starting afresh (records still replayed)", self.run_dir)
@@ -99,38 +133,64 @@ class LearnerService:
         else:
             from pvp4real.learner import PVP4Real
 
-            model = PVP4Real.load(self.run_dir / checkpoint.MODEL, device=self.cfg.device)
-            self.updates, self.version = int(meta["updates"]), int(meta["version"]) + 1
+            model = PVP4Real.load(Path(meta["dir"]) / checkpoint.MODEL, device=self.cfg.device)
+            self.updates = int(meta["updates"])
+            stored_epoch = int(meta.get("epoch", -1))
             self.resumed_from = meta
         if self.cfg.resume:
             self._replay_records(model)
-        return model
+            stored_epoch = max(stored_epoch, _read_epoch(self.run_dir))
+        return stored_epoch, model
+
+    def _start_epoch(self, stored_epoch: int) -> None:
+        """This run's weights epoch: above every epoch this run folder used, written before any publication."""
+        self.epoch, self.counter = max(int(time.time()), stored_epoch + 1), 0
+        checkpoint.write_json_atomic(self.run_dir / EPOCH, {"epoch": self.epoch})
 
     def _replay_records(self, model: Any) -> None:
-        """Rebuilds the buffers from every Step recorded in this run folder (duplicates dropped by ingest)."""
+        """Rebuilds the buffers and the watermarks from every Step recorded in this run folder."""
         count = 0
-        for rec in read_records(record_files(self.run_dir), schema="Step"):
+        for rec in read_records(record_files(self.run_dir)):
+            if rec.schema == "Durable":
+                with contextlib.suppress(DecodeError):
+                    mark = decode(rec.data, Message)
+                    self.marks.advance(mark.robot, mark.seq)
+                continue
+            if rec.schema != "Step":
+                continue
             try:
                 step = decode(rec.data, Step)
-            except DecodeError:
+                transition = self.ingest.add(step)
+            except (DecodeError, ValueError):
                 continue
             count += 1
-            transition = self.ingest.add(step)
+            self.marks.advance(step.robot, step.seq)
             if transition is not None:
                 _feed(model, transition)
+                self.fed += 1
             self._note_step(step)
-        self._last_checkpoint_at = self.ingest.stats.transitions
-        log.info("resume: replayed %d recorded Steps into %d transitions", count, self.ingest.stats.transitions)
+        self.marks.take_changed()
+        self._last_checkpoint_at = self.fed
+        log.info("resume: replayed %d recorded Steps into %d transitions", count, self.fed)
 
     def _declare(self) -> None:
         cfg, s = self.cfg, self.session
         self.step_sub = s.declare_subscriber(topics.step(topics.ANY), self._on_step)
         self.weights_pub = transport.declare_publisher(s, topics.weights(cfg.policy), transport.WEIGHTS)
-        self.queryable = s.declare_queryable(topics.weights(cfg.policy), self.queries.put)
+        self.queryable = s.declare_queryable(topics.weights(cfg.policy), lambda q: self._on_query("weights", q))
+        self.durable_queryable = s.declare_queryable(topics.durable(cfg.policy, topics.ANY),
+                                                     lambda q: self._on_query("durable", q))
         self.token = transport.declare_token(s, topics.learner_alive(cfg.policy))
 
-    def _on_step(self, sample: Any) -> None:  # Zenoh callback: enqueue, nothing else
-        self.inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+    def _on_step(self, sample: Any) -> None:  # Zenoh callback: into the robot's bounded queue, nothing else
+        key = str(sample.key_expr)
+        self.inbox.put(topics.robot_of(key) or "", key, sample.payload.to_bytes(), time.monotonic())
+
+    def _on_query(self, kind: str, query: Any) -> None:  # Zenoh callback: enqueue (bounded), nothing else
+        try:
+            self.queries.put_nowait((kind, query))
+        except queue.Full:
+            self.queries_dropped += 1
 
     # ------------------------------------------------------------------ run
     def run(self, stop: threading.Event) -> None:
@@ -149,11 +209,11 @@ class LearnerService:
     def _finish(self, threads: list[threading.Thread]) -> None:
         """No more Steps; ingest what is queued, make the updates they are owed, publish and checkpoint."""
         self.step_sub.undeclare()
-        self.inbox.put(None)
+        self.inbox.close()
         threads[0].join()
         with self.work:
             self.work.notify_all()
-        while self._behind() and threads[1].is_alive():
+        while (self.ready or self._behind()) and threads[1].is_alive():
             time.sleep(0.05)
         self._stop_training.set()
         with self.work:
@@ -166,45 +226,85 @@ class LearnerService:
         self.write_stats()
 
     def close(self) -> None:
-        for entity in (self.queryable, self.weights_pub, self.token):
+        for entity in (self.queryable, self.durable_queryable, self.weights_pub, self.token):
             entity.undeclare()
         self.recorder.close()
+
+    def _guarded(self, what: str, fn: Any, *args: Any) -> None:
+        """Runs one unit of a loop's work; an unexpected exception is logged with its traceback and counted."""
+        try:
+            fn(*args)
+        except Exception:
+            self.errors += 1
+            log.exception("%s failed (%d errors so far); going on", what, self.errors)
 
     # ------------------------------------------------------------------ drain thread
     def _drain_loop(self) -> None:
         while True:
-            item = self.inbox.get()
-            if item is None:
+            item = self.inbox.get(DRAIN_WAIT_S)
+            if item is None and self.inbox.closed:
+                self._guarded("watermarks", self._publish_marks, True)
                 return
-            self._take(*item)
+            if item is not None:
+                self._guarded("a Step", self._take, *item)
+            now = time.monotonic()
+            if item is None or now - self._marks_sent_at >= MARK_EVERY_S or not self.inbox.qsize():
+                self._guarded("watermarks", self._publish_marks, now - self._marks_repeated_at >= MARK_REPEAT_S)
 
-    def _take(self, key: str, data: bytes) -> None:
+    def _take(self, robot: str, key: str, data: bytes, arrived: float) -> None:
         try:
             step = decode(data, Step)
-            if topics.robot_of(key) != step.robot:
+            if robot != step.robot:
                 raise DecodeError(f"robot: {step.robot!r} published on {key}")
-        except DecodeError as exc:
+            frame_of(self.cfg.task, step)
+        except (DecodeError, ValueError) as exc:
             self._bad_message(key, exc)
             return
+        verdict = self.marks.classify(robot, step.seq, self.ingest.known(step))
+        if verdict in ("duplicate", "ahead"):  # dropped before anything is recorded
+            self.ingest.stats.duplicates += verdict == "duplicate"
+            return
+        if verdict == "covered":  # a Step already held, numbered next: the watermark moves, durably
+            mark = encode(Message(robot=robot, t=time.monotonic(), seq=step.seq))
+            self.recorder.write(topics.durable(self.cfg.policy, robot), "Durable", mark)
+            self.marks.advance(robot, step.seq)
+            self.ingest.stats.duplicates += 1
+            return
+        if verdict == "reset":
+            log.warning("robot %s numbers its Steps from %d again (its spool was lost?)", robot, step.seq)
         self.recorder.write(key, "Step", data)
         record_step_for_foxglove(self.recorder, key, data)
-        try:
-            transition = self.ingest.add(step)
-        except ValueError as exc:
-            self._bad_message(key, exc)
-            return
+        self.marks.advance(robot, step.seq)
+        self.durable_log.append((robot, step.seq, arrived, time.monotonic()))
+        transition = self.ingest.add(step)
         self._note_step(step)
         if transition is not None:
-            with self.model_lock:
-                _feed(self.model, transition)
+            self.ready.append(transition)
             with self.work:
                 self.work.notify_all()
-            if self.ingest.stats.transitions - self._last_checkpoint_at >= self.cfg.checkpoint_every_steps:
-                self._checkpoint_due = True
+
+    def _publish_marks(self, repeat: bool) -> None:
+        """Each robot's watermark that moved (all of them when `repeat`), once the record is on disk."""
+        changed = self.marks.take_changed()
+        if repeat:
+            changed = self.marks.snapshot()
+            self._marks_repeated_at = time.monotonic()
+        if not changed:
+            return
+        self.recorder.sync()
+        for robot, seq in changed.items():
+            self._put_mark(robot, seq)
+        self._marks_sent_at = time.monotonic()
+
+    def _put_mark(self, robot: str, seq: int) -> None:
+        data = encode(Message(robot=robot, t=time.monotonic(), seq=seq))
+        self.session.put(topics.durable(self.cfg.policy, robot), data, congestion_control=DURABLE.congestion,
+                         priority=DURABLE.priority)
 
     def _note_step(self, step: Step) -> None:
         if not step.done:
             self.takeovers.append(bool(step.intervened))
+            del self.takeovers[:-20_000]
 
     def _bad_message(self, key: str, exc: Exception) -> None:
         self.bad += 1
@@ -213,38 +313,57 @@ class LearnerService:
 
     # ------------------------------------------------------------------ training thread
     def _owed(self) -> int:
-        return int(self.cfg.utd * self.ingest.stats.transitions) - self.updates
+        return int(self.cfg.utd_max * self.fed) - self.updates
 
     def _behind(self) -> bool:
-        return self._owed() > 0 and self.ingest.stats.transitions > 0
+        return self._owed() > 0 and self.fed > 0
 
     def _train_loop(self) -> None:
         while not self._stop_training.is_set():
+            self._guarded("training", self._train_once)
+
+    def _train_once(self) -> None:
+        self._feed_ready()
+        if self._behind():
+            n = min(MAX_CHUNK, self._owed())
+            with self.model_lock:
+                self.model.train(gradient_steps=n)
+            self.updates += n
+        elif not self.ready:
             with self.work:
-                if not self._behind():
-                    self.work.wait(0.1)
-            if self._behind():
-                n = min(MAX_CHUNK, self._owed())
-                with self.model_lock:
-                    self.model.train(gradient_steps=n)
-                self.updates += n
-                self._maybe_publish()
-            if self._checkpoint_due:
-                self._checkpoint_due = False
-                self.save_checkpoint()
+                self.work.wait(DRAIN_WAIT_S)
+        self._maybe_publish()
+        if self.fed - self._last_checkpoint_at >= self.cfg.checkpoint_every_steps:
+            self.save_checkpoint()
+
+    def _feed_ready(self) -> None:
+        """Every transition the drain thread made ready joins the buffers (under the model lock, briefly)."""
+        if not self.ready:
+            return
+        with self.model_lock:
+            while self.ready:
+                _feed(self.model, self.ready.popleft())
+                self.fed += 1
 
     def _maybe_publish(self) -> None:
-        since = self.updates - self._published_at_updates
-        elapsed = time.monotonic() - self._last_publish
-        if since >= self.cfg.publish_every_updates or elapsed >= self.cfg.publish_every_s:
+        changed = self.updates != self._published_at_updates
+        every = self.cfg.publish_every_updates
+        due = time.monotonic() - self._last_publish >= self.cfg.publish_every_s
+        if changed and (due or (every and self.updates - self._published_at_updates >= every)):
             self._queue_weights()
+
+    def _next_version(self) -> int:
+        if self.counter >= (1 << COUNTER_BITS) - 1:  # the counter is spent: next epoch (still above all before)
+            self.epoch, self.counter = self.epoch + 1, 0
+            checkpoint.write_json_atomic(self.run_dir / EPOCH, {"epoch": self.epoch})
+        self.counter += 1
+        return (self.epoch << COUNTER_BITS) + self.counter
 
     def _queue_weights(self) -> None:
         with self.model_lock:
             spec, params = self.model.export_policy()
         with self._publish_lock:
-            self._to_publish = (spec, params, self.version)
-            self.version += 1
+            self._to_publish = (spec, params, self._next_version())
         self._published_at_updates = self.updates
         self._last_publish = time.monotonic()
         self._weights_event.set()
@@ -257,8 +376,8 @@ class LearnerService:
             with self._publish_lock:
                 item, self._to_publish = self._to_publish, None
             if item is not None:
-                self._publish(*item)
-            self._answer_queries()
+                self._guarded("publishing weights", self._publish, *item)
+            self._guarded("answering queries", self._answer_queries)
             if self._stop_weights.is_set() and self._to_publish is None:
                 return
 
@@ -275,39 +394,67 @@ class LearnerService:
     def _answer_queries(self) -> None:
         while True:
             try:
-                query = self.queries.get_nowait()
+                kind, query = self.queries.get_nowait()
             except queue.Empty:
                 return
-            if self._latest_weights is not None:
-                query.reply(topics.weights(self.cfg.policy), self._latest_weights)
-            query.drop()
+            try:
+                if kind == "weights" and self._latest_weights is not None:
+                    query.reply(topics.weights(self.cfg.policy), self._latest_weights)
+                elif kind == "durable":
+                    self._answer_durable(query)
+            finally:
+                query.drop()
+
+    def _answer_durable(self, query: Any) -> None:
+        wanted = str(query.key_expr).rsplit("/", 1)[-1]
+        for robot, seq in self.marks.snapshot().items():
+            if wanted in (topics.ANY, robot):
+                query.reply(topics.durable(self.cfg.policy, robot),
+                            encode(Message(robot=robot, t=time.monotonic(), seq=seq)))
 
     # ------------------------------------------------------------------ checkpoints and stats
     def save_checkpoint(self) -> None:
+        """One atomic set (model, exported policy, every counter), all taken at one moment under the model lock."""
         from pvp4real.common.policy_net import spec_hash
 
         with self.model_lock:
             spec, params = self.model.export_policy()
             weights = Weights(robot="learner", t=time.monotonic(), seq=0, policy=self.cfg.policy,
-                              version=max(self.version - 1, 0), spec=spec, spec_hash=spec_hash(spec), params=params)
-            meta = {"transitions": self.ingest.stats.transitions, "steps": self.ingest.stats.steps,
-                    "updates": self.updates, "version": weights.version, "task": self.cfg.task,
-                    "variant": self.cfg.variant, "time": time.time()}
+                              version=max(self.published_version, 0), spec=spec, spec_hash=spec_hash(spec),
+                              params=params)
+            meta = {"transitions": self.fed, "steps": self.ingest.stats.steps, "updates": self.updates,
+                    "version": weights.version, "epoch": self.epoch, "counter": self.counter,
+                    "task": self.cfg.task, "variant": self.cfg.variant, "time": time.time()}
             checkpoint.save(self.run_dir, self.model, weights, meta)
         self._last_checkpoint_at = meta["transitions"]
 
     def report(self) -> dict[str, Any]:
         s = self.ingest.stats
         recent = self.takeovers[-500:]
-        return {"steps": s.steps, "transitions": s.transitions, "duplicates": s.duplicates, "gaps": s.gaps,
-                "missing_steps": s.missing_steps, "episodes": s.episodes, "finished": s.finished,
-                "bad_messages": self.bad, "updates": self.updates, "weights_version": self.published_version,
-                "queued": self.inbox.qsize(), "takeover_rate_recent": float(np.mean(recent)) if recent else 0.0,
+        log_ = list(self.durable_log)
+        return {"steps": s.steps, "transitions": s.transitions, "fed": self.fed, "duplicates": s.duplicates,
+                "gaps": s.gaps, "missing_steps": s.missing_steps, "refused_jumps": s.refused_jumps,
+                "evicted_open": s.evicted_open, "episodes": s.episodes, "finished": s.finished,
+                "bad_messages": self.bad, "errors": self.errors, "updates": self.updates,
+                "weights_version": self.published_version, "epoch": self.epoch,
+                "queued": self.inbox.qsize(), "ready": len(self.ready), "queue_dropped": dict(self.inbox.dropped),
+                "watermarks": self.marks.snapshot(), "ahead": dict(self.marks.ahead),
+                "seq_resets": dict(self.marks.resets), "queries_dropped": self.queries_dropped,
+                "takeover_rate_recent": float(np.mean(recent)) if recent else 0.0,
                 "takeover_history": _windowed(self.takeovers, 100), "resumed_from": self.resumed_from,
-                "recorded": self.recorder.count}
+                "recorded": self.recorder.count,
+                "durable_log": {"robot": [e[0] for e in log_], "seq": [e[1] for e in log_],
+                                "arrived": [e[2] for e in log_], "durable": [e[3] for e in log_]}}
 
     def write_stats(self) -> None:
         checkpoint.write_json_atomic(self.run_dir / STATS, self.report())
+
+
+def _read_epoch(run_dir: Path) -> int:
+    try:
+        return int(json.loads((run_dir / EPOCH).read_text())["epoch"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return -1
 
 
 def _windowed(flags: list[bool], window: int) -> list[float]:
@@ -325,9 +472,16 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg.task)
+    created = not run_dir.exists()
     with transport.open_session(cfg) as session:
-        service = LearnerService(cfg, session, run_dir)
-        log.info("learner: task %s, run folder %s, batch %d, utd %.1f", cfg.task, run_dir, cfg.batch_size, cfg.utd)
+        try:
+            service = LearnerService(cfg, session, run_dir)
+        except BaseException:
+            if created:  # a learner that fails at start leaves no run folder behind
+                shutil.rmtree(run_dir, ignore_errors=True)
+            raise
+        log.info("learner: task %s, run folder %s, batch %d, utd_max %.1f, weights epoch %d", cfg.task, run_dir,
+                 cfg.batch_size, cfg.utd_max, service.epoch)
         try:
             service.run(stop)
         finally:
