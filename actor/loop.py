@@ -105,7 +105,8 @@ class Actor:
         self.learner_watch = transport.LivelinessWatch(s, topics.learner_alive(cfg.policy))
         self.token = transport.declare_token(s, topics.robot_alive(cfg.robot, "actor"))
         spool = Spool(cfg.spool_dir or default_spool_dir(cfg.robot), cfg.spool_max_mb << 20)
-        self.sender = StepSender(self.step_pub, spool, s, cfg.policy, cfg.robot)
+        record = self._record_step if self.recorder is not None else None
+        self.sender = StepSender(self.step_pub, spool, s, cfg.policy, cfg.robot, on_stored=record)
 
     def close(self) -> None:
         self._stop.set()
@@ -220,6 +221,8 @@ class Actor:
         self.sender.submit(data, step.intervened)
         self.stats.steps += 1
         self.stats.episodes[-1].published += 1
+
+    def _record_step(self, data: bytes) -> None:  # the Step sender's thread, once the Step is in the spool
         if self.recorder is not None:
             self.recorder.write(topics.step(self.cfg.robot), "Step", data)
 

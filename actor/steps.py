@@ -19,6 +19,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import msgpack
@@ -46,8 +47,9 @@ class StepSender:
     """Owns the Step publisher, the durable spool and the watermark subscription; `submit` from the loop."""
 
     def __init__(self, publisher: Any, spool: Spool, session: Any = None, policy: str = "default",
-                 robot: str = "robot0") -> None:
+                 robot: str = "robot0", on_stored: Callable[[bytes], None] | None = None) -> None:
         self.publisher, self.spool, self.session = publisher, spool, session
+        self.on_stored = on_stored  # called with each Step once it is in the spool (the actor's own record)
         self.durable_key = topics.durable(policy, robot)
         self.sent_live = 0  # first transmissions
         self.spooled = 0  # Steps that waited in the spool because no learner matched when they were made
@@ -116,6 +118,8 @@ class StepSender:
             if item is None:
                 return False
             self.spool.append(*item)
+            if self.on_stored is not None:  # after the spool: a Step in the actor's record is never lost
+                self.on_stored(item[0])
             if not self._was_matching:
                 self.spooled += 1
 
