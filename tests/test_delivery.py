@@ -97,6 +97,11 @@ class Marks(Versions):
             self.seen.append(decode(sample.payload.to_bytes(), Message).seq)
 
 
+def driving(record: Path) -> bool:
+    """The actor writing `record` has made Steps."""
+    return record.is_file() and any(True for _ in read_records([record], schema="Step"))
+
+
 def kill(proc: subprocess.Popen) -> None:
     proc.send_signal(signal.SIGKILL)
     proc.wait(10)
@@ -183,8 +188,7 @@ def test_actor_killed_and_restarted_its_spool_replayed_every_step_once(hub: str,
                 time.sleep(rng.uniform(1.0, 3.0))
                 kill(actor)
                 actor = start(actor_argv(hub, tmp_path, k + 1, spool), tmp_path / f"actor-{k + 1}.log")
-            wait_for(lambda: len(actor_steps(tmp_path)) > 0 and (tmp_path / "actor-6.mcap").stat().st_size > 2000,
-                     60, "the last actor driving")
+            wait_for(lambda: driving(tmp_path / "actor-6.mcap"), 60, "the last actor driving")
             stats = settle(tmp_path, run_dir, actor, learner, teleop)
         finally:
             for proc in (actor, teleop, learner):
@@ -210,8 +214,7 @@ def test_learner_and_actor_killed_at_once_every_step_once(hub: str, tmp_path: Pa
                 kill(learner)
                 learner = start(learner_argv(hub, run_dir, "--resume"), tmp_path / f"learner-{k + 1}.log")
                 actor = start(actor_argv(hub, tmp_path, k + 1, spool), tmp_path / f"actor-{k + 1}.log")
-            wait_for(lambda: (tmp_path / "actor-5.mcap").is_file() and (tmp_path / "actor-5.mcap").stat().st_size
-                     > 2000, 60, "the last actor driving")
+            wait_for(lambda: driving(tmp_path / "actor-5.mcap"), 60, "the last actor driving")
             stats = settle(tmp_path, run_dir, actor, learner, teleop)
         finally:
             for proc in (actor, teleop, learner):
