@@ -6,7 +6,10 @@ Step stream. Measured (all on this host's monotonic clock, so only valid on loop
 - takeover engage → velocity command at the fake driver (the actor logs it when the engage is applied);
 - weights published (learner's stamp) → swapped in at the actor (live samples only);
 - tick jitter: a tick's start minus its schedule;
-- Step size on the wire (nav: JPEG RGB + PNG-16 depth of the newest frame).
+- Step size on the wire (nav: JPEG RGB + PNG-16 depth of the newest frame);
+- Step published → durable at the learner (recorded, flushed: the learner's own stamp), with "published" the
+  Step's first arrival at this process (a subscriber on the same host, so a few tenths of a ms late at most);
+- the durable watermark's delay: the Step durable at the learner → the first watermark covering it here.
 On a deployment the learner runs on another machine; sharing this one, it gets one torch thread and a lower
 priority so that its training does not stand in for the robot's own CPU load.
 """
@@ -96,11 +99,55 @@ class Teleop:
 
 
 class StepSizes:
+    """Every Step's size and first arrival (by delivery seq), and every durable watermark's arrival."""
+
     def __init__(self, session: Any) -> None:
         from pvp4real.common import topics
 
         self.sizes: list[int] = []
-        self.sub = session.declare_subscriber(topics.step("*"), lambda s: self.sizes.append(len(s.payload)))
+        self.first_seen: dict[int, float] = {}
+        self.marks: list[tuple[float, int]] = []
+        self.sub = session.declare_subscriber(topics.step("robot0"), self._on_step)
+        self.mark_sub = session.declare_subscriber(topics.durable("default", "robot0"), self._on_mark)
+
+    def _on_step(self, sample: Any) -> None:
+        import msgpack
+
+        now = time.monotonic()
+        data = sample.payload.to_bytes()
+        self.sizes.append(len(data))
+        seq = msgpack.unpackb(data, raw=False).get("seq")
+        if isinstance(seq, int):
+            self.first_seen.setdefault(seq, now)
+
+    def _on_mark(self, sample: Any) -> None:
+        import msgpack
+
+        seq = msgpack.unpackb(sample.payload.to_bytes(), raw=False).get("seq")
+        if isinstance(seq, int):
+            self.marks.append((time.monotonic(), seq))
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.mark_sub.undeclare()
+
+
+def durability(sizes: StepSizes, learner_stats: dict[str, Any]) -> dict[str, Any]:
+    """Published → durable and durable → watermark seen, per Step, in ms (one host: one monotonic clock)."""
+    log = learner_stats.get("durable_log", {})
+    durable_at = {seq: t for robot, seq, t in zip(log.get("robot", []), log.get("seq", []), log.get("durable", []),
+                                                   strict=False) if robot == "robot0"}
+    to_durable = [(t - sizes.first_seen[seq]) * 1000 for seq, t in durable_at.items() if seq in sizes.first_seen]
+    delays, marks, i, covered = [], sorted(sizes.marks), 0, -1
+    for seq in sorted(durable_at):
+        while covered < seq and i < len(marks):
+            arrived, covered = marks[i][0], max(covered, marks[i][1])
+            i += 1
+        if covered >= seq:
+            delays.append((arrived - durable_at[seq]) * 1000)
+    return {"durable_p50_ms": _pct(to_durable, 50), "durable_p99_ms": _pct(to_durable, 99),
+            "durable_n": len(to_durable), "watermark_p50_ms": _pct(delays, 50), "watermark_p99_ms": _pct(delays, 99),
+            "watermark_n": len(delays)}
 
 
 def _pct(values: list[float], q: float) -> float:
@@ -130,10 +177,12 @@ def measure(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             _progress(args.duration, sizes)
             teleop.close()
             _stop(actor)
-            sizes.sub.undeclare()
+            time.sleep(1.5)  # the last watermarks
+            sizes.close()
     finally:
         _stop(learner, 120)
-    return _figures(json.loads((tmp / "actor.json").read_text()), sizes.sizes, teleop.engages)
+    figures = _figures(json.loads((tmp / "actor.json").read_text()), sizes.sizes, teleop.engages)
+    return {**figures, **durability(sizes, json.loads((tmp / "run" / "stats.json").read_text()))}
 
 
 def _progress(duration: float, sizes: StepSizes) -> None:
@@ -169,6 +218,10 @@ def table(figures: dict[str, Any]) -> str:
     for name, value, unit, key, detail in rows:
         ok = "yes" if value <= TARGETS[key] else "NO"
         lines.append(f"{name:<40} {value:>7.2f}{unit:>2} {TARGETS[key]:>6.0f}{unit:>2}  {ok:<4} {detail}")
+    lines.append(f"Step published → durable at the learner: p50 {figures['durable_p50_ms']:.1f} ms, "
+                 f"p99 {figures['durable_p99_ms']:.1f} ms (n={figures['durable_n']})")
+    lines.append(f"durable → its watermark seen on the robot's host: p50 {figures['watermark_p50_ms']:.1f} ms, "
+                 f"p99 {figures['watermark_p99_ms']:.1f} ms (n={figures['watermark_n']})")
     lines.append(f"actor tick (sim render + CNN + encode): p50 {figures['tick_p50_ms']:.1f} ms, "
                  f"p99 {figures['tick_p99_ms']:.1f} ms")
     return "\n".join(lines)

@@ -97,9 +97,15 @@ class Marks(Versions):
             self.seen.append(decode(sample.payload.to_bytes(), Message).seq)
 
 
-def driving(record: Path) -> bool:
-    """The actor writing `record` has made Steps."""
-    return record.is_file() and any(True for _ in read_records([record], schema="Step"))
+def last_actor_delivering(session: Any, record: Path) -> None:
+    """The last actor started has made 20 Steps and the learner acknowledges them (its spool nearly empty)."""
+    status = StatusWatch(session)
+    try:
+        wait_for(lambda: record.is_file() and any(True for _ in read_records([record], schema="Step")), 90,
+                 "the last actor driving")
+        status.wait(lambda s: s.steps >= 20 and s.spooled <= 5, 90, "the last actor's Steps acknowledged")
+    finally:
+        status.close()
 
 
 def kill(proc: subprocess.Popen) -> None:
@@ -178,7 +184,7 @@ def test_learner_killed_ten_times_at_random_instants_every_step_once(hub: str, t
 def test_actor_killed_and_restarted_its_spool_replayed_every_step_once(hub: str, tmp_path: Path) -> None:
     rng = random.Random(12)
     run_dir, spool = tmp_path / "run", tmp_path / "spool"
-    with open_session(NetConfig(connect=[hub])):
+    with open_session(NetConfig(connect=[hub])) as session:
         learner = start(learner_argv(hub, run_dir), tmp_path / "learner.log")
         teleop = start(teleop_argv(hub), tmp_path / "teleop.log")
         actor = start(actor_argv(hub, tmp_path, 0, spool), tmp_path / "actor-0.log")
@@ -188,7 +194,7 @@ def test_actor_killed_and_restarted_its_spool_replayed_every_step_once(hub: str,
                 time.sleep(rng.uniform(1.0, 3.0))
                 kill(actor)
                 actor = start(actor_argv(hub, tmp_path, k + 1, spool), tmp_path / f"actor-{k + 1}.log")
-            wait_for(lambda: driving(tmp_path / "actor-6.mcap"), 60, "the last actor driving")
+            last_actor_delivering(session, tmp_path / "actor-6.mcap")
             stats = settle(tmp_path, run_dir, actor, learner, teleop)
         finally:
             for proc in (actor, teleop, learner):
@@ -202,7 +208,7 @@ def test_actor_killed_and_restarted_its_spool_replayed_every_step_once(hub: str,
 def test_learner_and_actor_killed_at_once_every_step_once(hub: str, tmp_path: Path) -> None:
     rng = random.Random(13)
     run_dir, spool = tmp_path / "run", tmp_path / "spool"
-    with open_session(NetConfig(connect=[hub])):
+    with open_session(NetConfig(connect=[hub])) as session:
         learner = start(learner_argv(hub, run_dir), tmp_path / "learner-0.log")
         teleop = start(teleop_argv(hub), tmp_path / "teleop.log")
         actor = start(actor_argv(hub, tmp_path, 0, spool), tmp_path / "actor-0.log")
@@ -214,7 +220,7 @@ def test_learner_and_actor_killed_at_once_every_step_once(hub: str, tmp_path: Pa
                 kill(learner)
                 learner = start(learner_argv(hub, run_dir, "--resume"), tmp_path / f"learner-{k + 1}.log")
                 actor = start(actor_argv(hub, tmp_path, k + 1, spool), tmp_path / f"actor-{k + 1}.log")
-            wait_for(lambda: driving(tmp_path / "actor-5.mcap"), 60, "the last actor driving")
+            last_actor_delivering(session, tmp_path / "actor-5.mcap")
             stats = settle(tmp_path, run_dir, actor, learner, teleop)
         finally:
             for proc in (actor, teleop, learner):
@@ -249,3 +255,44 @@ def test_spool_survives_an_actor_restart_without_any_learner(hub: str, tmp_path:
     assert max(got.values()) == 1
     assert read_json(tmp_path / "actor-1.json")["spool_replayed"] >= len(first)
 
+
+
+BURN = "import time\nwhile True:\n    sum(i * i for i in range(10_000))\n"
+
+
+def test_the_robot_never_runs_far_ahead_of_ingestion_on_a_busy_machine(hub: str, tmp_path: Path) -> None:
+    """Ingest never waits for training: with every core kept busy by other processes and a learner training
+    at utd 1 on big batches, the Steps made but not yet durable at the learner stay few (max reported)."""
+    from tests.system_helpers import CLI
+
+    run_dir, spool = tmp_path / "run", tmp_path / "spool"
+    burners = [subprocess.Popen([CLI[0], "-c", BURN]) for _ in range(3)]
+    with open_session(NetConfig(connect=[hub])) as session:
+        marks, status = Marks(session), StatusWatch(session)
+        learner = start(learner_argv(hub, run_dir, "--batch-size", "256", "--checkpoint-every-steps", "100"),
+                        tmp_path / "learner.log")
+        teleop = start(teleop_argv(hub), tmp_path / "teleop.log")
+        actor = start(actor_argv(hub, tmp_path, 0, spool), tmp_path / "actor-0.log")
+        lags: list[int] = []
+        try:
+            wait_for(lambda: marks.seen, 120, "a first watermark")
+            end = time.monotonic() + 20.0
+            seen = 0
+            while time.monotonic() < end:
+                time.sleep(0.1)
+                if len(status.history) > seen and marks.seen:
+                    seen = len(status.history)
+                    lags.append(status.latest.steps - marks.seen[-1])
+            stats = settle(tmp_path, run_dir, actor, learner, teleop)
+        finally:
+            for proc in (actor, teleop, learner, *burners):
+                if proc.poll() is None:
+                    proc.kill()
+            marks.close()
+            status.close()
+    from pvp4real.actor.steps import WINDOW
+
+    print(f"ingestion lag over {len(lags)} samples: max {max(lags)} Steps, median {sorted(lags)[len(lags) // 2]}; "
+          f"learner {stats['updates']} updates for {stats['transitions']} transitions")
+    assert len(lags) >= 10 and max(lags) <= WINDOW
+    check_exactly_once(tmp_path, run_dir, stats, actor_kills=0)
