@@ -12,8 +12,9 @@ On disk: numbered segment files (`<n>.spool`); each record is a header `<I lengt
 and the bytes; `seq` = -1 until the Step is first sent, then written in place; flag EVICTED marks a
 record dropped by the bound (in place too). The largest seq ever assigned also goes into `seq` when a
 segment is deleted, and the highest watermark heard goes into `acked` (in place) before anything is
-forgotten, so a restart neither reuses a seq nor sends a delivered Step again. A crash mid-append leaves a cut record: it and
-anything after it in that segment are cut off at the next start. One actor per folder (`lock`).
+forgotten, so a restart neither reuses a seq nor sends a delivered Step again. A crash mid-append
+leaves a cut record: it and anything after it in that segment are cut off at the next start. One actor
+per folder (`lock`).
 
 Bound: live bytes ≤ `max_bytes` and live records ≤ `max_records`. Past it, the oldest never-sent
 novice-only Step goes first, then the oldest never-sent human Step (both counted); Steps sent but not yet

@@ -144,7 +144,7 @@ class LearnerService:
 
     def _start_epoch(self, stored_epoch: int) -> None:
         """This run's weights epoch: above every epoch this run folder used, written before any publication."""
-        self.epoch, self.counter = max(int(time.time()), stored_epoch + 1), 0
+        self.epoch, self.counter = weights_epoch(time.time(), stored_epoch), 0
         checkpoint.write_json_atomic(self.run_dir / EPOCH, {"epoch": self.epoch})
 
     def _replay_records(self, model: Any) -> None:
@@ -357,7 +357,7 @@ class LearnerService:
             self.epoch, self.counter = self.epoch + 1, 0
             checkpoint.write_json_atomic(self.run_dir / EPOCH, {"epoch": self.epoch})
         self.counter += 1
-        return (self.epoch << COUNTER_BITS) + self.counter
+        return weights_version(self.epoch, self.counter)
 
     def _queue_weights(self) -> None:
         with self.model_lock:
@@ -448,6 +448,18 @@ class LearnerService:
 
     def write_stats(self) -> None:
         checkpoint.write_json_atomic(self.run_dir / STATS, self.report())
+
+
+def weights_epoch(now_s: float, stored_epoch: int) -> int:
+    """The epoch of a learner start: the wall clock in seconds, but always above the last epoch used."""
+    return max(int(now_s), stored_epoch + 1)
+
+
+def weights_version(epoch: int, counter: int) -> int:
+    """Weights.version: epoch · 2^24 + counter (counter < 2^24), so later epochs always give higher versions."""
+    if not 0 <= counter < 1 << COUNTER_BITS:
+        raise ValueError(f"counter {counter} outside [0, 2^{COUNTER_BITS})")
+    return (epoch << COUNTER_BITS) + counter
 
 
 def _read_epoch(run_dir: Path) -> int:

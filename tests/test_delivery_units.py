@@ -3,6 +3,8 @@ ingest's per-robot episode caps and index-jump bound."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from pvp4real.common.protocol import Step
@@ -69,3 +71,26 @@ def test_a_forged_jump_is_held_then_refused_and_a_real_long_stop_is_taken() -> N
     assert ingest.stats.refused_jumps == 1 and ingest.stats.gaps == 1
     assert ingest.stats.missing_steps == far - 20
     assert ingest.known(step(far)) and ingest.known(step(15)) and not ingest.known(step(far + 2))
+
+
+def test_weights_versions_only_go_up_across_restarts_even_with_the_clock_set_back() -> None:
+    from pvp4real.learner.service import COUNTER_BITS, weights_epoch, weights_version
+
+    first = weights_epoch(1_800_000_000.0, -1)
+    last_of_first = weights_version(first, (1 << COUNTER_BITS) - 1)
+    second = weights_epoch(1_700_000_000.0, first)  # the wall clock went back 3 years
+    assert second == first + 1 and weights_version(second, 1) > last_of_first
+    assert weights_version(weights_epoch(1_800_000_100.0, second), 1) > weights_version(second, 5)
+    assert weights_version(2**38, (1 << COUNTER_BITS) - 1) < 2**63  # fits an int64 for any real clock
+
+
+def test_a_learner_that_fails_at_start_leaves_no_run_folder(tmp_path: Path) -> None:
+    import subprocess
+
+    from tests.conftest import endpoint, free_port
+    from tests.system_helpers import CLI
+
+    run_dir = tmp_path / "run"
+    out = subprocess.run([*CLI, "learner", "--task", "follow", "--listen", endpoint(free_port()), "--run-dir",
+                          str(run_dir), "--device", "no-such-device"], capture_output=True, timeout=120)
+    assert out.returncode != 0 and not run_dir.exists()
