@@ -11,11 +11,13 @@ valid message of that type: size over the type's limit, not msgpack, unknown ver
 unknown or mistyped fields, wrong shapes or dtypes, non-finite numbers. Nothing is unpickled.
 
 Parsing is bounded by the schema, checked before allocation (docs/contracts.md, "Wire limits"): the
-payload by its type's MAX_BYTES; then the map is read field by field, each value with an object budget
-and a nesting depth derived from its field's type (a scalar is one object, an array map 7 plus its
-rank, ...), strings and binaries by their length header, so no payload makes the unpacker build more
-objects than the schema allows, whatever its size. A Weights message is further bounded, before its
-arrays are read, by the parameter count its spec implies (`common.netspec`).
+payload by its type's MAX_BYTES. A type of at most SMALL_BYTES (Takeover, Status) is unpacked in one call
+with the schema's container limits: it cannot hold more objects than bytes. A larger one is read field
+by field, each value with an object budget and a nesting depth derived from its field's type (a scalar
+is one object, an array map 7 plus its rank, ...), strings and binaries by their length header, so no
+payload makes the unpacker build more objects than the schema allows, whatever its size. A Weights
+message is further bounded, before its arrays are read, by the parameter count its spec implies
+(`common.netspec`).
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ MAX_IMAGE_SIDE = 512  # frames are resized on the robot; this bounds what a deco
 MAX_JPEG_BYTES = 1 << 20  # one compressed RGB frame (512x512 of noise at quality 100: 0.52 MB)
 MAX_PNG_BYTES = 3 << 18  # one compressed depth frame (512x512 of noise: 0.53 MB)
 MAX_STRING = 256  # bytes of UTF-8 of any string, map keys included
-MAX_SPEC_NODES = 512  # msgpack objects of a Weights spec, keys included (the RGB-D spec has 43)
+MAX_SPEC_NODES = 512  # msgpack objects of a Weights spec, keys included (the RGB-D spec has 48)
 MAX_SPEC_DEPTH = 4  # nesting of a spec (spec -> cnn -> channels is 2)
 MAX_PARAM_DIMS = 6
 # A Weights message past its spec: the names and array headers of its tensors, beside 4 bytes a parameter.
