@@ -19,10 +19,13 @@ from tests.system_helpers import interrupt, read_json, recorded_steps, start, wa
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
 
-def make_step(robot: str, seq: int, episode: str, index: int, rgb: np.ndarray | None = None) -> Step:
+def make_step(robot: str, seq: int, episode: str, index: int, big: bool = False) -> Step:
     box = np.array([0.01 * (index % 50), 0.5, 0.1, 0.2, 1.0], np.float32)
+    rng = np.random.default_rng(index)  # noise: the frames compress badly, as hostile ones would
+    rgb = rng.integers(0, 255, (512, 512, 3), dtype=np.uint8) if big else None
+    depth = rng.integers(0, 65535, (512, 512), dtype=np.uint16) if big else None
     return Step(robot=robot, t=time.monotonic(), seq=seq, episode=episode, index=index,
-                a_n=np.array([0.1, 0.2], np.float32), box=box, rgb=rgb)
+                a_n=np.array([0.1, 0.2], np.float32), box=box, rgb=rgb, depth=depth)
 
 
 def durable(session: Any, robot: str) -> int | None:
@@ -76,10 +79,9 @@ def test_forged_index_flood_and_per_robot_caps(hub: str, tmp_path: Path) -> None
             assert stats["transitions"] == 79  # indices 0..79 of e0, one after the other
             assert stats["seq_resets"] == {"r0": 1}  # the real Step numbered 41 after the forged one
 
-            # a flood: 10 unique ~0.5 MB Steps, each sent 45 times; the record grows by the unique ones only
-            rgb = np.random.default_rng(0).integers(0, 255, (512, 512, 3), dtype=np.uint8)
+            # a flood: 10 unique big Steps, each sent 45 times; the record grows by the unique ones only
             before = sum(p.stat().st_size for p in record_files(run_dir))
-            big = [make_step("r1", i + 1, "f0", i, rgb=rgb) for i in range(10)]
+            big = [make_step("r1", i + 1, "f0", i, big=True) for i in range(10)]
             one = len(encode(big[0]))
             for step in big:
                 for _ in range(45):
