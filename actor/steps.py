@@ -50,7 +50,7 @@ class StepSender:
                  robot: str = "robot0", on_stored: Callable[[bytes], None] | None = None) -> None:
         self.publisher, self.spool, self.session = publisher, spool, session
         self.on_stored = on_stored  # called with each Step once it is in the spool (the actor's own record)
-        self.durable_key = topics.durable(policy, robot)
+        self.robot, self.durable_key = robot, topics.durable(policy, robot)
         self.sent_live = 0  # first transmissions
         self.spooled = 0  # Steps that waited in the spool because no learner matched when they were made
         self.resent = 0  # transmissions again of Steps in flight (learner returned or silent)
@@ -134,6 +134,8 @@ class StepSender:
     def _take_watermark(self, data: bytes) -> None:
         try:
             msg = decode(data, Message)
+            if msg.robot != self.robot:
+                raise DecodeError(f"robot: a watermark for {msg.robot!r} on {self.durable_key}")
         except DecodeError as exc:
             self.bad_watermarks += 1
             log.warning("dropped a malformed durable watermark (%d so far): %s", self.bad_watermarks, exc)

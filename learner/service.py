@@ -58,7 +58,7 @@ DRAIN_WAIT_S = 0.05
 MARK_EVERY_S = 0.02  # under a steady stream, watermarks go out at least this often (batched fsync)
 MARK_REPEAT_S = 1.0  # every watermark again this often (a lost one, an actor that just came back)
 MAX_QUERIES = 64
-DURABLE_LOG = 5000
+DURABLE_LOG = 2000
 DURABLE = transport.StreamQoS(zenoh.Priority.DATA, zenoh.CongestionControl.DROP)
 
 
