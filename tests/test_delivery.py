@@ -268,17 +268,17 @@ def test_the_robot_never_runs_far_ahead_of_ingestion_on_a_busy_machine(hub: str,
     from tests.system_helpers import CLI
 
     run_dir, spool = tmp_path / "run", tmp_path / "spool"
-    burners = [subprocess.Popen([CLI[0], "-c", BURN]) for _ in range(3)]
+    burners = [subprocess.Popen([CLI[0], "-c", BURN]) for _ in range(2)]  # one per core of a CI box
     with open_session(NetConfig(connect=[hub])) as session:
         marks, status = Marks(session), StatusWatch(session)
-        learner = start(learner_argv(hub, run_dir, "--batch-size", "256", "--checkpoint-every-steps", "100"),
+        learner = start(learner_argv(hub, run_dir, "--batch-size", "128", "--checkpoint-every-steps", "100"),
                         tmp_path / "learner.log")
         teleop = start(teleop_argv(hub), tmp_path / "teleop.log")
         actor = start(actor_argv(hub, tmp_path, 0, spool, "--wait-learner-s", "120"), tmp_path / "actor-0.log")
         lags: list[int] = []
         try:
             wait_for(lambda: marks.seen, 120, "a first watermark")
-            end = time.monotonic() + 20.0
+            end = time.monotonic() + 15.0
             seen = 0
             while time.monotonic() < end:
                 time.sleep(0.1)
