@@ -247,9 +247,15 @@ class LearnerService:
                 return
             if item is not None:
                 self._guarded("a Step", self._take, *item)
-            now = time.monotonic()
-            if item is None or now - self._marks_sent_at >= MARK_EVERY_S or not self.inbox.qsize():
-                self._guarded("watermarks", self._publish_marks, now - self._marks_repeated_at >= MARK_REPEAT_S)
+            self._guarded("watermarks", self._marks_due)  # also after duplicates: the repeats go on
+
+    def _repeat_due(self) -> bool:
+        return time.monotonic() - self._marks_repeated_at >= MARK_REPEAT_S
+
+    def _marks_due(self) -> None:
+        """A moved watermark goes out at once when nothing else waits, else at most MARK_EVERY_S later."""
+        if not self.inbox.qsize() or time.monotonic() - self._marks_sent_at >= MARK_EVERY_S:
+            self._publish_marks(self._repeat_due())
 
     def _take(self, robot: str, key: str, data: bytes, arrived: float) -> None:
         try:
@@ -269,6 +275,7 @@ class LearnerService:
             self.recorder.write(topics.durable(self.cfg.policy, robot), "Durable", mark)
             self.marks.advance(robot, step.seq)
             self.ingest.stats.duplicates += 1
+            self._marks_due()
             return
         if verdict == "reset":
             log.warning("robot %s numbers its Steps from %d again (its spool was lost?)", robot, step.seq)
@@ -276,6 +283,7 @@ class LearnerService:
         record_step_for_foxglove(self.recorder, key, data)
         self.marks.advance(robot, step.seq)
         self.durable_log.append((robot, step.seq, arrived, time.monotonic()))
+        self._marks_due()  # before ingest: the robot hears of it without waiting for the frame work
         transition = self.ingest.add(step)
         self._note_step(step)
         if transition is not None:
