@@ -106,7 +106,8 @@ class Actor:
         self.token = transport.declare_token(s, topics.robot_alive(cfg.robot, "actor"))
         spool = Spool(cfg.spool_dir or default_spool_dir(cfg.robot), cfg.spool_max_mb << 20)
         record = self._record_step if self.recorder is not None else None
-        self.sender = StepSender(self.step_pub, spool, s, cfg.policy, cfg.robot, on_stored=record)
+        self.sender = StepSender(self.step_pub, spool, s, cfg.policy, cfg.robot, on_stored=record,
+                                 learner_alive=lambda: bool(self.learner_watch.alive()))
 
     def close(self) -> None:
         self._stop.set()

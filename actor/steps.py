@@ -8,7 +8,8 @@ flushed MCAP record). No time window decides what is kept.
 
 Sending is go-back-N: at most `WINDOW` Steps are in flight (sent, not acknowledged). The learner takes a
 robot's Steps in seq order only, so when the watermark does not move for `RESEND_AFTER_S` while Steps
-are in flight, or a learner (re)appears (matching, or its liveliness token), the in-flight Steps are
+are in flight, or a learner (re)appears (the publisher matches, or the learner's liveliness token shows
+while it matches), the in-flight Steps are
 sent again from the oldest; the learner drops the ones it already has. On a learner's appearance the
 sender also asks it for its watermark (a query on the durable key).
 """
@@ -47,9 +48,12 @@ class StepSender:
     """Owns the Step publisher, the durable spool and the watermark subscription; `submit` from the loop."""
 
     def __init__(self, publisher: Any, spool: Spool, session: Any = None, policy: str = "default",
-                 robot: str = "robot0", on_stored: Callable[[bytes], None] | None = None) -> None:
+                 robot: str = "robot0", on_stored: Callable[[bytes], None] | None = None,
+                 learner_alive: Callable[[], bool] | None = None) -> None:
         self.publisher, self.spool, self.session = publisher, spool, session
         self.on_stored = on_stored  # called with each Step once it is in the spool (the actor's own record)
+        self.learner_alive = learner_alive  # the learner's liveliness token (another subscriber may match too)
+        self._was_alive = False
         self.robot, self.durable_key = robot, topics.durable(policy, robot)
         self.sent_live = 0  # first transmissions
         self.spooled = 0  # Steps that waited in the spool because no learner matched when they were made
@@ -101,9 +105,11 @@ class StepSender:
         running = self._store_submitted()
         self._take_watermarks()
         matching = bool(self.publisher.matching_status.matching)
-        if matching and not self._was_matching:
+        alive = self.learner_alive() if self.learner_alive is not None else matching
+        if matching and ((not self._was_matching) or (alive and not self._was_alive)):
             self._on_learner_appeared()
         self._was_matching = matching
+        self._was_alive = alive and matching
         if matching:
             self._resend_if_stalled()
             self._send_some()
