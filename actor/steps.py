@@ -60,9 +60,6 @@ class StepSender:
         self.resent = 0  # transmissions again of Steps in flight (learner returned or silent)
         self.bad_watermarks = 0
         self.watermark = -1  # the newest watermark heard for this robot (-1: none yet)
-        self.acked_at: dict[int, float] = {}  # seq -> monotonic time the watermark covered it (bench)
-        self.sent_at: dict[int, float] = {}  # seq -> monotonic time of its first transmission (bench)
-        self.keep_timings = False
         self._queue: queue.SimpleQueue[tuple[bytes, bool] | None] = queue.SimpleQueue()
         self._wake = threading.Event()
         self._marks: queue.SimpleQueue[bytes] = queue.SimpleQueue()
@@ -149,12 +146,6 @@ class StepSender:
         if msg.seq != self.watermark:
             self._last_progress = time.monotonic()
         self.watermark = msg.seq
-        if self.keep_timings:
-            now = time.monotonic()
-            for entry in self.spool.inflight:
-                if entry.seq > msg.seq:
-                    break
-                self.acked_at.setdefault(entry.seq, now)
         done = self.spool.acknowledge(msg.seq)
         self._cursor = max(0, self._cursor - done)
 
@@ -196,8 +187,6 @@ class StepSender:
             self.sent_live += 1
             if len(self.spool.inflight) == 1:
                 self._last_progress = time.monotonic()  # the stall clock starts with the first in flight
-            if self.keep_timings:
-                self.sent_at[entry.seq] = time.monotonic()
         return entry
 
     # ------------------------------------------------------------------ exit
