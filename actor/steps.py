@@ -8,7 +8,8 @@ flushed MCAP record). No time window decides what is kept.
 
 Sending is go-back-N: at most `WINDOW` Steps are in flight (sent, not acknowledged). The learner takes a
 robot's Steps in seq order only, so when the watermark does not move for `RESEND_AFTER_S` while Steps
-are in flight, or a learner (re)appears (matching, or its liveliness token), the in-flight Steps are
+are in flight, or a learner (re)appears (the publisher matches, or the learner's liveliness token shows
+while it matches), the in-flight Steps are
 sent again from the oldest; the learner drops the ones it already has. On a learner's appearance the
 sender also asks it for its watermark (a query on the durable key).
 """
@@ -47,18 +48,18 @@ class StepSender:
     """Owns the Step publisher, the durable spool and the watermark subscription; `submit` from the loop."""
 
     def __init__(self, publisher: Any, spool: Spool, session: Any = None, policy: str = "default",
-                 robot: str = "robot0", on_stored: Callable[[bytes], None] | None = None) -> None:
+                 robot: str = "robot0", on_stored: Callable[[bytes], None] | None = None,
+                 learner_alive: Callable[[], bool] | None = None) -> None:
         self.publisher, self.spool, self.session = publisher, spool, session
         self.on_stored = on_stored  # called with each Step once it is in the spool (the actor's own record)
-        self.durable_key = topics.durable(policy, robot)
+        self.learner_alive = learner_alive  # the learner's liveliness token (another subscriber may match too)
+        self._was_alive = False
+        self.robot, self.durable_key = robot, topics.durable(policy, robot)
         self.sent_live = 0  # first transmissions
         self.spooled = 0  # Steps that waited in the spool because no learner matched when they were made
         self.resent = 0  # transmissions again of Steps in flight (learner returned or silent)
         self.bad_watermarks = 0
         self.watermark = -1  # the newest watermark heard for this robot (-1: none yet)
-        self.acked_at: dict[int, float] = {}  # seq -> monotonic time the watermark covered it (bench)
-        self.sent_at: dict[int, float] = {}  # seq -> monotonic time of its first transmission (bench)
-        self.keep_timings = False
         self._queue: queue.SimpleQueue[tuple[bytes, bool] | None] = queue.SimpleQueue()
         self._wake = threading.Event()
         self._marks: queue.SimpleQueue[bytes] = queue.SimpleQueue()
@@ -101,9 +102,11 @@ class StepSender:
         running = self._store_submitted()
         self._take_watermarks()
         matching = bool(self.publisher.matching_status.matching)
-        if matching and not self._was_matching:
+        alive = self.learner_alive() if self.learner_alive is not None else matching
+        if matching and ((not self._was_matching) or (alive and not self._was_alive)):
             self._on_learner_appeared()
         self._was_matching = matching
+        self._was_alive = alive and matching
         if matching:
             self._resend_if_stalled()
             self._send_some()
@@ -134,6 +137,8 @@ class StepSender:
     def _take_watermark(self, data: bytes) -> None:
         try:
             msg = decode(data, Message)
+            if msg.robot != self.robot:
+                raise DecodeError(f"robot: a watermark for {msg.robot!r} on {self.durable_key}")
         except DecodeError as exc:
             self.bad_watermarks += 1
             log.warning("dropped a malformed durable watermark (%d so far): %s", self.bad_watermarks, exc)
@@ -141,12 +146,6 @@ class StepSender:
         if msg.seq != self.watermark:
             self._last_progress = time.monotonic()
         self.watermark = msg.seq
-        if self.keep_timings:
-            now = time.monotonic()
-            for entry in self.spool.inflight:
-                if entry.seq > msg.seq:
-                    break
-                self.acked_at.setdefault(entry.seq, now)
         done = self.spool.acknowledge(msg.seq)
         self._cursor = max(0, self._cursor - done)
 
@@ -188,8 +187,6 @@ class StepSender:
             self.sent_live += 1
             if len(self.spool.inflight) == 1:
                 self._last_progress = time.monotonic()  # the stall clock starts with the first in flight
-            if self.keep_timings:
-                self.sent_at[entry.seq] = time.monotonic()
         return entry
 
     # ------------------------------------------------------------------ exit
