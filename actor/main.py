@@ -39,12 +39,16 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     stop = stop or threading.Event()
     _install_stop_signals(stop)
+    from pvp4real.common.reach import ReachWatch
+
     with open_session(cfg) as session:
+        reach = ReachWatch(session, cfg, log).start()  # a peer retries quietly: say when nobody is there
         try:
             driver = make_driver(cfg, session)
             driver.connect()
         except DriverUnavailableError as exc:
             print(f"pvp4real actor: {exc}", file=sys.stderr)
+            reach.close()
             return 2
         actor = Actor(cfg, session, driver)
         try:
@@ -52,6 +56,7 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
                      cfg.rate_hz, cfg.speedup)
             actor.run(stop)
         finally:
+            reach.close()
             actor.close()
             driver.close()
             if cfg.stats_file:

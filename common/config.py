@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import difflib
+import json
+import re
 import sys
 import types
 import typing
@@ -25,7 +28,13 @@ else:  # pragma: no cover
 T = TypeVar("T")
 
 
-class ConfigError(ValueError):
+class UserError(Exception):
+    """A failure the user caused and can fix (a bad flag, a missing file, a model of another task).
+
+    Its message is one line naming the thing and the fix; `pvp4real` prints it and exits 2, no traceback."""
+
+
+class ConfigError(UserError, ValueError):
     """A config value is unknown, of the wrong type or out of range; the message names the field."""
 
 
@@ -54,7 +63,40 @@ class NetConfig:
         if self.lease_ms < 100:
             raise ConfigError(f"lease_ms: must be >= 100, got {self.lease_ms}")
         if self.mode == "client" and not self.connect:
-            raise ConfigError("connect: a client needs at least one endpoint to connect to")
+            raise ConfigError("connect: a client needs at least one endpoint to connect to (--connect tcp/HOST:7447)")
+        for name in ("connect", "listen"):
+            for i, endpoint in enumerate(getattr(self, name)):
+                check_endpoint(f"{name}[{i}]", endpoint)
+
+    def check_environment(self) -> None:
+        """What `validate` cannot see from the text alone: the files named exist (checked before a start)."""
+        if self.zenoh_config and not Path(self.zenoh_config).is_file():
+            raise ConfigError(f"zenoh_config: no such file {self.zenoh_config} (make it with deploy/fleet.py, see "
+                              "docs/real-robot.md, or pass --zenoh-config FILE)")
+
+
+ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+_HOST_PORT = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def check_endpoint(name: str, endpoint: str) -> None:
+    """A Zenoh endpoint `PROTO/ADDRESS` (tcp/udp/tls/quic/ws: `HOST:PORT`), else a ConfigError with an example."""
+    proto, _, address = endpoint.partition("/")
+    example = "e.g. tcp/192.168.1.10:7447 or tls/laptop.local:7447"
+    if proto not in ENDPOINT_PROTOCOLS or not address:
+        raise ConfigError(f"{name}: {endpoint!r} is not a Zenoh endpoint PROTO/ADDRESS ({example}; PROTO one of "
+                          f"{', '.join(ENDPOINT_PROTOCOLS)})")
+    if proto in _HOST_PORT:
+        host, _, port = re.split(r"[?#]", address, maxsplit=1)[0].rpartition(":")
+        if not host or not port.isdigit() or int(port) > 65535:
+            raise ConfigError(f"{name}: {endpoint!r} needs HOST:PORT with a port in 0-65535 ({example})")
+
+
+def check_id(name: str, value: str) -> None:
+    """A robot or policy id is one Zenoh key chunk: no '/', wildcards or spaces."""
+    if not value or any(c in "/*$?#@" or c.isspace() for c in value):
+        raise ConfigError(f"{name}: {value!r} must be one non-empty word without spaces, '/', '*', '$', '?', '#' "
+                          "or '@', e.g. coco1")
 
 
 def _field_types(cls: type) -> dict[str, Any]:
@@ -171,25 +213,66 @@ def _toml_table(data: dict[str, Any], prefix: str) -> str:
     return text
 
 
-def _flag_help(f: dataclasses.Field, cfg: Any) -> str:
-    return f"{f.metadata.get('doc', '')} (default: {getattr(cfg, f.name)!r})"
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: `prog: unknown option --robto (did you mean --robot?); see prog --help`."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"{self.prog}: {message}{self._hint(message)}; see {self.prog} --help\n")
+
+    def _hint(self, message: str) -> str:
+        words = [w for w in message.replace(",", " ").split() if w.startswith("--")]
+        known = [s for a in self._actions for s in a.option_strings]
+        close = [m for w in words for m in difflib.get_close_matches(w.split("=")[0], known, n=1)]
+        return f" (did you mean {close[0]}?)" if close else ""
 
 
-def _add_flags(parser: argparse.ArgumentParser, cls: type, defaults: Any, prefix: str = "") -> None:
+def _metavar(tp: Any) -> str:
+    """The flag's value in --help: its type, or its choices."""
+    tp = _is_optional(tp)[1]
+    if typing.get_origin(tp) is Literal:
+        return "{" + ",".join(map(str, typing.get_args(tp))) + "}"
+    if typing.get_origin(tp) is list:
+        item = _metavar(typing.get_args(tp)[0])
+        return f"{item}[,{item}]"
+    return {int: "INT", float: "FLOAT", str: "TEXT"}.get(tp, "VALUE")
+
+
+def _flag_help(f: dataclasses.Field, cfg: Any, tp: Any) -> str:
+    default = getattr(cfg, f.name)
+    shown = ",".join(default) if isinstance(default, list) else default
+    repeat = "; repeatable" if typing.get_origin(_is_optional(tp)[1]) is list else ""
+    return f"{f.metadata.get('doc', '')} (default: {shown if shown != '' else 'empty'}{repeat})".replace("%", "%%")
+
+
+def _group_title(cls: type, prefix: str, doc: str) -> str:
+    if prefix:
+        return f"[{prefix.rstrip('.')}] {doc}".rstrip()
+    return f"{(cls.__doc__ or cls.__name__).strip().splitlines()[0].split(':')[0]} options"
+
+
+def _add_flags(parser: argparse.ArgumentParser, cls: type, defaults: Any, prefix: str = "", doc: str = "") -> None:
+    """One argument group per config section: the process's own fields, the network, each [table]."""
     hints = _field_types(cls)
+    own = parser.add_argument_group(_group_title(cls, prefix, doc))
+    net = parser.add_argument_group("network (Zenoh)") if not prefix and issubclass(cls, NetConfig) else own
+    net_fields = {f.name for f in dataclasses.fields(NetConfig)}
+    nested = []
     for f in dataclasses.fields(cls):
         tp, dest = hints[f.name], prefix + f.name
         if dataclasses.is_dataclass(tp):
-            _add_flags(parser, tp, getattr(defaults, f.name), dest + ".")
+            nested.append((f, tp, dest))
             continue
+        group = net if not prefix and f.name in net_fields else own
         flag = "--" + dest.replace("_", "-")
-        kind = _is_optional(tp)[1]
-        if kind is bool:
-            parser.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None,
-                                help=_flag_help(f, defaults))
+        if _is_optional(tp)[1] is bool:
+            group.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None,
+                               help=_flag_help(f, defaults, tp))
         else:
-            parser.add_argument(flag, dest=dest, default=None, metavar=f.name.upper(),
-                                help=_flag_help(f, defaults))
+            action = "append" if typing.get_origin(_is_optional(tp)[1]) is list else "store"
+            group.add_argument(flag, dest=dest, default=None, action=action, metavar=_metavar(tp),
+                               help=_flag_help(f, defaults, tp))
+    for f, tp, dest in nested:
+        _add_flags(parser, tp, getattr(defaults, f.name), dest + ".", f.metadata.get("doc", ""))
 
 
 def _set_path(data: dict[str, Any], dotted: str, value: Any) -> None:
@@ -199,28 +282,78 @@ def _set_path(data: dict[str, Any], dotted: str, value: Any) -> None:
     data[leaf] = value
 
 
-def parse(cls: type[T], argv: Sequence[str] | None = None, prog: str | None = None) -> T:
-    """`--config FILE.toml` then `--field value` flags → a validated `cls`; `--help` lists every field."""
-    parser = argparse.ArgumentParser(prog=prog, description=(cls.__doc__ or "").strip().splitlines()[0])
-    parser.add_argument("--config", type=Path, default=None, help="TOML file with this process's options")
+def _cli_value(value: Any) -> Any:
+    """A flag's value: a repeated list flag is one list, each occurrence also split at commas."""
+    if isinstance(value, list):
+        return [v for item in value for v in str(item).split(",") if v]
+    return value
+
+
+def _where(exc: ConfigError, flags: dict[str, str], config: Path | None) -> ConfigError:
+    """The error naming what the user typed: the flag (`--max-steps`) or the TOML key and its file."""
+    text = str(exc)
+    key, sep, rest = text.partition(":")
+    base = key.split("[")[0]
+    if not sep or " " in key:
+        return exc
+    if base in flags:
+        return ConfigError(f"{flags[base]}{key[len(base):]}:{rest}")
+    if config is not None:
+        return ConfigError(f"{config}: {key}:{rest}")
+    return exc
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"--config {path}: no such file") from None
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"--config {path}: {exc}") from None
+
+
+def make_parser(cls: type, prog: str | None = None) -> argparse.ArgumentParser:
+    """The parser of `cls`: `--config`, `--print-config`, then one group of flags per config section."""
+    doc = (cls.__doc__ or "").strip().splitlines()[0]
+    parser = _Parser(prog=prog, description=doc, usage="%(prog)s [--config FILE.toml] [options]",
+                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                     epilog="A flag overrides the same key of --config; list flags repeat or take commas.")
+    parser.add_argument("--config", type=Path, default=None, metavar="FILE.toml",
+                        help="TOML file with this process's options (keys as the flags, [tables] as the prefixes)")
+    parser.add_argument("--print-config", action="store_true", help="print the resolved config as TOML and exit")
     _add_flags(parser, cls, cls())
+    return parser
+
+
+def parse(cls: type[T], argv: Sequence[str] | None = None, prog: str | None = None, check: bool = False) -> T:
+    """`--config FILE.toml` then `--field value` flags → a validated `cls`; `--help` lists every field.
+
+    A ConfigError names the flag typed, or the TOML key and its file. `check=True` also runs the config's
+    `check_environment()` (files it names exist, the device is there): what a process about to start needs."""
+    parser = make_parser(cls, prog)
     args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
-    data: dict[str, Any] = {}
-    if args.config is not None:
-        try:
-            data = tomllib.loads(args.config.read_text())
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise ConfigError(f"--config {args.config}: {exc}") from None
+    data = _read_toml(args.config) if args.config is not None else {}
+    flags = {}
     for dest, value in vars(args).items():
-        if dest != "config" and value is not None:
-            _set_path(data, dest, value)
-    return from_dict(cls, data)
+        if dest not in ("config", "print_config") and value is not None:
+            _set_path(data, dest, _cli_value(value))
+            flags[dest] = "--" + dest.replace("_", "-")
+    try:
+        cfg = from_dict(cls, data)
+        if args.print_config:
+            print(to_toml(cfg), end="")
+            raise SystemExit(0)
+        if check and hasattr(cfg, "check_environment"):
+            cfg.check_environment()
+    except ConfigError as exc:
+        raise _where(exc, flags, args.config) from None
+    return cfg
 
 
 def parse_or_exit(cls: type[T], argv: Sequence[str] | None = None, prog: str | None = None) -> T:
-    """`parse`, printing a ConfigError as one clear line and exiting 2 (for entry points)."""
+    """`parse(check=True)`, printing a ConfigError as one clear line and exiting 2 (for entry points)."""
     try:
-        return parse(cls, argv, prog)
+        return parse(cls, argv, prog, check=True)
     except ConfigError as exc:
         print(f"{prog or 'pvp4real'}: config error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
@@ -300,7 +433,7 @@ class ActorConfig(NetConfig):
 
     robot: str = option("robot0", "robot id: the key subtree pvp4real/robot/<id>/...")
     policy: str = option("default", "policy name whose weights this robot follows")
-    driver: str = option("fake", "robot driver: fake, ros2, go2, ...")
+    driver: Literal["fake", "ros2", "go2"] = option("fake", "robot driver: fake (simulated), ros2 (over Zenoh), go2")
     task: Literal["nav", "follow"] = option("follow", "task: nav (RGB-D camera) or follow (person box)")
     embodiment: Literal["coco", "go2"] = option("coco", "fake robot's embodiment profile")
     rate_hz: float = option(5.0, "control rate")
@@ -330,6 +463,49 @@ class ActorConfig(NetConfig):
             raise ConfigError(f"takeover_deadline_s: must be in [0.01, 5], got {self.takeover_deadline_s}")
         if not 1 <= self.jpeg_quality <= 100:
             raise ConfigError(f"jpeg_quality: must be in [1, 100], got {self.jpeg_quality}")
+        check_id("robot", self.robot)
+        check_id("policy", self.policy)
+        _at_least(self, max_steps=0, spool_max_mb=1, wait_learner_s=0, seed=0)
+        if not 0 <= self.realtime_priority <= 99:
+            raise ConfigError(f"realtime_priority: must be in [0, 99], got {self.realtime_priority}")
+
+
+def _at_least(cfg: Any, **bounds: float) -> None:
+    for name, low in bounds.items():
+        if getattr(cfg, name) < low:
+            raise ConfigError(f"{name}: must be >= {low}, got {getattr(cfg, name)}")
+
+
+DEVICE_HELP = "auto, cpu, cuda, cuda:N or mps"
+
+
+def check_device(name: str) -> None:
+    """A torch device name pvp4real trains on (the text only; `device_available` asks torch)."""
+    if name not in ("auto", "cpu") and not re.fullmatch(r"(cuda|mps)(:\d+)?", name):
+        raise ConfigError(f"device: {name!r} is not a torch device pvp4real trains on ({DEVICE_HELP})")
+
+
+def device_available(name: str) -> None:
+    """Raises if the named accelerator is absent: a run must not fall back to the CPU unannounced."""
+    if name in ("auto", "cpu"):
+        return
+    import torch
+
+    kind, _, index = name.partition(":")
+    if kind == "cuda" and (not torch.cuda.is_available() or int(index or 0) >= torch.cuda.device_count()):
+        raise ConfigError(f"device: {name!r} but torch {torch.__version__} sees {torch.cuda.device_count()} CUDA "
+                          "GPU(s) here: use --device cpu (or auto: the GPU when there is one)")
+    if kind == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"device: {name!r} but this machine has no MPS (Apple GPU): use --device cpu or auto")
+
+
+def resolve_device(name: str) -> str:
+    """The device a run actually uses (auto: cuda when torch sees a GPU, else cpu), for the start-up log."""
+    if name != "auto":
+        return name
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 @dataclasses.dataclass
@@ -339,7 +515,7 @@ class LearnerConfig(NetConfig):
     policy: str = option("default", "policy name: weights go to pvp4real/policy/<name>/weights")
     task: Literal["nav", "follow"] = option("follow", "task the robots run (fixes the observation space)")
     variant: Literal["pvp4real", "pvp", "bc"] = option("pvp4real", "learning method")
-    device: str = option("auto", "torch device: auto, cpu, cuda")
+    device: str = option("auto", f"torch device: {DEVICE_HELP} (auto: cuda when there is a GPU)")
     batch_size: int = option(1024, "minibatch size N (half from each buffer)")
     learning_rate: float = option(1e-4, "Adam learning rate of policy and critic")
     gamma: float = option(0.99, "discount of the reward-free TD target")
@@ -365,6 +541,27 @@ class LearnerConfig(NetConfig):
             raise ConfigError(f"tau: must be in (0, 1], got {self.tau}")
         if not 0 <= self.gamma < 1:
             raise ConfigError(f"gamma: must be in [0, 1), got {self.gamma}")
+        if self.learning_rate <= 0:
+            raise ConfigError(f"learning_rate: must be > 0, got {self.learning_rate}")
+        _at_least(self, publish_every_updates=1, publish_every_s=0, checkpoint_every_steps=1,
+                  buffer_size=self.batch_size, seed=0)
+        check_id("policy", self.policy)
+        check_device(self.device)
+        if self.resume and not self.run_dir:
+            raise ConfigError("resume: needs the run folder to resume: add --run-dir runs/<time>-<task>")
+
+    def check_environment(self) -> None:
+        super().check_environment()
+        device_available(self.device)
+        meta = Path(self.run_dir) / "checkpoint.json"
+        if self.resume and meta.is_file():
+            try:
+                task = json.loads(meta.read_text()).get("task")
+            except (OSError, ValueError) as exc:
+                raise ConfigError(f"resume: cannot read {meta}: {exc}") from None
+            if task not in (None, self.task):
+                raise ConfigError(f"resume: {self.run_dir} is a run of task {task!r}, not {self.task!r}: add --task "
+                                  f"{task}, or give a new --run-dir")
 
 
 SDL_BUTTONS = ("a", "b", "x", "y", "back", "guide", "start", "leftstick", "rightstick", "leftshoulder",
@@ -448,7 +645,8 @@ class TeleopConfig(NetConfig):
     """pvp4real teleop: turns an input device (or the simulated human) into Takeover messages."""
 
     robot: str = option("robot0", "robot id to take over")
-    device: str = option("keyboard", "input device: gamepad, joystick, keyboard, simulated")
+    device: Literal["gamepad", "joystick", "keyboard", "simulated"] = option(
+        "keyboard", "input device (simulated: the paper's simulated human, for the fake robot)")
     rate_hz: float = option(20.0, "Takeover messages per second (>= 20 while running)")
     dry_run: bool = option(False, "print what would be sent instead of publishing it")
     sigma_steer: float = option(0.14, "simulated human: expert's std on steering (normalised)")
@@ -465,3 +663,4 @@ class TeleopConfig(NetConfig):
             raise ConfigError(f"rate_hz: the actor's deadline needs >= 20 Hz, got {self.rate_hz}")
         if self.sigma_steer <= 0 or self.sigma_throttle <= 0:
             raise ConfigError("sigma_steer/sigma_throttle: must be > 0")
+        check_id("robot", self.robot)

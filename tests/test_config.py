@@ -60,4 +60,4 @@ def test_parse_or_exit_prints_one_line(capsys: pytest.CaptureFixture[str]) -> No
     with pytest.raises(SystemExit) as exit_info:
         c.parse_or_exit(c.ActorConfig, ["--rate-hz", "nope"], prog="pvp4real actor")
     assert exit_info.value.code == 2
-    assert "pvp4real actor: config error: rate_hz: expected float" in capsys.readouterr().err
+    assert "pvp4real actor: config error: --rate-hz: expected float" in capsys.readouterr().err  # the flag typed
