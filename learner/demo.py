@@ -22,10 +22,6 @@ from typing import Any, Literal
 
 from pvp4real.common.config import ConfigError, option, parse_or_exit, to_toml
 
-PAPER_PVP4REAL = {  # design §6: the paper's real-robot PVP4Real success rates
-    "nav": {"straight": 1.00, "static": 0.85, "dynamic": 0.90, "estop": 1.00},
-    "follow": {"straight": 1.00, "left_curve": 0.80, "right_curve": 1.00, "sudden_stop": 0.85},  # coco
-}
 PROGRESS_EVERY_S = 5.0
 
 
@@ -215,10 +211,13 @@ def run(cfg: DemoConfig) -> dict[str, Any]:
 
 
 def _results(cfg: DemoConfig, run_dir: Path, timing: dict, curves: Any, table: dict, wall_s: float) -> dict:
+    from pvp4real.common.sim.evaluate import paper_column
+
     learner = _read_json(run_dir / "stats.json")
     actor = _read_json(run_dir / "actor-stats.json")
     return {
-        "task": cfg.task, "steps": cfg.steps, "speedup": cfg.speedup, "batch_size": _batch(cfg), "variant": cfg.variant,
+        "task": cfg.task, "embodiment": cfg.embodiment, "policy": str(run_dir / "policy.weights"), "steps": cfg.steps,
+        "speedup": cfg.speedup, "batch_size": _batch(cfg), "variant": cfg.variant,
         "wall_s": round(wall_s, 1), **{k: round(v, 1) if isinstance(v, float) else v for k, v in timing.items()},
         "training": {"transitions": learner.get("transitions"), "updates": learner.get("updates"),
                      "gaps": learner.get("gaps"), "duplicates": learner.get("duplicates"),
@@ -226,20 +225,21 @@ def _results(cfg: DemoConfig, run_dir: Path, timing: dict, curves: Any, table: d
                      "takeover_rate_overall": round(curves.takeover_rate(len(curves.takeover)), 3),
                      "takeover_rate_last_500": round(curves.takeover_rate(500), 3),
                      "weights_version_at_robot": actor.get("weights_version")},
-        "eval": table, "paper_pvp4real": PAPER_PVP4REAL.get(cfg.task, {}),
+        "eval": table, "paper_pvp4real": paper_column(cfg.task, cfg.embodiment),
     }
 
 
 def format_table(results: dict) -> str:
-    rows = [f"{'sub-task':<14} {'success':>8} {'paper':>6}"]
-    for name, value in results["eval"].items():
-        paper = results["paper_pvp4real"].get(name)
-        rows.append(f"{name:<14} {value:>8.2f} {paper if paper is not None else '':>6}")
+    """`pvp4real eval`'s table (a row per sub-task, the paper's column), then the training's figures."""
+    from pvp4real.common.sim.evaluate import format_table as eval_table
+
+    evaluation = {"task": results["task"], "embodiment": results.get("embodiment", "coco"),
+                  "policy": results.get("policy", "policy.weights"), "subtasks": results["eval_detail"]}
     t = results["training"]
-    rows.append(f"takeover rate, last 500 steps: {t['takeover_rate_last_500']:.1%} (overall "
-                f"{t['takeover_rate_overall']:.1%}); {t['transitions']} transitions, {t['updates']} updates; "
-                f"wall {results['wall_s']:.0f} s")
-    return "\n".join(rows)
+    return (eval_table(evaluation) + "\n"
+            f"takeover rate, last 500 steps: {t['takeover_rate_last_500']:.1%} (overall "
+            f"{t['takeover_rate_overall']:.1%}); {t['transitions']} transitions, {t['updates']} updates; "
+            f"wall {results['wall_s']:.0f} s")
 
 
 def cli(argv: list[str]) -> int:

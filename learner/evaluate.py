@@ -1,26 +1,36 @@
 """`pvp4real eval`: the paper's sub-task table of a policy on the fake robot.
 
-    pvp4real eval --task nav|follow [--embodiment coco|go2] --policy expert|random|straight|PATH --trials 20
-                  [--json FILE]
+    pvp4real eval --policy RUN_FOLDER|policy.weights|policy.zip|expert|random|straight [--task nav|follow]
+                  [--embodiment coco|go2] [--trials 20] [--json FILE]
 
-PATH is a stable-baselines3 .zip saved by the learner (PVP4Real, or any TD3-compatible model). The table is
-printed; `--json FILE` also writes {"task", "embodiment", "policy", "subtasks": {name: {"success_rate",
-"trials", "reasons": {reason: count}, ...}}}.
+A run folder of `pvp4real learner` / `pvp4real demo` evaluates its `policy.weights` (the file the actor runs),
+else its `policy.zip` (the SB3 model). The task comes from the run's `checkpoint.json`, or from the policy's
+input shape; `--task` is needed only for the built-in policies and must agree with a saved one. The table is
+`pvp4real demo`'s (a row per sub-task, the paper's PVP4Real column); `--json FILE` also writes {"task",
+"embodiment", "policy", "subtasks": {name: {"success_rate", "trials", "reasons": {reason: count}, ...}}}.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pvp4real.common.config import UserError
 from pvp4real.common.sim.evaluate import EXPERT, SUBTASKS, RandomPolicy, evaluate, format_table, straight_policy
 
 BUILTIN = ("expert", "random", "straight")
+WEIGHTS, MODEL, META = "policy.weights", "policy.zip", "checkpoint.json"
+
+
+class PolicyError(UserError):
+    """--policy names no file, or a file that is not a policy of pvp4real; the message says which."""
 
 
 def model_class() -> Any:
@@ -36,48 +46,102 @@ def model_class() -> Any:
     return PVP4Real
 
 
-def load_policy(path: Path, device: str = "cpu"):
-    """A `policy_fn(obs) -> action` from an SB3 .zip (deterministic actions), or a run folder's policy.zip."""
-    if path.is_dir():  # a run folder of `pvp4real learner` / `pvp4real demo`
-        path = path / "policy.zip"
+def policy_file(path: Path) -> Path:
+    """The file to load: a run folder's policy.weights (else its policy.zip), or the file named."""
+    if path.is_dir():
+        for name in (WEIGHTS, MODEL):
+            if (path / name).is_file():
+                return path / name
+        raise PolicyError(f"--policy {path}: the folder holds neither {WEIGHTS} nor {MODEL} (is it a run folder?)")
     if not path.is_file():
-        raise FileNotFoundError(f"--policy {path}: no such file (or use one of {', '.join(BUILTIN)})")
-    model = model_class().load(str(path), device=device)
+        raise PolicyError(f"--policy {path}: no such file (give a run folder, {WEIGHTS}, {MODEL}, or one of "
+                          f"{', '.join(BUILTIN)})")
+    if path.suffix not in (".weights", ".zip"):
+        raise PolicyError(f"--policy {path}: expected a run folder, a .weights or a .zip file of pvp4real learner")
+    return path
+
+
+def _task_of_shape(shape: tuple[int, ...]) -> str:
+    return "nav" if len(shape) == 3 else "follow"  # RGB-D frames (84, 84, 20) vs the box vector (25,)
+
+
+def load_weights_policy(path: Path) -> tuple[Callable[[np.ndarray], np.ndarray], str]:
+    from pvp4real.common.protocol import DecodeError
+    from pvp4real.learner.policy_file import load_policy as load_file
+
+    try:
+        act, spec = load_file(path)
+    except (DecodeError, ValueError, KeyError, TypeError) as exc:
+        raise PolicyError(f"--policy {path}: not a policy.weights file of pvp4real ({exc})") from None
+    return act, _task_of_shape(tuple(spec["obs_shape"]))
+
+
+def load_model_policy(path: Path, device: str = "cpu") -> tuple[Callable[[np.ndarray], np.ndarray], str]:
+    """(policy_fn, task) of an SB3 .zip saved by the learner (deterministic actions)."""
+    try:
+        model = model_class().load(str(path), device=device)
+    except Exception as exc:  # SB3 raises whatever its unzip/unpickle hits: all mean "not a model"
+        why = " ".join(str(exc).split())[:120]
+        raise PolicyError(f"--policy {path}: not a stable-baselines3 model saved by pvp4real learner "
+                          f"({type(exc).__name__}: {why})") from None
 
     def policy_fn(obs: np.ndarray) -> np.ndarray:
         action, _ = model.predict(obs, deterministic=True)
         return np.asarray(action, np.float32).reshape(2)
 
-    policy_fn.__name__ = path.name
-    return policy_fn
+    return policy_fn, _task_of_shape(tuple(model.observation_space.shape))
 
 
-def resolve_policy(spec: str, seed: int, device: str):
-    if spec == "expert":
-        return EXPERT
-    if spec == "random":
-        return RandomPolicy(seed)
-    if spec == "straight":
-        return straight_policy
-    return load_policy(Path(spec), device)
+def load_policy(path: Path, device: str = "cpu") -> Callable[[np.ndarray], np.ndarray]:
+    """A `policy_fn(obs) -> action` from a run folder, policy.weights or an SB3 .zip."""
+    fn, _ = load_saved(path, device)
+    return fn
+
+
+def load_saved(path: Path, device: str = "cpu") -> tuple[Callable[[np.ndarray], np.ndarray], str]:
+    """(policy_fn, task) of a saved policy; the task from the run's checkpoint.json when there is one."""
+    path = policy_file(path)
+    fn, task = load_weights_policy(path) if path.suffix == ".weights" else load_model_policy(path, device)
+    meta = path.parent / META
+    if meta.is_file():
+        with contextlib.suppress(OSError, ValueError):  # unreadable: the policy's own shape told the task
+            task = json.loads(meta.read_text()).get("task", task)
+    fn.__name__ = str(path)
+    return fn, task
+
+
+def resolve_policy(spec: str, task: str | None, seed: int, device: str) -> tuple[Any, str]:
+    """(policy, task): a built-in needs `task`; a saved policy brings its own, which `task` must match."""
+    if spec in BUILTIN:
+        if task is None:
+            raise PolicyError(f"--policy {spec}: a built-in policy needs --task nav or --task follow")
+        return {"expert": EXPERT, "random": RandomPolicy(seed), "straight": straight_policy}[spec], task
+    fn, saved = load_saved(Path(spec), device)
+    if task is not None and task != saved:
+        raise PolicyError(f"--task {task}: the policy {spec} was trained for task {saved!r} (drop --task)")
+    return fn, saved
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="pvp4real eval", description="the paper's sub-task table on the fake robot")
-    parser.add_argument("--task", choices=tuple(SUBTASKS), required=True)
-    parser.add_argument("--embodiment", choices=("coco", "go2"), default="coco")
-    parser.add_argument("--policy", default=None, help=f"{' | '.join(BUILTIN)} | PATH to an SB3 .zip")
+    from pvp4real.common.config import _Parser
+
+    parser = _Parser(prog="pvp4real eval", description="the paper's sub-task table of a policy on the fake robot",
+                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--policy", default=None, help=f"run folder | {WEIGHTS} | {MODEL} | {' | '.join(BUILTIN)}")
     parser.add_argument("--checkpoint", default=None, help="same as --policy PATH")
-    parser.add_argument("--trials", type=int, default=20)
-    parser.add_argument("--subtasks", default="", help="comma-separated subset (default: all of the task's)")
-    parser.add_argument("--json", type=Path, default=None, help="write the table's figures to this file")
+    parser.add_argument("--task", choices=tuple(SUBTASKS), default=None,
+                        help="needed for a built-in policy; a saved policy's run says its own")
+    parser.add_argument("--embodiment", choices=("coco", "go2"), default="coco", help="fake robot's profile")
+    parser.add_argument("--trials", type=int, default=20, help="episodes per sub-task (the paper: 20)")
+    parser.add_argument("--subtasks", default="", help="comma-separated subset (empty: all of the task's)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the table's figures to this file")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random policy")
-    parser.add_argument("--device", default="cpu", help="torch device for a loaded model")
+    parser.add_argument("--device", default="cpu", help="torch device for a loaded SB3 model")
     args = parser.parse_args(argv)
     if (args.policy is None) == (args.checkpoint is None):
         parser.error("give exactly one of --policy and --checkpoint")
     if args.trials < 1:
-        parser.error("--trials must be >= 1")
+        parser.error(f"--trials must be >= 1, got {args.trials}")
     return args
 
 
@@ -85,11 +149,11 @@ def cli(argv: list[str]) -> int:
     args = parse_args(argv)
     spec = args.policy or args.checkpoint
     try:
-        policy = resolve_policy(spec, args.seed, args.device)
+        policy, task = resolve_policy(spec, args.task, args.seed, args.device)
         subtasks = [s for s in args.subtasks.split(",") if s] or None
-        result = evaluate(policy, args.task, args.embodiment, args.trials, subtasks, name=Path(spec).name,
+        result = evaluate(policy, task, args.embodiment, args.trials, subtasks, name=spec,
                           progress=lambda line: print(line, file=sys.stderr, flush=True))
-    except (FileNotFoundError, ValueError) as exc:
+    except (PolicyError, ValueError) as exc:
         print(f"pvp4real eval: {exc}", file=sys.stderr)
         return 2
     print(format_table(result))

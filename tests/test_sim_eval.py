@@ -46,7 +46,7 @@ def test_eval_cli_writes_the_table_json(tmp_path, capsys) -> None:
     assert (data["task"], data["embodiment"], data["policy"]) == ("follow", "coco", "straight")
     assert set(data["subtasks"]) == set(SUBTASKS["follow"])
     assert data["subtasks"]["sharp_turn"]["reasons"] == {"lost": 2}
-    assert "success rate" in capsys.readouterr().out
+    assert "sub-task" in capsys.readouterr().out
     assert eval_cli.cli(["--task", "follow", "--policy", str(tmp_path / "missing.zip")]) == 2
 
 

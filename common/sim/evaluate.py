@@ -99,15 +99,30 @@ def _reasons_text(reasons: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in reasons.items())
 
 
+PAPER_PVP4REAL = {  # the paper's real-robot PVP4Real success rates after about 2,000 steps (docs/tasks.md)
+    ("nav", "coco"): {"straight": 1.00, "static": 0.85, "dynamic": 0.90, "estop": 1.00},
+    ("nav", "go2"): {"straight": 1.00, "static": 0.85, "dynamic": 0.90, "estop": 1.00},
+    ("follow", "coco"): {"straight": 1.00, "left_curve": 0.80, "right_curve": 1.00, "sudden_stop": 0.85},
+    ("follow", "go2"): {"straight": 1.00, "left_curve": 1.00, "right_curve": 1.00, "sharp_turn": 1.00,
+                        "sudden_stop": 1.00},
+}
+
+
+def paper_column(task: str, embodiment: str) -> dict[str, float]:
+    """The paper's PVP4Real success rate per sub-task (a sub-task the paper did not run is absent)."""
+    return PAPER_PVP4REAL.get((task, embodiment), {})
+
+
 def format_table(result: dict[str, Any]) -> str:
-    """The paper-style table: one column per sub-task, the success rate, then how the episodes ended."""
+    """The one table of `pvp4real eval` and `pvp4real demo`: a row per sub-task, its success rate, the paper's
+    PVP4Real figure beside it ("-": the paper did not run it), the trials and how the episodes ended."""
     subs = result["subtasks"]
-    width = max(16, *(len(s) + 2 for s in subs))
-    head = f"{result['task']} / {result['embodiment']} / policy {result['policy']}"
-    lines = [head, "".join(f"{s:>{width}}" for s in ["", *subs])]
-    lines.append(f"{'success rate':>{width}}" + "".join(f"{r['success_rate']:>{width}.2f}" for r in subs.values()))
-    lines.append(f"{'trials':>{width}}" + "".join(f"{r['trials']:>{width}d}" for r in subs.values()))
-    for reason in sorted({k for r in subs.values() for k in r["reasons"]}):
-        counts = "".join(f"{r['reasons'].get(reason, 0):>{width}d}" for r in subs.values())
-        lines.append(f"{'ended ' + reason:>{width}}" + counts)
+    paper = paper_column(result["task"], result["embodiment"])
+    width = max(14, *(len(s) + 2 for s in subs))
+    lines = [f"{result['task']} / {result['embodiment']} / policy {result['policy']}",
+             f"{'sub-task':<{width}}{'success':>8}{'paper':>7}{'trials':>8}  how the episodes ended"]
+    for name, row in subs.items():
+        ref = f"{paper[name]:.2f}" if name in paper else "-"
+        lines.append(f"{name:<{width}}{row['success_rate']:>8.2f}{ref:>7}{row['trials']:>8d}  "
+                     f"{_reasons_text(row['reasons'])}")
     return "\n".join(lines)

@@ -215,14 +215,23 @@ def _caption(sim: BaseSim, entry: dict, n: int, row: int) -> str:
 
 
 def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="pvp4real sim-render", description=__doc__.strip().splitlines()[0])
-    parser.add_argument("--task", choices=("nav", "follow"), required=True)
+    from ..config import _Parser
+    from .evaluate import SUBTASKS
+
+    parser = _Parser(prog="pvp4real sim-render", description=__doc__.strip().splitlines()[0],
+                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--task", choices=("nav", "follow"), required=True, help="which world")
     parser.add_argument("--out", type=Path, required=True, help="PNG file to write")
-    parser.add_argument("--embodiment", choices=("coco", "go2"), default="coco")
-    parser.add_argument("--scenario", default=None, help="train or an evaluation sub-task (default: a telling one)")
-    parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument("--embodiment", choices=("coco", "go2"), default="coco", help="fake robot's profile")
+    parser.add_argument("--scenario", default=None, help="train, or an evaluation sub-task: nav: "
+                        f"{', '.join(SUBTASKS['nav'])}; follow: {', '.join(SUBTASKS['follow'])} "
+                        "(default: train for nav, left_curve for follow)")
+    parser.add_argument("--seed", type=int, default=None, help=f"episode seed (default: {DEFAULT_NAV_SEED} for nav, "
+                        "0 for follow)")
     args = parser.parse_args(argv)
     scenario = args.scenario or ("train" if args.task == "nav" else "left_curve")
+    if scenario not in ("train", *SUBTASKS[args.task]):
+        parser.error(f"--scenario {scenario}: {args.task} has train, {', '.join(SUBTASKS[args.task])}")
     seed = args.seed if args.seed is not None else (DEFAULT_NAV_SEED if args.task == "nav" else 0)
     sim = make_sim(args.task, args.embodiment, seed=seed, scenario=scenario)
     log = run_episode(sim, lambda s: s.expert_action())
