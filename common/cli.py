@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ast
 import importlib.util
+import re
 import sys
 from collections.abc import Callable, Sequence
 from importlib.metadata import PackageNotFoundError, entry_points, version
@@ -31,9 +32,7 @@ SUMMARIES = {  # one line each for `pvp4real --help` (a plug-in's falls back to 
     "router": "a Zenoh router for a fleet (robots and laptop connect to it)",
     "bench": "run one benchmark: bench NAME [--json FILE] (bench --help lists them)",
 }
-ZENOH_FIX = ("check --mode/--connect/--listen/--zenoh-config: is something listening there, is the port free, do "
-             "both ends use the same protocol (tcp/ or tls/)?")
-
+ZENOH_FIX = "check --mode, --connect, --listen and --zenoh-config"
 
 def _registered(group: str) -> dict[str, object]:
     return {ep.name: ep for ep in entry_points(group=group)}
@@ -74,9 +73,23 @@ def user_error_line(prog: str, exc: BaseException) -> str | None:
     if isinstance(exc, UserError):
         return f"{prog}: {exc}"
     if type(exc).__name__ == "ZError" and type(exc).__module__.startswith("zenoh"):
-        first = " ".join(str(exc).split())[:300]
-        return f"{prog}: cannot open the Zenoh session: {first} ({ZENOH_FIX})"
+        return f"{prog}: {zenoh_error_text(str(exc))}"
     return None
+
+
+def zenoh_error_text(text: str) -> str:
+    """Zenoh's session-open error in the user's terms: what could not be done, and the fix."""
+    text = re.sub(r"\s+at\s+\S+?\.rs:\d+\.?", "", " ".join(text.split()))
+    unreachable = re.findall(r"Single\(([^)]+)\)", text)
+    if "Unable to connect" in text and unreachable:
+        return (f"cannot connect to {', '.join(unreachable)}: nothing answers there (start the router or learner "
+                "first; both ends must use the same address, port and protocol, tcp/ or tls/); --mode peer starts "
+                "anyway and keeps retrying")
+    in_use = re.search(r"bound to (\S+?):? \[", text)
+    if "Address already in use" in text:
+        where = in_use.group(1) if in_use else "the --listen endpoint"
+        return f"cannot listen on {where}: the port is in use (another pvp4real or zenohd?); pick another --listen port"
+    return f"cannot open the Zenoh session: {text[:300]} ({ZENOH_FIX})"
 
 
 def _run(prog: str, command: Callable[[list[str]], int | None], argv: list[str]) -> int:

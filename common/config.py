@@ -70,9 +70,18 @@ class NetConfig:
 
     def check_environment(self) -> None:
         """What `validate` cannot see from the text alone: the files named exist (checked before a start)."""
-        if self.zenoh_config and not Path(self.zenoh_config).is_file():
+        if not self.zenoh_config:
+            return
+        if not Path(self.zenoh_config).is_file():
             raise ConfigError(f"zenoh_config: no such file {self.zenoh_config} (make it with deploy/fleet.py, see "
                               "docs/real-robot.md, or pass --zenoh-config FILE)")
+        import zenoh
+
+        try:
+            zenoh.Config.from_file(self.zenoh_config)
+        except zenoh.ZError as exc:
+            why = re.sub(r"\s+at\s+\S+?\.rs:\d+\.?", "", " ".join(str(exc).split()))[:200]
+            raise ConfigError(f"zenoh_config: {self.zenoh_config} is not a valid Zenoh JSON5 config: {why}") from None
 
 
 ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
@@ -217,7 +226,8 @@ class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors: `prog: unknown option --robto (did you mean --robot?); see prog --help`."""
 
     def error(self, message: str) -> typing.NoReturn:
-        self.exit(2, f"{self.prog}: {message}{self._hint(message)}; see {self.prog} --help\n")
+        hint = self._hint(message) if "unrecognized" in message else ""
+        self.exit(2, f"{self.prog}: {message}{hint}; see {self.prog} --help\n")
 
     def _hint(self, message: str) -> str:
         words = [w for w in message.replace(",", " ").split() if w.startswith("--")]
