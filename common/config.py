@@ -279,7 +279,8 @@ def _add_flags(parser: argparse.ArgumentParser, cls: type, defaults: Any, prefix
                                help=_flag_help(f, defaults, tp))
         else:
             action = "append" if typing.get_origin(_is_optional(tp)[1]) is list else "store"
-            group.add_argument(flag, dest=dest, default=None, action=action, metavar=_metavar(tp),
+            metavar = "ENDPOINT[,ENDPOINT]" if f.name in ("connect", "listen") else _metavar(tp)
+            group.add_argument(flag, dest=dest, default=None, action=action, metavar=metavar,
                                help=_flag_help(f, defaults, tp))
     for f, tp, dest in nested:
         _add_flags(parser, tp, getattr(defaults, f.name), dest + ".", f.metadata.get("doc", ""))

@@ -1,0 +1,110 @@
+"""Issue 15 point 4: the CLI of the ecosystem (grouped typed --help, --version, endpoints, --print-config)."""
+
+from __future__ import annotations
+
+import subprocess
+from importlib.metadata import entry_points, version
+from pathlib import Path
+
+import pytest
+
+from pvp4real.common import cli
+from pvp4real.common import config as c
+from tests.system_helpers import CLI
+
+
+def run(argv: list[str]) -> subprocess.CompletedProcess:
+    return subprocess.run(CLI + argv, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+
+
+def test_top_level_help_lists_each_subcommand_with_one_line() -> None:
+    proc = run(["--help"])
+    assert proc.returncode == 0
+    lines = proc.stdout.splitlines()
+    for ep in entry_points(group=cli.COMMANDS):
+        row = next((line for line in lines if line.split()[:1] == [ep.name]), None)
+        assert row is not None and len(row.split()) > 3, f"{ep.name} has no one-line summary:\n{proc.stdout}"
+    assert "--version" in proc.stdout
+
+
+def test_version() -> None:
+    proc = run(["--version"])
+    assert proc.returncode == 0 and proc.stdout.strip() == f"pvp4real {version('pvp4real')}"
+
+
+def test_no_command_is_usage_on_stderr_and_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main([]) == 2
+    assert "commands:" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("command", "expected"),
+    [
+        ("actor", ["actor options:", "network (Zenoh):", "[camera]", "[ros2]", "[go2]", "--driver {fake,ros2,go2}",
+                   "--task {nav,follow}", "--rate-hz FLOAT", "--connect ENDPOINT[,ENDPOINT]", "repeatable",
+                   "(default: robot0)", "--print-config"]),
+        ("learner", ["learner options:", "network (Zenoh):", "--variant {pvp4real,pvp,bc}",
+                     "auto, cpu, cuda", "--batch-size INT", "(default: 1024)"]),
+        ("teleop", ["teleop options:", "[gamepad]", "[joystick]", "[keyboard]",
+                    "--device {gamepad,joystick,keyboard,simulated}", "(default: keyboard)"]),
+        ("eval", ["--embodiment {coco,go2}", "(default: coco)", "(default: 20)", "policy.weights"]),
+        ("sim-render", ["--task {nav,follow}", "(default: coco)", "sudden_stop"]),
+        ("demo", ["--steps INT", "(default: 2000)"]),
+    ],
+)
+def test_subcommand_help_is_grouped_with_types_choices_and_defaults(command: str, expected: list[str]) -> None:
+    proc = run([command, "--help"])
+    assert proc.returncode == 0, proc.stderr
+    text = " ".join(proc.stdout.split())  # argparse wraps lines: compare the words
+    for fragment in expected:
+        assert " ".join(fragment.split()) in text, f"{fragment!r} missing from `{command} --help`"
+
+
+def test_endpoints_repeat_and_take_commas_in_every_process() -> None:
+    argv = ["--connect", "tcp/10.0.0.1:7447", "--connect", "tls/10.0.0.2:7447,tcp/[::1]:7447"]
+    for cls in (c.ActorConfig, c.LearnerConfig, c.TeleopConfig):
+        cfg = c.parse(cls, argv)
+        assert cfg.connect == ["tcp/10.0.0.1:7447", "tls/10.0.0.2:7447", "tcp/[::1]:7447"]
+    assert c.parse(c.ActorConfig, ["--ros2.connect", "tcp/127.0.0.1:7447", "--ros2.connect", "tcp/127.0.0.1:7448"]
+                   ).ros2.connect == ["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"]
+
+
+def test_print_config_is_the_resolved_toml_and_loads_back(tmp_path: Path) -> None:
+    toml = tmp_path / "robot.toml"
+    toml.write_text('robot = "coco1"\ndriver = "ros2"\n[ros2]\nnamespace = "r1"\n')
+    proc = run(["actor", "--config", str(toml), "--rate-hz", "2.5", "--connect", "tcp/10.0.0.1:7447",
+                "--print-config"])
+    assert proc.returncode == 0, proc.stderr
+    printed = tmp_path / "printed.toml"
+    printed.write_text(proc.stdout)
+    cfg = c.parse(c.ActorConfig, ["--config", str(printed)])
+    assert (cfg.robot, cfg.driver, cfg.ros2.namespace, cfg.rate_hz, cfg.connect) == (
+        "coco1", "ros2", "r1", 2.5, ["tcp/10.0.0.1:7447"])
+    assert cfg == c.parse(c.ActorConfig, ["--config", str(toml), "--rate-hz", "2.5", "--connect", "tcp/10.0.0.1:7447"])
+
+
+def test_errors_name_the_flag_typed_or_the_toml_key_and_file(tmp_path: Path) -> None:
+    with pytest.raises(c.ConfigError, match=r"^--camera\.detect-width: must be >= 64, got 10$"):
+        c.parse(c.ActorConfig, ["--camera.detect-width", "10"])
+    toml = tmp_path / "robot.toml"
+    toml.write_text("[camera]\ndetect_width = 10\n")
+    with pytest.raises(c.ConfigError, match=r"robot\.toml: camera\.detect_width: must be >= 64"):
+        c.parse(c.ActorConfig, ["--config", str(toml)])
+    with pytest.raises(c.ConfigError, match=r"^--connect\[1\]: 'bogus' is not a Zenoh endpoint"):
+        c.parse(c.TeleopConfig, ["--connect", "tcp/127.0.0.1:7447,bogus"])
+
+
+def test_settings_are_not_dropped_silently(tmp_path: Path) -> None:
+    with pytest.raises(c.ConfigError, match="--run-dir"):
+        c.parse(c.LearnerConfig, ["--resume"])
+    assert c.parse(c.LearnerConfig, ["--resume", "--run-dir", str(tmp_path)]).resume  # a fresh folder: allowed
+    with pytest.raises(c.ConfigError, match="--max-steps: must be >= 0"):
+        c.parse(c.ActorConfig, ["--max-steps", "-3"])
+    assert c.resolve_device("cpu") == "cpu" and c.resolve_device("auto") in ("cpu", "cuda")
+
+
+def test_a_bad_flag_is_one_line_not_the_whole_usage() -> None:
+    proc = run(["learner", "--bach-size", "8"])
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.strip().count("\n") == 0 and "did you mean --batch-size?" in proc.stderr
+
