@@ -256,7 +256,7 @@ def _run(cfg: TeleopConfig, session: zenoh.Session | None, stop: threading.Event
     from pvp4real.teleop.display import DeviceLog, TerminalDisplay
 
     device = make_device(cfg, session)
-    display = DeviceLog() if cfg.dry_run else TerminalDisplay(cfg)
+    display = DeviceLog() if cfg.dry_run else TerminalDisplay(cfg, session=session)  # session: which actors live
     return run_client(cfg, session, device, stop, display=display)
 
 
