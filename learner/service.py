@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from pvp4real.common import topics, transport
-from pvp4real.common.config import LearnerConfig, parse_or_exit, to_toml
+from pvp4real.common.config import LearnerConfig, parse_or_exit, resolve_device, to_toml
 from pvp4real.common.protocol import DecodeError, Step, Weights, decode, encode
 from pvp4real.common.recording import Recorder, read_records, record_step_for_foxglove
 from pvp4real.learner import checkpoint
@@ -327,7 +327,8 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
     run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg.task)
     with transport.open_session(cfg) as session:
         service = LearnerService(cfg, session, run_dir)
-        log.info("learner: task %s, run folder %s, batch %d, utd %.1f", cfg.task, run_dir, cfg.batch_size, cfg.utd)
+        log.info("learner: task %s, run folder %s, batch %d, utd %.1f, device %s", cfg.task, run_dir, cfg.batch_size,
+                 cfg.utd, resolve_device(cfg.device))
         try:
             service.run(stop)
         finally:
