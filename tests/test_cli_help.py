@@ -108,3 +108,41 @@ def test_a_bad_flag_is_one_line_not_the_whole_usage() -> None:
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr.strip().count("\n") == 0 and "did you mean --batch-size?" in proc.stderr
 
+
+
+def _saved_follow_policy(folder: Path, meta: bool) -> Path:
+    """A run folder as the learner leaves it: policy.weights (and checkpoint.json naming the task)."""
+    import json
+
+    from pvp4real.actor.weights import initial_spec
+    from pvp4real.common import policy_net
+    from pvp4real.common.protocol import Weights, encode
+    from pvp4real.learner import checkpoint
+
+    spec = initial_spec("follow")
+    params = {k: v.numpy().copy() for k, v in policy_net.build_policy(spec).state_dict().items()}
+    folder.mkdir()
+    msg = Weights(policy="default", version=3, spec=spec, spec_hash=policy_net.spec_hash(spec), params=params)
+    checkpoint.write_bytes_atomic(folder / checkpoint.POLICY, encode(msg))
+    if meta:
+        (folder / checkpoint.META).write_text(json.dumps({"task": "follow", "transitions": 12}))
+    return folder
+
+
+def test_eval_takes_the_run_folder_or_policy_weights_and_its_task(tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    from pvp4real.learner import evaluate as eval_cli
+
+    run = _saved_follow_policy(tmp_path / "run", meta=True)
+    bare = _saved_follow_policy(tmp_path / "bare", meta=False)  # no checkpoint.json: the input shape tells
+    for policy in (run, run / "policy.weights", bare / "policy.weights"):
+        capsys.readouterr()
+        assert eval_cli.cli(["--policy", str(policy), "--trials", "1", "--subtasks", "straight,left_curve"]) == 0
+        out = capsys.readouterr().out
+        assert out.splitlines()[0].startswith("follow / coco / policy ")
+        header, straight, left = out.splitlines()[1:4]
+        assert header.split()[:3] == ["sub-task", "success", "paper"]
+        assert straight.split()[0] == "straight" and straight.split()[2] == "1.00"  # the paper's PVP4Real figure
+        assert left.split()[0] == "left_curve" and left.split()[2] == "0.80"
+    assert eval_cli.cli(["--policy", str(run), "--task", "nav", "--trials", "1"]) == 2
+    assert "trained for task 'follow'" in capsys.readouterr().err

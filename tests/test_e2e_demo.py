@@ -37,10 +37,12 @@ def test_short_demo_writes_a_complete_run_folder(tmp_path: Path) -> None:
     assert len(recorded) >= steps
     act, spec = load_policy(run_dir / "policy.weights")
     assert spec["kind"] == "mlp" and act(np.zeros(25, np.float32)).shape == (2,)
-    for policy in (run_dir / "policy.zip", run_dir):  # `pvp4real eval` on the run folder's checkpoint
+    demo_header = next(line for line in proc.stdout.splitlines() if line.startswith("sub-task"))
+    for policy in (run_dir / "policy.zip", run_dir, run_dir / "policy.weights"):  # the task comes from the run
         table = tmp_path / "eval.json"
-        proc = subprocess.run([sys.executable, "-m", "pvp4real.common.cli", "eval", "--task", "follow", "--policy",
+        proc = subprocess.run([sys.executable, "-m", "pvp4real.common.cli", "eval", "--policy",
                                str(policy), "--trials", "1", "--json", str(table)], capture_output=True, text=True,
                               timeout=120)
+        assert demo_header in proc.stdout.splitlines()  # one table format for eval and demo
         assert proc.returncode == 0, proc.stderr[-3000:]
         assert set(json.loads(table.read_text())["subtasks"]) == set(results["eval"])
