@@ -145,20 +145,46 @@ def draw_nav_map(ax, sim, log: list[dict], moments: list[int]) -> None:
     _draw_robot_path(ax, log, moments)
     ax.set_xlim(X_MIN - 0.3, X_MAX + 0.3)
     ax.set_ylim(-RECESS_DEPTH_M - 0.2, WIDTH_M + RECESS_DEPTH_M + 0.2)
+    entries = [("line", {"color": "0.2", "lw": 2}, "wall"),
+               ("marker", {"marker": "s", "color": "0.6", "mec": "k"}, "obstacle (box, bin)")]
+    if sim.world.walkers:
+        colour = sim.world.walkers[0].colours[1]
+        entries += [("line", {"ls": ":", "color": colour, "lw": 1.5}, "walking person's path"),
+                    ("marker", {"marker": "o", "color": colour, "mec": "k"}, "person at snapshot n")]
+    _legend(ax, entries + _robot_legend(), below=True)
 
 
 def draw_follow_map(ax, sim, log: list[dict], moments: list[int]) -> None:
     from matplotlib.patches import Circle
 
     path = np.array([e["person"] for e in log])
-    ax.plot(path[:, 0], path[:, 1], "-", color="tab:orange", lw=2, label="person")
+    ax.plot(path[:, 0], path[:, 1], "-", color="tab:orange", lw=2)
     for n, i in enumerate(moments):
         ax.add_patch(Circle(log[i]["person"], sim.person.half_width, color="tab:orange", ec="k"))
         ax.text(log[i]["person"][0] + 0.35, log[i]["person"][1], str(n + 1), fontsize=9, color="tab:orange",
                 weight="bold")
     _draw_robot_path(ax, log, moments)
     _frame_the_lot(ax, np.concatenate([path, np.array([e["pose"][:2] for e in log])]))
-    ax.legend(loc="best", fontsize=8)
+    _legend(ax, [("line", {"color": "tab:orange", "lw": 2}, "person's path"),
+                 ("marker", {"marker": "o", "color": "tab:orange", "mec": "k"}, "person at snapshot n"),
+                 *_robot_legend()])
+
+
+def _robot_legend() -> list[tuple[str, dict, str]]:
+    return [("marker", {"marker": ".", "color": "#00ffff", "ms": 8}, "robot's path, start (cyan)"),
+            ("marker", {"marker": ".", "color": "#ff00ff", "ms": 8}, "... to end (magenta)"),
+            ("line", {"color": "k", "lw": 1.5, "marker": ">"}, "robot's heading at snapshot n")]
+
+
+def _legend(ax, entries: list[tuple[str, dict, str]], below: bool = False) -> None:
+    """A legend from proxy artists: what every colour and marker of the map means."""
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], ls="none", **style) if kind == "marker" else Line2D([], [], **style)
+               for kind, style, _ in entries]
+    place = ({"loc": "upper center", "bbox_to_anchor": (0.5, -0.12), "ncol": 4} if below
+             else {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0)})
+    ax.legend(handles, [label for *_, label in entries], fontsize=8, **place)
 
 
 def _frame_the_lot(ax, points: np.ndarray, pad: float = 1.0, min_ratio: float = 0.45) -> None:
@@ -194,7 +220,8 @@ def make_figure(sim: BaseSim, log: list[dict], title: str):
     grid = fig.add_gridspec(3 if nav else 2, len(moments), height_ratios=[0.8, 1, 1] if nav else [1.7, 1])
     ax = fig.add_subplot(grid[0, :])
     (draw_nav_map if nav else draw_follow_map)(ax, sim, log, moments)
-    ax.set_title(title)
+    ax.set_title(title if nav else f"{title}\nbelow: the camera at snapshot n, the detector's box in green "
+                 "(centre cx, cy and size w, h as fractions of the image)")
     for n, i in enumerate(moments):
         views = [log[i]["frame"]["rgb"], depth_colour(log[i]["frame"]["depth"])] if nav else [log[i]["view"]]
         for row, image in enumerate(views):
@@ -210,7 +237,7 @@ def _caption(sim: BaseSim, entry: dict, n: int, row: int) -> str:
     if sim.task == "nav":
         return f"{head}, RGB 84x84" if row == 0 else f"{head}, depth (yellow near, blue {DEPTH_MAX_M:.0f} m)"
     cx, cy, w, h, valid = entry["box"]
-    box = f"box ({cx:.2f}, {cy:.2f}, {w:.2f}, {h:.2f})" if valid > 0.5 else "no detection"
+    box = f"box cx {cx:.2f} cy {cy:.2f} w {w:.2f} h {h:.2f}" if valid > 0.5 else "no detection"
     return f"{head}   {box}"
 
 
