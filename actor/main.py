@@ -24,8 +24,10 @@ def _install_stop_signals(stop: threading.Event) -> None:
             signal.signal(sig, handler)
 
 
-def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
-    """Drives the robot until `stop` (or SIGINT/SIGTERM, or `max_steps` ticks); 2 if the driver cannot start."""
+def main(cfg: ActorConfig, stop: threading.Event | None = None, live: bool = False) -> int:
+    """Drives the robot until `stop` (or SIGINT/SIGTERM, or `max_steps` ticks); 2 if the driver cannot start.
+
+    `live` (the CLI): a progress line every few seconds and a summary at exit (`actor.live`)."""
     import torch
 
     import pvp4real.actor.drivers  # noqa: F401 - registers the drivers
@@ -39,6 +41,7 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     stop = stop or threading.Event()
     _install_stop_signals(stop)
+    from pvp4real.actor.live import ActorProgress
     from pvp4real.common.reach import ReachWatch
 
     with open_session(cfg) as session:
@@ -51,14 +54,17 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
             reach.close()
             return 2
         actor = Actor(cfg, session, driver)
+        progress = ActorProgress(session, cfg, actor, log).start() if live else None
         try:
-            log.info("actor %s: driver %s, task %s, %.1f Hz x%.0f", cfg.robot, cfg.driver, cfg.task,
-                     cfg.rate_hz, cfg.speedup)
+            log.info("actor %s: driver %s, task %s, policy %s, %.1f Hz x%.0f", cfg.robot, cfg.driver, cfg.task,
+                     cfg.policy, cfg.rate_hz, cfg.speedup)
             actor.run(stop)
         finally:
             reach.close()
             actor.close()
             driver.close()
+            if progress is not None:
+                progress.close()
             if cfg.stats_file:
                 write_json_atomic(cfg.stats_file, actor.report())
     return 0
@@ -67,4 +73,4 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
 def cli(argv: list[str]) -> int:
     cfg = parse_or_exit(ActorConfig, argv, prog="pvp4real actor")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s actor %(levelname)s %(message)s")
-    return main(cfg)
+    return main(cfg, live=True)

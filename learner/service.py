@@ -318,8 +318,12 @@ def _feed(model: Any, t: Transition) -> None:
     model.add_transition(t.obs, t.next_obs, t.a_n, t.a_h, t.intervened, t.takeover_start, t.done, t.timeout)
 
 
-def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
-    """Serves until `stop` (or SIGINT/SIGTERM), then finishes owed updates, checkpoints and exits."""
+def main(cfg: LearnerConfig, stop: threading.Event | None = None, live: bool = False) -> int:
+    """Serves until `stop` (or SIGINT/SIGTERM), then finishes owed updates, checkpoints and exits.
+
+    `live` (the CLI): a progress line every few seconds, curves.png and results.json (`learner.live`)."""
+    from pvp4real.learner.live import LearnerProgress
+
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -329,14 +333,17 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
         service = LearnerService(cfg, session, run_dir)
         log.info("learner: task %s, run folder %s, batch %d, utd %.1f, device %s", cfg.task, run_dir, cfg.batch_size,
                  cfg.utd, resolve_device(cfg.device))
+        progress = LearnerProgress(service, cfg, run_dir, log).start() if live else None
         try:
             service.run(stop)
         finally:
             service.close()
+            if progress is not None:
+                progress.close()
     return 0
 
 
 def cli(argv: list[str]) -> int:
     cfg = parse_or_exit(LearnerConfig, argv, prog="pvp4real learner")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s learner %(levelname)s %(message)s")
-    return main(cfg)
+    return main(cfg, live=True)
