@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import time
 from typing import Any
 
 import zenoh
@@ -31,6 +32,7 @@ class ActorProgress:
         self.status: Status | None = None
         self.rate = progress.Rate()
         self.learner_was: bool | None = None
+        self.version: tuple[int, float | None] = (-1, None)  # (version in use, when this process first saw it)
         self.ticker = progress.Ticker(every_s, self.line, log, self.summary)
 
     def start(self) -> ActorProgress:
@@ -56,11 +58,19 @@ class ActorProgress:
             self.learner_was = alive
         return alive
 
+    def _weights_age(self, status: Status | None) -> float | None:
+        """Seconds since the version in use changed, on this clock (never the learner's stamp: other host)."""
+        now = time.monotonic()
+        if status is not None and status.weights_version != self.version[0]:
+            self.version = (status.weights_version, now)
+        return None if self.version[1] is None else now - self.version[1]
+
     def line(self) -> str:
         status = self._newest_status()
         report = self.actor.report()
         teleop = any(w.alive() for w in self.teleops)
-        return progress.actor_line(status, report, self._learner_alive(), teleop, self.rate(report.get("steps", 0)))
+        return progress.actor_line(status, report, self._learner_alive(), teleop, self.rate(report.get("steps", 0)),
+                                   self._weights_age(status))
 
     def summary(self) -> str:
         return progress.actor_summary(self.actor.report())

@@ -88,16 +88,16 @@ def alive_text(name: str, alive: bool | None) -> str:
 
 
 def actor_line(status: Any, report: Mapping[str, Any], learner_alive: bool | None, teleop_alive: bool | None,
-               steps_per_s: float | None) -> str:
-    """steps (and their rate), mode, takeover rate, weights version and lag, the learner and teleop links."""
+               steps_per_s: float | None, weights_age_s: float | None = None) -> str:
+    """steps (and their rate), mode, takeover rate, weights version and how long since it changed (the lag,
+    on this machine's clock only), the learner and teleop links."""
     if status is None:
         return "actor: no tick yet"
     mode = f"{status.mode} ({status.reason})" if status.mode == "stopped" and status.reason else status.mode
     version = f"weights v{status.weights_version}" if status.weights_version >= 0 else "weights: initial (random)"
-    lag = report.get("weights_latency_ms") or []
+    age = f", new {weights_age_s:.0f} s ago" if weights_age_s is not None and status.weights_version >= 0 else ""
     parts = [f"step {status.steps}{per_s(steps_per_s)}", mode, f"takeover {pct(status.takeover_rate)}",
-             version + (f" (arrived {lag[-1]:.0f} ms after publishing)" if lag else ""),
-             alive_text("learner", learner_alive), alive_text("teleop", teleop_alive)]
+             version + age, alive_text("learner", learner_alive), alive_text("teleop", teleop_alive)]
     if report.get("spool_pending"):
         parts.append(f"{report['spool_pending']} Steps spooled")
     if report.get("weights_rejected"):
