@@ -35,7 +35,7 @@ def _import_pygame() -> Any:
         import pygame._sdl2.controller as controller
     except ImportError as exc:
         raise DeviceUnavailableError(
-            f"gamepad: pygame is not installed ({exc}); pip install 'pvp4real[gamepad]', "
+            f"gamepad: pygame is not installed ({exc}); pip install -e '.[gamepad]' in the pvp4real clone, "
             "or use --device joystick (reads /dev/input/js0 directly)") from None
     return pygame, controller
 
@@ -158,7 +158,7 @@ def make_gamepad(cfg: TeleopConfig, session: object = None) -> InputDevice:
               file=sys.stderr)
         return LinuxJoystick(cfg, session)
     raise DeviceUnavailableError(
-        f"gamepad: pygame is not installed (pip install 'pvp4real[gamepad]') and {cfg.joystick.path} does not "
+        f"gamepad: pygame is not installed (pip install -e '.[gamepad]' in the clone) and {cfg.joystick.path} does not "
         "exist for the Linux joystick fallback")
 
 

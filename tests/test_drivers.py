@@ -30,7 +30,7 @@ def test_real_drivers_are_registered() -> None:
 @pytest.mark.skipif(HAS_UNITREE, reason="unitree-sdk2 is installed here")
 def test_go2_without_its_extra_names_it() -> None:
     driver = make_driver(ActorConfig(driver="go2"))
-    with pytest.raises(DriverUnavailableError, match=r"the 'go2' extra is not installed.*pvp4real\[go2\]"):
+    with pytest.raises(DriverUnavailableError, match=r"the 'go2' extra is not installed.*pip install -e '\.\[go2\]'"):
         driver.connect()
 
 
@@ -47,12 +47,13 @@ def test_unknown_driver_name_prints_one_line_and_no_traceback() -> None:
     run = subprocess.run([sys.executable, "-m", "pvp4real.common.cli", "actor", "--driver", "hovercraft",
                           "--max-steps", "1"], capture_output=True, text=True, timeout=120)
     assert run.returncode == 2, run.stderr
-    assert "Traceback" not in run.stderr and "driver 'hovercraft': unknown (known: fake, go2, ros2)" in run.stderr
+    assert "Traceback" not in run.stderr
+    assert "--driver: must be one of 'fake', 'ros2', 'go2', got 'hovercraft'" in run.stderr
 
 
 @pytest.mark.skipif(HAS_REALSENSE, reason="pyrealsense2 is installed here")
 def test_realsense_without_its_extra_names_it() -> None:
-    with pytest.raises(DriverUnavailableError, match=r"'realsense' extra is not installed.*pvp4real\[realsense\]"):
+    with pytest.raises(DriverUnavailableError, match=r"'realsense' extra is not installed.*-e '\.\[realsense\]'"):
         RealSenseCamera(CameraConfig(kind="realsense")).open()
 
 

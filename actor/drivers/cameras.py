@@ -156,10 +156,10 @@ class OpenCvCamera(Camera):
 
 def _import_realsense() -> Any:
     try:
-        import pyrealsense2 as rs  # optional extra: pip install 'pvp4real[realsense]'
+        import pyrealsense2 as rs  # optional extra: pip install -e '.[realsense]'
     except ImportError:
         raise DriverUnavailableError(
-            "camera realsense: the 'realsense' extra is not installed (pip install 'pvp4real[realsense]')"
+            "camera realsense: the 'realsense' extra is not installed (pip install -e '.[realsense]' in the clone)"
         ) from None
     return rs
 

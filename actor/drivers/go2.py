@@ -19,7 +19,7 @@ from pvp4real.actor.driver import DriverUnavailableError, Frame, RobotDriver, Ve
 from pvp4real.actor.drivers.cameras import Camera, FrameMaker, FrameWorker, make_camera
 from pvp4real.common.config import ActorConfig, CameraConfig
 
-EXTRA_HINT = "pip install 'pvp4real[go2]' (Unitree's SDK: unitree-sdk2, which needs cyclonedds 0.10.2)"
+EXTRA_HINT = "pip install -e '.[go2]' in the clone (Unitree's SDK: unitree-sdk2, which needs cyclonedds 0.10.2)"
 
 
 def _import_sdk() -> tuple[Any, Any, Any]:
