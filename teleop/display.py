@@ -2,7 +2,7 @@
 
 At 80 columns (what matters first; the rest is dropped to fit):
 
-    YOU | lin +0.42 ang -0.10 | robot0: human | takeover 18% | step 340 | status 0.2 s ago
+    YOU | coco1: human | takeover 18% | step 340 | policy v12 | status 0.2 s ago
 
 A wider terminal also shows what is being sent, the policy version the robot runs, its control rate and
 the link's delay above the best seen (no clock comparison needed). Your side: `policy` (the robot drives
@@ -87,11 +87,16 @@ def link_parts(robot: Any, now: float) -> list[Part]:
 
 
 def fit(parts: list[Part], width: int) -> str:
-    """The line at most `width` long: drop the least important parts, then cut the tails to what is left."""
-    kept = list(parts)
-    while len(SEP.join(p.head for p in kept)) + sum(p.keep for p in kept) > width and any(p.drop for p in kept):
-        worst = max(p.drop for p in kept)
-        kept = [p for p in kept if p.drop != worst]
+    """The line at most `width` long: the parts that must stay, then the most important others that fit (in
+    their places); the tails are cut to what is left."""
+    def needs(chosen: list[int]) -> int:
+        return len(SEP.join(parts[i].head for i in chosen)) + sum(parts[i].keep for i in chosen)
+
+    chosen = [i for i, p in enumerate(parts) if p.drop == 0]
+    for i in sorted((i for i, p in enumerate(parts) if p.drop), key=lambda i: parts[i].drop):
+        if needs(sorted([*chosen, i])) <= width:  # the most important optional parts that still fit
+            chosen = sorted([*chosen, i])
+    kept = [parts[i] for i in chosen]
     spare = width - len(SEP.join(p.head for p in kept))
     texts = []
     for part in kept:
