@@ -81,7 +81,8 @@ def print_table(results: dict[str, dict[str, float]]) -> None:
 
 
 def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="pvp4real bench codec", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="pvp4real bench codec", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--steps", type=int, default=300, help="RGB-D Steps rendered and encoded")
     parser.add_argument("--seed", type=int, default=0, help="seed of the fake world")
     parser.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of the RGB frame")

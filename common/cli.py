@@ -38,9 +38,9 @@ def _registered(group: str) -> dict[str, object]:
     return {ep.name: ep for ep in entry_points(group=group)}
 
 
-def _summary(name: str, ep: object) -> str:
+def _summary(name: str, ep: object, group: str) -> str:
     """The subcommand's one line, read without importing it (its module docstring's first line)."""
-    if name in SUMMARIES:
+    if group == COMMANDS and name in SUMMARIES:
         return SUMMARIES[name]
     try:
         spec = importlib.util.find_spec(ep.value.split(":")[0])  # type: ignore[attr-defined]
@@ -48,7 +48,8 @@ def _summary(name: str, ep: object) -> str:
             doc = ast.get_docstring(ast.parse(source.read())) or ""
     except (ImportError, AttributeError, OSError, SyntaxError, TypeError, ValueError):
         doc = ""
-    return doc.strip().splitlines()[0] if doc.strip() else ""
+    first = doc.strip().splitlines()[0] if doc.strip() else ""
+    return re.sub(r"^`[^`]*`:\s*", "", first)  # "`pvp4real bench sim`: how fast ..." -> "how fast ..."
 
 
 def _version() -> str:
@@ -62,7 +63,7 @@ def _usage(prog: str, group: str) -> str:
     registered = _registered(group)
     width = max((len(n) for n in registered), default=0)
     lines = [f"usage: {prog} COMMAND [options]   ({prog} COMMAND --help: its options)", "", "commands:"]
-    lines += [f"  {name:<{width}}  {_summary(name, ep)}" for name, ep in sorted(registered.items())]
+    lines += [f"  {name:<{width}}  {_summary(name, ep, group)}" for name, ep in sorted(registered.items())]
     if group == COMMANDS:
         lines += ["", f"  {prog} --version    the installed version"]
     return "\n".join(lines)

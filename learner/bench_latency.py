@@ -175,7 +175,8 @@ def table(figures: dict[str, Any]) -> str:
 
 
 def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="pvp4real bench latency", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="pvp4real bench latency", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--json", type=Path, help="write the figures here")
     parser.add_argument("--duration", type=float, default=40.0, help="seconds of measurement")
     parser.add_argument("--period-s", type=float, default=0.25, help="mean time between engage and release")

@@ -146,7 +146,8 @@ def rgbd_bytes_per_step(steps: int, seed: int) -> dict[str, float]:
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="pvp4real bench learner", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="pvp4real bench learner", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--json", type=Path, default=None, help="write the figures to this file")
     parser.add_argument("--batch-size", type=int, default=1024, help="N, the minibatch size")
     parser.add_argument("--networks", default="box,rgbd", help="comma-separated: box, rgbd")

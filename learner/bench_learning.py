@@ -252,7 +252,8 @@ def plot(results: list[RunResult], path: Path, title: str) -> None:
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="pvp4real bench learning", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="pvp4real bench learning", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--task", choices=("follow", "nav"), default="follow")
     parser.add_argument("--embodiment", choices=("coco", "go2"), default="coco")
     parser.add_argument("--steps", type=int, default=2000, help="env steps of training (and of expert data for BC)")

@@ -296,7 +296,8 @@ def _sources(names: list[str]) -> list[type]:
 
 
 def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="pvp4real bench teleop", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="pvp4real bench teleop", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--events", type=int, default=1000, help="stick changes per device")
     parser.add_argument("--devices", default="joystick,gamepad,keyboard", help="comma list of input devices")
     parser.add_argument("--json", type=Path, default=None, help="write the figures here")

@@ -4,7 +4,7 @@ At 80 columns (what matters first; the rest is dropped to fit):
 
     YOU | coco1: human | takeover 18% | step 340 | policy v12 | status 0.2 s ago
 
-A wider terminal also shows what is being sent, the policy version the robot runs, its control rate and
+A wider terminal also shows the sticks, what is being sent, the robot's control rate and
 the link's delay above the best seen (no clock comparison needed). Your side: `policy` (the robot drives
 itself), `YOU` (deadman held), `STOPPED` (e-stop latched, press clear), `RELEASED` (the device is unplugged
 or silent: your takeover does not count). A robot id with no actor alive says so, with the ids that are.

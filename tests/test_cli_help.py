@@ -146,3 +146,13 @@ def test_eval_takes_the_run_folder_or_policy_weights_and_its_task(tmp_path: Path
         assert left.split()[0] == "left_curve" and left.split()[2] == "0.80"
     assert eval_cli.cli(["--policy", str(run), "--task", "nav", "--trials", "1"]) == 2
     assert "trained for task 'follow'" in capsys.readouterr().err
+
+
+def test_bench_help_lists_each_benchmark_and_each_shows_defaults() -> None:
+    proc = run(["bench", "--help"])
+    assert proc.returncode == 0
+    for ep in entry_points(group=cli.BENCHMARKS):
+        row = next(line for line in proc.stdout.splitlines() if line.split()[:1] == [ep.name])
+        assert "`" not in row.split(None, 1)[1][:2] and len(row.split()) > 3, row
+    sim = run(["bench", "sim", "--help"])
+    assert sim.returncode == 0 and "(default: 500)" in sim.stdout

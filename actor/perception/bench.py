@@ -58,7 +58,8 @@ def measure(detector: str, count: int) -> dict[str, float | str]:
 
 
 def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="pvp4real bench tracker", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="pvp4real bench tracker", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--json", type=Path, default=None, help="write the figures here")
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--detector", action="append", default=None, help=f"one of {sorted(DETECTORS)} (repeatable)")

@@ -94,7 +94,8 @@ def format_table(r: dict) -> str:
 
 
 def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="pvp4real bench sim", description=__doc__.strip().splitlines()[0])
+    parser = argparse.ArgumentParser(prog="pvp4real bench sim", description=__doc__.strip().splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--frames", type=int, default=500, help="nav frames to render")
     parser.add_argument("--steps", type=int, default=1000, help="env steps per task")
     parser.add_argument("--json", type=Path, default=None)
