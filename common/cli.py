@@ -86,6 +86,9 @@ def zenoh_error_text(text: str) -> str:
         return (f"cannot connect to {', '.join(unreachable)}: nothing answers there (start the router or learner "
                 "first; both ends must use the same address, port and protocol, tcp/ or tls/); --mode peer starts "
                 "anyway and keeps retrying")
+    bad = re.search(r"Endpoints must be of the form \S+: (\S+?)[\s\"]", text + " ")
+    if bad:
+        return f"{bad.group(1)!r} is not a Zenoh endpoint PROTO/ADDRESS (e.g. tcp/192.168.1.10:7447); {ZENOH_FIX}"
     in_use = re.search(r"bound to (\S+?):? \[", text)
     if "Address already in use" in text:
         where = in_use.group(1) if in_use else "the --listen endpoint"

@@ -53,7 +53,10 @@ def cli(argv: list[str]) -> int:
     try:
         session = open_router(args.config, args.listen)
     except (FileNotFoundError, zenoh.ZError, ValueError) as exc:
-        print(f"pvp4real router: {exc}", file=sys.stderr)
+        from pvp4real.common.cli import zenoh_error_text
+
+        print(f"pvp4real router: {zenoh_error_text(str(exc)) if isinstance(exc, zenoh.ZError) else exc}",
+              file=sys.stderr)
         return 2
     with session:
         endpoints = json.loads(router_config(args.config, args.listen).get_json("listen/endpoints"))

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any, Literal
 
-from pvp4real.common.config import ConfigError, option, parse_or_exit, to_toml
+from pvp4real.common.config import ConfigError, UserError, option, parse_or_exit, to_toml
 
 PROGRESS_EVERY_S = 5.0
 
@@ -42,8 +42,23 @@ class DemoConfig:
     device: str = option("auto", "learner's torch device")
 
     def validate(self) -> None:
+        from pvp4real.common.config import check_device
+
         if self.steps < 10:
-            raise ConfigError("steps: at least 10")
+            raise ConfigError(f"steps: at least 10, got {self.steps}")
+        check_device(self.device)
+
+
+class DemoError(UserError):
+    """A process of the demo did not start; the message quotes its log's last line."""
+
+
+def _last_line(log: Path) -> str:
+    try:
+        lines = [line for line in log.read_text(errors="replace").splitlines() if line.strip()]
+    except OSError:
+        return "no log"
+    return lines[-1][-300:] if lines else "its log is empty"
 
 
 def free_port() -> int:
@@ -165,7 +180,8 @@ def train(cfg: DemoConfig, run_dir: Path) -> dict[str, Any]:
         procs.start("learner", argv["learner"])
         watch = LivelinessWatch(session, topics.learner_alive("default"))
         if not watch.wait(bool, 120.0):
-            raise RuntimeError(f"the learner did not come up: see {run_dir / 'learner.log'}")
+            raise DemoError(f"the learner did not come up: {_last_line(run_dir / 'learner.log')} "
+                            f"(see {run_dir / 'learner.log'})")
         watch.close()
         procs.start("teleop", argv["teleop"])
         actor = procs.start("actor", argv["actor"])

@@ -88,7 +88,11 @@ CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
     "unknown device": (["teleop", "--device", "wand"], ("--device", "keyboard")),
     "unknown command": (["actr"], ("unknown command 'actr'", "actor")),
     "unknown benchmark": (["bench", "nosuch"], ("unknown command 'nosuch'",)),
-    "demo: negative steps": (["demo", "--steps", "-5"], ("steps",)),
+    "demo: negative steps": (["demo", "--steps", "-5"], ("--steps", "at least 10")),
+    "demo --device tpu": (["demo", "--device", "tpu"], ("--device", "'tpu'")),
+    "router: port in use": (["router", "--listen", "tcp/127.0.0.1:{busy}"], ("cannot listen on", "in use")),
+    "router: garbage endpoint": (["router", "--listen", "laptop:7447"], ("'laptop:7447' is not a Zenoh endpoint",)),
+    "router: missing config": (["router", "--config", "{tmp}/none.json5"], ("no such config file",)),
 }
 
 
