@@ -16,6 +16,7 @@ from typing import Any
 from pvp4real.common import progress
 from pvp4real.common.config import LearnerConfig, resolve_device
 from pvp4real.common.files import write_atomic, write_json_atomic
+from pvp4real.common.reach import ReachWatch
 
 FILES_EVERY_S = 60.0
 
@@ -49,9 +50,13 @@ class LearnerProgress:
         self.files_every_s = files_every_s
         self.next_files = time.monotonic() + files_every_s
         self.ticker = progress.Ticker(every_s, self.line, log, self.summary)
+        session = getattr(service, "session", None)
+        self.reach = ReachWatch(session, cfg, log) if session is not None else None
 
     def start(self) -> LearnerProgress:
         self.ticker.start()
+        if self.reach is not None:
+            self.reach.start()  # a peer learner pointed at nothing says so
         return self
 
     def line(self) -> str:
@@ -73,4 +78,6 @@ class LearnerProgress:
         return progress.learner_summary(report, self.run_dir)
 
     def close(self) -> None:
+        if self.reach is not None:
+            self.reach.close()
         self.ticker.close()
