@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from pvp4real.common.config import UserError
+from pvp4real.common.config import ConfigError, UserError, check_device, device_available
 from pvp4real.common.sim.evaluate import EXPERT, SUBTASKS, RandomPolicy, evaluate, format_table, straight_policy
 
 BUILTIN = ("expert", "random", "straight")
@@ -142,6 +142,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         parser.error("give exactly one of --policy and --checkpoint")
     if args.trials < 1:
         parser.error(f"--trials must be >= 1, got {args.trials}")
+    try:
+        check_device(args.device)
+        device_available(args.device)
+    except ConfigError as exc:
+        parser.error(f"--{exc}")
     return args
 
 
