@@ -63,7 +63,7 @@ CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
     "nothing listening (client)": (["actor", "--mode", "client", "--connect", "tcp/127.0.0.1:{free}"],
                                    ("cannot connect to tcp/127.0.0.1:{free}", "start the router or learner")),
     "garbage endpoint": (["actor", "--connect", "laptop:7447"], ("--connect", "not a Zenoh endpoint", "tcp/")),
-    "endpoint without a port": (["teleop", "--connect", "tcp/10.0.0.2"], ("--connect", "HOST:PORT")),
+    "endpoint without a port": (["teleop", "--connect", "tcp/127.0.0.1"], ("--connect", "HOST:PORT")),
     "bad --zenoh-config": (["actor", "--zenoh-config", "{tmp}/bad.json5"], ("--zenoh-config", "not a valid Zenoh")),
     "missing --zenoh-config": (["learner", "--zenoh-config", "{tmp}/none.json5"], ("no such file", "none.json5")),
     "tls to a tcp listener": (["actor", "--mode", "client", "--connect", "tls/127.0.0.1:{zenoh}"],

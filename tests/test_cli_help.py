@@ -61,10 +61,10 @@ def test_subcommand_help_is_grouped_with_types_choices_and_defaults(command: str
 
 
 def test_endpoints_repeat_and_take_commas_in_every_process() -> None:
-    argv = ["--connect", "tcp/10.0.0.1:7447", "--connect", "tls/10.0.0.2:7447,tcp/[::1]:7447"]
+    argv = ["--connect", "tcp/127.0.0.1:7447", "--connect", "tls/127.0.0.1:7448,tcp/[::1]:7447"]
     for cls in (c.ActorConfig, c.LearnerConfig, c.TeleopConfig):
         cfg = c.parse(cls, argv)
-        assert cfg.connect == ["tcp/10.0.0.1:7447", "tls/10.0.0.2:7447", "tcp/[::1]:7447"]
+        assert cfg.connect == ["tcp/127.0.0.1:7447", "tls/127.0.0.1:7448", "tcp/[::1]:7447"]
     assert c.parse(c.ActorConfig, ["--ros2.connect", "tcp/127.0.0.1:7447", "--ros2.connect", "tcp/127.0.0.1:7448"]
                    ).ros2.connect == ["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"]
 
@@ -72,15 +72,15 @@ def test_endpoints_repeat_and_take_commas_in_every_process() -> None:
 def test_print_config_is_the_resolved_toml_and_loads_back(tmp_path: Path) -> None:
     toml = tmp_path / "robot.toml"
     toml.write_text('robot = "coco1"\ndriver = "ros2"\n[ros2]\nnamespace = "r1"\n')
-    proc = run(["actor", "--config", str(toml), "--rate-hz", "2.5", "--connect", "tcp/10.0.0.1:7447",
+    proc = run(["actor", "--config", str(toml), "--rate-hz", "2.5", "--connect", "tcp/127.0.0.1:7447",
                 "--print-config"])
     assert proc.returncode == 0, proc.stderr
     printed = tmp_path / "printed.toml"
     printed.write_text(proc.stdout)
     cfg = c.parse(c.ActorConfig, ["--config", str(printed)])
     assert (cfg.robot, cfg.driver, cfg.ros2.namespace, cfg.rate_hz, cfg.connect) == (
-        "coco1", "ros2", "r1", 2.5, ["tcp/10.0.0.1:7447"])
-    assert cfg == c.parse(c.ActorConfig, ["--config", str(toml), "--rate-hz", "2.5", "--connect", "tcp/10.0.0.1:7447"])
+        "coco1", "ros2", "r1", 2.5, ["tcp/127.0.0.1:7447"])
+    assert cfg == c.parse(c.ActorConfig, ["--config", str(toml), "--rate-hz", "2.5", "--connect", "tcp/127.0.0.1:7447"])
 
 
 def test_errors_name_the_flag_typed_or_the_toml_key_and_file(tmp_path: Path) -> None:
