@@ -41,7 +41,7 @@ import numpy as np
 import zenoh
 
 from pvp4real.common import topics, transport
-from pvp4real.common.config import LearnerConfig, parse_or_exit, to_toml
+from pvp4real.common.config import LearnerConfig, parse_or_exit, resolve_device, to_toml
 from pvp4real.common.protocol import DecodeError, Message, Step, Weights, decode, encode
 from pvp4real.common.recording import Recorder, read_records, record_step_for_foxglove
 from pvp4real.learner import checkpoint
@@ -485,8 +485,12 @@ def _feed(model: Any, t: Transition) -> None:
     model.add_transition(t.obs, t.next_obs, t.a_n, t.a_h, t.intervened, t.takeover_start, t.done, t.timeout)
 
 
-def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
-    """Serves until `stop` (or SIGINT/SIGTERM), then finishes owed updates, checkpoints and exits."""
+def main(cfg: LearnerConfig, stop: threading.Event | None = None, live: bool = False) -> int:
+    """Serves until `stop` (or SIGINT/SIGTERM), then finishes owed updates, checkpoints and exits.
+
+    `live` (the CLI): a progress line every few seconds, curves.png and results.json (`learner.live`)."""
+    from pvp4real.learner.live import LearnerProgress
+
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -500,16 +504,19 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
             if created:  # a learner that fails at start leaves no run folder behind
                 shutil.rmtree(run_dir, ignore_errors=True)
             raise
-        log.info("learner: task %s, run folder %s, batch %d, utd_max %.1f, weights epoch %d", cfg.task, run_dir,
-                 cfg.batch_size, cfg.utd_max, service.epoch)
+        log.info("learner: task %s, run folder %s, batch %d, utd_max %.1f, weights epoch %d, device %s", cfg.task,
+                 run_dir, cfg.batch_size, cfg.utd_max, service.epoch, resolve_device(cfg.device))
+        progress = LearnerProgress(service, cfg, run_dir, log).start() if live else None
         try:
             service.run(stop)
         finally:
             service.close()
+            if progress is not None:
+                progress.close()
     return 0
 
 
 def cli(argv: list[str]) -> int:
     cfg = parse_or_exit(LearnerConfig, argv, prog="pvp4real learner")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s learner %(levelname)s %(message)s")
-    return main(cfg)
+    return main(cfg, live=True)
