@@ -11,6 +11,8 @@ import sys
 from collections.abc import Callable, Sequence
 from importlib.metadata import entry_points
 
+from pvp4real.common.config import ConfigError
+
 COMMANDS = "pvp4real.commands"
 BENCHMARKS = "pvp4real.benchmarks"
 
@@ -34,7 +36,11 @@ def _dispatch(prog: str, group: str, argv: Sequence[str]) -> int:
         print(f"{prog}: unknown command {name!r}\n{_usage(prog, group)}", file=sys.stderr)
         return 2
     command: Callable[[list[str]], int | None] = registered[name].load()  # type: ignore[attr-defined]
-    return int(command(rest) or 0)
+    try:
+        return int(command(rest) or 0)
+    except ConfigError as exc:  # e.g. transport's refusal of an exposed endpoint: one line, no traceback
+        print(f"{prog} {name}: {exc}", file=sys.stderr)
+        return 2
 
 
 def bench(argv: Sequence[str]) -> int:

@@ -49,6 +49,8 @@ class NetConfig:
     multicast_scouting: bool = option(False, "discover peers by UDP multicast (off: explicit endpoints)")
     lease_ms: int = option(1000, "transport lease; a frozen peer's liveliness vanishes after about this")
     zenoh_config: str = option("", "a Zenoh JSON5 config file applied before the fields above (TLS, ACL)")
+    insecure: bool = option(False, "allow a non-loopback endpoint without TLS + mTLS + user/password (warns "
+                                   "every minute; anyone on that network can read, drive and train)")
 
     def validate(self) -> None:
         if self.lease_ms < 100:

@@ -2,13 +2,15 @@
 
 A Python session opened with `mode: "router"` routes peers and clients like zenohd does (design §3), with
 the same JSON5 config: TLS, user/password and access control included (deploy/zenoh/router.json5, filled
-by deploy/fleet.py). It runs until SIGINT or SIGTERM.
+by deploy/fleet.py). It runs until SIGINT or SIGTERM. Without `--config` it listens on loopback only; an endpoint beyond
+loopback without TLS + mTLS + user/password is refused unless `--insecure` (common/transport.py).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import signal
 import sys
 import threading
@@ -16,7 +18,9 @@ from pathlib import Path
 
 import zenoh
 
-DEFAULT_LISTEN = ["tcp/0.0.0.0:7447"]
+from pvp4real.common.transport import check_exposure, warn_while_open
+
+DEFAULT_LISTEN = ["tcp/127.0.0.1:7447"]
 
 
 def router_config(config_file: str | Path | None, listen: list[str] | None = None) -> zenoh.Config:
@@ -31,9 +35,15 @@ def router_config(config_file: str | Path | None, listen: list[str] | None = Non
     return conf
 
 
-def open_router(config_file: str | Path | None, listen: list[str] | None = None) -> zenoh.Session:
-    """Opens the router session (close it, or use `with`)."""
-    return zenoh.open(router_config(config_file, listen))
+def open_router(config_file: str | Path | None, listen: list[str] | None = None,
+                insecure: bool = False) -> zenoh.Session:
+    """Opens the router session (close it, or use `with`); refuses an exposed config unless `insecure`."""
+    conf = router_config(config_file, listen)
+    warning = check_exposure(conf, "router", insecure)
+    session = zenoh.open(conf)
+    if warning:
+        warn_while_open(session, warning)
+    return session
 
 
 def _wait_for_signal() -> None:
@@ -49,10 +59,13 @@ def cli(argv: list[str]) -> int:
     parser.add_argument("--config", type=Path, default=None, help="Zenoh JSON5 config (e.g. fleet/router/zenoh.json5)")
     parser.add_argument("--listen", action="append", default=None, help="endpoint to listen on (repeatable; "
                         f"replaces the file's; default without a file: {DEFAULT_LISTEN[0]})")
+    parser.add_argument("--insecure", action="store_true", help="allow an endpoint beyond loopback without "
+                        "TLS + mTLS + user/password (warns every minute)")
     args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s router %(levelname)s %(message)s")
     try:
-        session = open_router(args.config, args.listen)
-    except (FileNotFoundError, zenoh.ZError, ValueError) as exc:
+        session = open_router(args.config, args.listen, args.insecure)
+    except (FileNotFoundError, zenoh.ZError, ValueError) as exc:  # ConfigError included
         print(f"pvp4real router: {exc}", file=sys.stderr)
         return 2
     with session:

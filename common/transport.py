@@ -7,17 +7,26 @@ Zenoh: put the sample into a channel and let a thread of yours do the work.
 
 from __future__ import annotations
 
+import ipaddress
 import json
+import logging
+import re
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
-from pvp4real.common.config import NetConfig
+from pvp4real.common.config import ConfigError, NetConfig
 
+log = logging.getLogger("pvp4real.transport")
 DEFAULT_LISTEN = ["tcp/127.0.0.1:0"]
+SECURE_PROTOCOLS = ("tls", "quic")  # TLS links; the rest (tcp, udp, ws, ...) are plaintext
+INSECURE_REPEAT_S = 60.0  # an --insecure process repeats its warning this often while its session is open
+SECURE_HINT = ("use the secure configs of deploy/ (deploy/fleet.py, --zenoh-config; docs/real-robot.md), "
+               "or pass --insecure to accept an open network")
 
 
 @dataclass(frozen=True)
@@ -53,10 +62,126 @@ def zenoh_config(net: NetConfig) -> zenoh.Config:
 
 
 def open_session(net: NetConfig) -> zenoh.Session:
-    """Opens a session; use it as a context manager so every declared entity is closed at exit."""
+    """Opens a session; use it as a context manager so every declared entity is closed at exit.
+
+    Refuses (InsecureEndpointError) an exposed config without `net.insecure`: see `check_exposure`."""
     if net.zenoh_config and not Path(net.zenoh_config).is_file():
         raise FileNotFoundError(f"zenoh_config: no such file {net.zenoh_config}")
-    return zenoh.open(zenoh_config(net))
+    conf = zenoh_config(net)
+    warning = check_exposure(conf, net.mode, net.insecure)
+    session = zenoh.open(conf)
+    if warning:
+        warn_while_open(session, warning)
+    return session
+
+
+# ------------------------------------------------------------------------------------------ exposure
+class InsecureEndpointError(ConfigError):
+    """A non-loopback endpoint without TLS + mTLS + user/password, and no `--insecure`."""
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True for an endpoint only this machine can reach: 127.0.0.0/8, ::1, localhost, a Unix socket."""
+    proto, _, rest = str(endpoint).partition("/")
+    if proto.startswith("unixsock") or proto == "unixpipe":
+        return True
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    host = address.rsplit(":", 1)[0] if ":" in address else address
+    host = host.strip("[]").lower()
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _json(conf: zenoh.Config, key: str) -> Any:
+    try:
+        return json.loads(conf.get_json(key))
+    except (zenoh.ZError, ValueError):
+        return None
+
+
+def _endpoints(conf: zenoh.Config, side: str, mode: str) -> list[str]:
+    raw = _json(conf, f"{side}/endpoints")
+    if isinstance(raw, dict):  # zenoh's default: one list per mode
+        raw = raw.get(mode, [])
+    return [str(e) for e in raw or []]
+
+
+def link_gaps(conf: zenoh.Config, side: str) -> list[str]:
+    """What the config lacks for an authenticated TLS link on `side` ("listen" or "connect"); [] when none."""
+    tls = _json(conf, "transport/link/tls") or {}
+    auth = _json(conf, "transport/auth/usrpwd") or {}
+    gaps = []
+    if not tls.get("root_ca_certificate"):
+        gaps.append("no tls root_ca_certificate")
+    if tls.get("enable_mtls") is not True:
+        gaps.append("tls enable_mtls is not true")
+    if not (tls.get(f"{side}_certificate") and tls.get(f"{side}_private_key")):
+        gaps.append(f"no tls {side}_certificate/{side}_private_key")
+    if side == "connect" and tls.get("verify_name_on_connect") is False:
+        gaps.append("tls verify_name_on_connect is false")
+    if side == "connect" and not (auth.get("user") and auth.get("password")):
+        gaps.append("no usrpwd user/password")
+    if side == "listen" and not auth.get("dictionary_file"):
+        gaps.append("no usrpwd dictionary_file")
+    return gaps
+
+
+def security_issues(conf: zenoh.Config, mode: str) -> list[str]:
+    """Each way this config is reachable beyond loopback without TLS + mTLS + user/password ([]: safe)."""
+    issues = []
+    for side, verb in (("listen", "listens on"), ("connect", "connects to")):
+        gaps = link_gaps(conf, side)
+        for endpoint in _endpoints(conf, side, mode):
+            if is_loopback(endpoint):
+                continue
+            if not endpoint.startswith(tuple(p + "/" for p in SECURE_PROTOCOLS)):
+                issues.append(f"{verb} {endpoint} without TLS")
+            elif gaps:
+                issues.append(f"{verb} {endpoint} with {', '.join(gaps)}")
+    if _json(conf, "scouting/multicast/enabled") is True and link_gaps(conf, "connect"):
+        issues.append("multicast scouting joins the LAN without TLS + mTLS + user/password")
+    return issues
+
+
+def _warning_text(issues: list[str]) -> str:
+    return (f"INSECURE: {'; '.join(issues)[:300]}: anyone on that network can read the robots' data, "
+            "drive them and push weights (--insecure)")
+
+
+def check_exposure(conf: zenoh.Config, mode: str, insecure: bool) -> str:
+    """Raises InsecureEndpointError for an exposed config unless `insecure`; returns its warning ("" if safe)."""
+    issues = security_issues(conf, mode)
+    if issues and not insecure:
+        raise InsecureEndpointError(f"refusing to start: it {issues[0]}; {SECURE_HINT}")
+    return _warning_text(issues) if issues else ""
+
+
+def security_warning(net: NetConfig) -> str:
+    """The warning an --insecure process shows (the actor puts it in Status.warning); "" when not exposed."""
+    issues = security_issues(zenoh_config(net), net.mode)
+    return _warning_text(issues) if issues else ""
+
+
+def warn_while_open(session: zenoh.Session, warning: str, every_s: float | None = None) -> threading.Thread:
+    """Logs `warning` now and every `every_s` (INSECURE_REPEAT_S) seconds until the session closes."""
+    log.warning(warning)
+    period = INSECURE_REPEAT_S if every_s is None else every_s
+
+    def repeat() -> None:
+        last = time.monotonic()
+        while not session.is_closed():
+            time.sleep(min(period, 1.0))
+            if not session.is_closed() and time.monotonic() - last >= period:
+                log.warning(warning)
+                last = time.monotonic()
+
+    thread = threading.Thread(target=repeat, name="insecure-warning", daemon=True)
+    thread.start()
+    return thread
 
 
 def declare_publisher(session: zenoh.Session, key: str, qos: StreamQoS) -> zenoh.Publisher:
