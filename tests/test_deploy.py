@@ -28,9 +28,11 @@ NO_MESSAGE_S = 1.5  # how long a refused message is waited for
 
 
 def make_fleet(out: Path, *robots: str) -> Path:
+    """A fleet of these robot ids (an item starting with -- and its successor are passed as they are)."""
     args = [sys.executable, str(FLEET), "--out", str(out), "--in-place"]
-    for robot in robots:
-        args += ["--robot", robot]
+    items = iter(robots)
+    for robot in items:
+        args += [robot, next(items)] if robot.startswith("--") else ["--robot", robot]
     run = subprocess.run(args, capture_output=True, text=True, timeout=60)
     assert run.returncode == 0, run.stderr
     return out
@@ -174,8 +176,8 @@ def test_a_robot_cannot_listen_to_another_robots_takeover(fleet: Path, connect) 
 def test_without_the_egress_rule_the_learners_subscription_never_reaches_the_robot(
     fleet: Path, tmp_path: Path
 ) -> None:
-    """Design §3's Zenoh fact, shown: drop 'see-subscribers' from the robots' policies and Steps never leave."""
-    config = variant(fleet / "router" / "zenoh.json5", tmp_path, lambda t: t.replace(', "see-subscribers"', ""))
+    """Design §3's Zenoh fact, shown: drop robot1's 'listeners' rule from its policy and Steps never leave."""
+    config = variant(fleet / "router" / "zenoh.json5", tmp_path, lambda t: t.replace(', "robot1-listeners"', ""))
     port = free_port()
     with open_router(config, [f"tls/127.0.0.1:{port}"]):
         net = {"mode": "client", "connect": [f"tls/localhost:{port}"]}
@@ -216,11 +218,52 @@ def test_router_command_with_a_missing_file_says_so() -> None:
 def test_fleet_acl_names_every_robot_and_rejects_bad_ids(fleet: Path, tmp_path: Path) -> None:
     acl = json.loads(zenoh.Config.from_file(str(fleet / "router" / "zenoh.json5")).get_json("access_control"))
     assert acl["enabled"] and acl["default_permission"] == "deny"
-    own = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["id"].startswith("own-")}
-    assert own == {"own-robot1": ["pvp4real/robot/robot1/**"], "own-robot2": ["pvp4real/robot/robot2/**"]}
-    run = subprocess.run([sys.executable, str(FLEET), "--out", str(tmp_path / "x"), "--robot", "a/b"],
+    published = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["id"].endswith("-publish")}
+    robot_streams = ("step", "status", "sim/state")
+    assert published == {
+        **{f"{r}-publish": [f"pvp4real/robot/{r}/{k}" for k in robot_streams] for r in ("robot1", "robot2")},
+        "teleop-publish": ["pvp4real/robot/robot1/takeover", "pvp4real/robot/robot2/takeover"],
+        "learner-publish": ["pvp4real/policy/*/weights", "pvp4real/policy/*/durable/**"]}
+    assert all(r["permission"] == "allow" and len(r["flows"]) == 1 for r in acl["rules"])
+    assert {s["id"] for s in acl["subjects"]} == {"learner", "teleop", "robot1", "robot2"}
+
+
+@pytest.mark.parametrize("args,why", [
+    (["--robot", "a/b"], "robot ids must be"), (["--robot", "learner"], "robot ids must be"), ([], "none given"),
+    (["--robot", "a", "--robot", "a"], "given twice"), (["--robot", "localhost"], "router host name"),
+    (["--robot", "127.0.0.1"], "robot ids must be"), (["--robot", "Laptop", "--router-host", "laptop"], "router host"),
+    (["--robot", "a", "--teleop-robot", "b"], "not --robot ids"),
+])
+def test_fleet_rejects_ids_that_collide(args: list[str], why: str, tmp_path: Path) -> None:
+    run = subprocess.run([sys.executable, str(FLEET), "--out", str(tmp_path / "x"), *args],
                          capture_output=True, text=True, timeout=60)
-    assert run.returncode == 2 and "robot ids" in run.stderr
+    assert run.returncode == 2 and why in run.stderr, run.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def extended_key_usage(cert: Path) -> str:
+    run = subprocess.run(["openssl", "x509", "-in", str(cert), "-noout", "-ext", "extendedKeyUsage"],
+                         capture_output=True, text=True, timeout=30, check=True)
+    return run.stdout.splitlines()[-1].strip()
+
+
+def test_only_the_router_certificate_may_serve_tls(fleet: Path) -> None:
+    server_and_client = "TLS Web Server Authentication, TLS Web Client Authentication"
+    assert extended_key_usage(fleet / "router" / "cert.pem") == server_and_client
+    for device in ("learner", "teleop", "robot1", "robot2"):
+        assert extended_key_usage(fleet / device / "cert.pem") == "TLS Web Client Authentication", device
+
+
+def test_every_file_is_private_from_its_creation(fleet: Path, tmp_path: Path) -> None:
+    """Everything fleet.py writes is 0600 (folders 0700), also when it re-issues over wider files."""
+    for path in [fleet, *fleet.rglob("*")]:
+        assert path.stat().st_mode & 0o077 == 0, f"{path} is {oct(path.stat().st_mode)}"
+    again = make_fleet(tmp_path / "again", "robot1")
+    (again / "router" / "zenoh.json5").chmod(0o644)  # a wide file left from an older version of this script
+    make_fleet(again, "robot1")
+    assert (again / "router" / "zenoh.json5").stat().st_mode & 0o777 == 0o600
+    source = FLEET.read_text()
+    assert ".chmod(" not in source and "os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)" in source
 
 
 def test_liveliness_and_the_weights_query_pass_the_acl(fleet: Path, connect) -> None:
@@ -251,7 +294,8 @@ def test_liveliness_and_the_weights_query_pass_the_acl(fleet: Path, connect) -> 
 
 
 PROFILE_FOR_UNIT = {"/etc/pvp4real/robot.toml": ROOT / "deploy" / "robots" / "coco.toml",
-                    "/etc/pvp4real/learner.toml": ROOT / "deploy" / "laptop" / "learner.toml"}
+                    "/etc/pvp4real/learner.toml": ROOT / "deploy" / "laptop" / "learner.toml",
+                    "/etc/pvp4real/teleop.toml": ROOT / "deploy" / "laptop" / "teleop.toml"}
 
 
 @pytest.mark.parametrize("name", ["fake", "coco", "go2"])
@@ -271,11 +315,11 @@ def test_laptop_configs_are_valid() -> None:
     assert parse(TeleopConfig, ["--config", str(ROOT / "deploy" / "laptop" / "teleop.toml")]).device == "gamepad"
 
 
-@pytest.mark.parametrize("unit", ["pvp4real-actor", "pvp4real-learner", "pvp4real-router"])
+@pytest.mark.parametrize("unit", ["pvp4real-actor", "pvp4real-learner", "pvp4real-router", "pvp4real-teleop"])
 def test_systemd_units_run_a_registered_command_with_valid_flags(unit: str, fleet: Path) -> None:
     from importlib.metadata import entry_points
 
-    from pvp4real.common.config import ActorConfig, LearnerConfig, parse
+    from pvp4real.common.config import ActorConfig, LearnerConfig, TeleopConfig, parse
 
     text = (ROOT / "deploy" / "systemd" / f"{unit}.service").read_text()
     argv = re.search(r"^ExecStart=(.+)$", text, re.M).group(1).split()
@@ -287,8 +331,23 @@ def test_systemd_units_run_a_registered_command_with_valid_flags(unit: str, flee
         assert cfg.robot == "robot1" and cfg.connect == [env["PVP4REAL_CONNECT"]]
     elif argv[1] == "learner":
         parse(LearnerConfig, [str(a) for a in args])
+    elif argv[1] == "teleop":
+        parse(TeleopConfig, [str(a) for a in args])
     else:
         assert args == ["--config", "/etc/pvp4real/router/zenoh.json5"]  # where fleet.py's router/ is installed
+    assert re.search(r"^UMask=0077$", text, re.M) and re.search(r"^NoNewPrivileges=yes$", text, re.M)
+
+
+def test_router_learner_and_teleop_run_as_separate_users_that_cannot_see_each_others_secrets() -> None:
+    users, hidden = {}, {}
+    for part in ("router", "learner", "teleop"):
+        text = (ROOT / "deploy" / "systemd" / f"pvp4real-{part}.service").read_text()
+        users[part] = re.search(r"^User=(.+)$", text, re.M).group(1)
+        hidden[part] = set(re.search(r"^InaccessiblePaths=(.+)$", text, re.M).group(1).replace("-", "", 1).split())
+    assert len(set(users.values())) == 3 and "pvp4real" not in users.values()
+    for part, paths in hidden.items():
+        others = {f"/etc/pvp4real/{o}" for o in users if o != part}
+        assert {p.lstrip("-") for p in paths} == others, part
 
 
 def run_actor(fleet: Path, router: str, robot_id: str, config_of: str) -> subprocess.CompletedProcess:
@@ -315,7 +374,8 @@ def test_the_actor_process_streams_through_the_fleet_router(fleet: Path, router:
     """`pvp4real actor` with robot1's fleet config: its Steps reach the learner's wildcard subscription; the
     same process claiming to be robot2 (robot1's certificate and password) gets nothing through."""
     learner = connect(fleet / "learner" / "zenoh.json5")
-    seen = collect(learner, "pvp4real/robot/*/**")
+    seen = collect(learner, "pvp4real/robot/*/step")
+    learner.declare_subscriber("pvp4real/robot/*/status", lambda s: seen.put((str(s.key_expr), b"")))
     run = run_actor(fleet, router, "robot1", "robot1")
     assert run.returncode == 0, run.stderr[-2000:]
     keys = keys_until(seen, lambda k: k.count("pvp4real/robot/robot1/step") >= 10, 5.0)
@@ -324,3 +384,123 @@ def test_the_actor_process_streams_through_the_fleet_router(fleet: Path, router:
     run = run_actor(fleet, router, "robot2", "robot1")
     assert run.returncode == 0, run.stderr[-2000:]
     assert keys_until(seen, lambda k: bool(k), NO_MESSAGE_S) == []
+
+
+# ------------------------------------------------------------------ least privilege (issue 12)
+def test_a_robot_cannot_write_its_own_takeover_nor_declare_a_teleop_token(fleet: Path, connect) -> None:
+    from pvp4real.common.transport import LivelinessWatch, declare_token
+
+    learner, teleop = connect(fleet / "learner" / "zenoh.json5"), connect(fleet / "teleop" / "zenoh.json5")
+    takeovers = collect(learner, "pvp4real/robot/*/takeover")
+    alive = LivelinessWatch(learner, "pvp4real/robot/*/alive/**")
+    robot = connect(fleet / "robot1" / "zenoh.json5")
+    teleops_of_robot = LivelinessWatch(robot, "pvp4real/robot/robot1/alive/teleop/*")
+    tokens = [declare_token(robot, "pvp4real/robot/robot1/alive/actor")]
+    try:
+        assert alive.wait(lambda keys: "pvp4real/robot/robot1/alive/actor" in keys, 5.0)  # its own token: seen
+        tokens += [declare_token(robot, k) for k in ("pvp4real/robot/robot1/alive/teleop/forged",
+                                                     "pvp4real/robot/robot1/alive/teleop")]
+        robot.put("pvp4real/robot/robot1/takeover", b"self-engage")
+        assert nothing_arrives(takeovers)
+        assert not alive.wait(lambda keys: any("teleop" in k for k in keys), NO_MESSAGE_S)
+        tokens.append(declare_token(teleop, "pvp4real/robot/robot1/alive/teleop/pad-1"))  # the real teleop's
+        assert teleops_of_robot.wait(lambda keys: "pvp4real/robot/robot1/alive/teleop/pad-1" in keys, 5.0)
+        assert alive.wait(lambda keys: "pvp4real/robot/robot1/alive/teleop/pad-1" in keys, 5.0)
+        assert not any("forged" in k or k.endswith("/teleop") for k in alive.alive())
+        publish_matched(teleop, "pvp4real/robot/robot1/takeover").put(b"engage")
+        assert takeovers.get(timeout=5.0) == ("pvp4real/robot/robot1/takeover", b"engage")  # the learner sees it
+    finally:
+        for token in tokens:
+            token.undeclare()
+        alive.close()
+        teleops_of_robot.close()
+
+
+def test_the_learner_cannot_publish_a_takeover(fleet: Path, connect) -> None:
+    learner, teleop = connect(fleet / "learner" / "zenoh.json5"), connect(fleet / "teleop" / "zenoh.json5")
+    robot = connect(fleet / "robot1" / "zenoh.json5")
+    takeovers = collect(robot, "pvp4real/robot/robot1/takeover")
+    publish_matched(teleop, "pvp4real/robot/robot1/takeover")  # the robot's subscription is routed
+    learner.put("pvp4real/robot/robot1/takeover", b"learner engages")
+    learner.put("pvp4real/robot/robot1/step", b"learner forges a step")
+    assert nothing_arrives(takeovers)
+    teleop.put("pvp4real/robot/robot1/takeover", b"engage")
+    assert takeovers.get(timeout=5.0)[1] == b"engage"
+
+
+def test_the_teleop_cannot_publish_weights_or_steps(fleet: Path, connect) -> None:
+    learner, teleop = connect(fleet / "learner" / "zenoh.json5"), connect(fleet / "teleop" / "zenoh.json5")
+    robot = connect(fleet / "robot1" / "zenoh.json5")
+    weights, steps = collect(robot, "pvp4real/policy/default/weights"), collect(learner, "pvp4real/robot/*/step")
+    publish_matched(learner, "pvp4real/policy/default/weights")
+    publish_matched(robot, "pvp4real/robot/robot1/step")
+    teleop.put("pvp4real/policy/default/weights", b"teleop weights")
+    teleop.put("pvp4real/robot/robot1/step", b"teleop step")
+    teleop.put("pvp4real/policy/default/durable/robot1", b"teleop watermark")
+    assert nothing_arrives(weights) and nothing_arrives(steps)
+    learner.put("pvp4real/policy/default/weights", b"v1")
+    robot.put("pvp4real/robot/robot1/step", b"s1")
+    assert weights.get(timeout=5.0)[1] == b"v1" and steps.get(timeout=5.0)[1] == b"s1"
+
+
+def test_a_robot_cannot_publish_weights_nor_read_another_robots_watermark(fleet: Path, connect) -> None:
+    learner = connect(fleet / "learner" / "zenoh.json5")
+    robot1, robot2 = connect(fleet / "robot1" / "zenoh.json5"), connect(fleet / "robot2" / "zenoh.json5")
+    weights = collect(robot2, "pvp4real/policy/default/weights")
+    mine, theirs = (collect(robot1, "pvp4real/policy/default/durable/robot1"),
+                    collect(robot2, "pvp4real/policy/default/durable/robot1"))
+    queryable = learner.declare_queryable("pvp4real/policy/default/durable/*",
+                                          lambda q: q.reply(q.key_expr, b"seq 41"))
+    try:
+        publish_matched(learner, "pvp4real/policy/default/weights")
+        robot1.put("pvp4real/policy/default/weights", b"robot weights")
+        robot1.put("pvp4real/policy/default/durable/robot2", b"robot watermark")
+        assert nothing_arrives(weights)
+        publish_matched(learner, "pvp4real/policy/default/durable/robot1").put(b"seq 40")
+        assert mine.get(timeout=5.0)[1] == b"seq 40" and nothing_arrives(theirs)
+        assert [r.ok.payload.to_bytes() for r in robot1.get("pvp4real/policy/default/durable/robot1", timeout=5.0)
+                if r.ok] == [b"seq 41"]
+        assert [r for r in robot2.get("pvp4real/policy/default/durable/robot1", timeout=NO_MESSAGE_S) if r.ok] == []
+        router_admin = f"@/{robot1.info.routers_zid()[0]}/**"
+        assert [r for r in robot1.get(router_admin, timeout=NO_MESSAGE_S) if r.ok] == []  # the admin space is closed
+    finally:
+        queryable.undeclare()
+
+
+def test_the_teleop_drives_only_the_robots_it_is_given(tmp_path: Path) -> None:
+    fleet = make_fleet(tmp_path / "fleet", "robot1", "robot2", "--teleop-robot", "robot1")
+    port = free_port()
+    with open_router(fleet / "router" / "zenoh.json5", [f"tls/127.0.0.1:{port}"]):
+        net = {"mode": "client", "connect": [f"tls/localhost:{port}"]}
+        with open_session(NetConfig(**net, zenoh_config=str(fleet / "teleop" / "zenoh.json5"))) as teleop, \
+                open_session(NetConfig(**net, zenoh_config=str(fleet / "robot2" / "zenoh.json5"))) as robot2, \
+                open_session(NetConfig(**net, zenoh_config=str(fleet / "robot1" / "zenoh.json5"))) as robot1:
+            others = collect(robot2, "pvp4real/robot/robot2/takeover")
+            own = collect(robot1, "pvp4real/robot/robot1/takeover")
+            teleop.put("pvp4real/robot/robot2/takeover", b"engage robot2")
+            assert nothing_arrives(others)
+            publish_matched(teleop, "pvp4real/robot/robot1/takeover").put(b"engage robot1")
+            assert own.get(timeout=5.0)[1] == b"engage robot1"
+
+
+def test_revoke_removes_a_device_from_the_router(fleet: Path, tmp_path: Path) -> None:
+    import shutil
+
+    copy = tmp_path / "fleet"
+    shutil.copytree(fleet, copy)
+    run = subprocess.run([sys.executable, str(FLEET), "--out", str(copy), "--revoke", "robot2"],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0 and "revoked robot2" in run.stdout, run.stderr
+    router_text = (copy / "router" / "zenoh.json5").read_text()
+    assert "robot2" not in router_text and "robot2" not in (copy / "router" / "credentials.txt").read_text()
+    assert not (copy / "robot2").exists() and (copy / "router" / "zenoh.json5").stat().st_mode & 0o777 == 0o600
+    port = free_port()
+    with open_router(copy / "router" / "zenoh.json5", [f"tls/127.0.0.1:{port}"]):
+        net = {"mode": "client", "connect": [f"tls/localhost:{port}"]}
+        with pytest.raises(zenoh.ZError):  # robot2's certificate is still CA-signed, but its login is gone
+            open_session(NetConfig(**net, zenoh_config=str(fleet / "robot2" / "zenoh.json5")))
+        with open_session(NetConfig(**net, zenoh_config=str(copy / "robot1" / "zenoh.json5"))) as robot1:
+            assert robot1.info.routers_zid()
+    again = subprocess.run([sys.executable, str(FLEET), "--out", str(copy), "--revoke", "robot2"],
+                           capture_output=True, text=True, timeout=60)
+    assert again.returncode == 1 and "not a device of this fleet" in again.stderr
