@@ -86,6 +86,7 @@ class Actor:
         self._seq = 0
         self._status_seq = 0
         self._pending: Draft | None = None
+        self._recent_takeovers: collections.deque[Takeover] = collections.deque(maxlen=8)  # issue 12 (h4)
         self._prev_intervened = False
         self._episode = ""
         self._index = 0
@@ -196,10 +197,18 @@ class Actor:
             return
         intervened = period.mode == "human" and period.a_h is not None
         step = self._step(draft, a_h=period.a_h if intervened else None, intervened=intervened,
-                          takeover_start=intervened and not self._prev_intervened)
+                          takeover_start=intervened and not self._prev_intervened,
+                          **(self._takeover_named(period.a_h) if intervened else {}))
         self._prev_intervened = intervened
         self.stats.intervened.append(intervened)
         self._send(step)
+
+    def _takeover_named(self, a_h: np.ndarray) -> dict[str, Any]:
+        """Issue 12 (h4, minimal until h1's actor fills them): the newest Takeover that gave this a_h."""
+        for msg in reversed(self._recent_takeovers):
+            if msg.engaged and np.array_equal(np.asarray(msg.a_h, np.float32), a_h):
+                return {"teleop": msg.teleop, "takeover_seq": msg.seq}
+        return {}
 
     def _send_terminal(self, raw: Frame, outcome: str) -> None:
         frame = normalise_frame(self.cfg.task, raw)
@@ -270,6 +279,7 @@ class Actor:
         except DecodeError as exc:
             self.bad.add("takeover", exc)
             return
+        self._recent_takeovers.append(msg)  # issue 12 (h4): before the arbiter uses it, so a Step can name it
         self.arbiter.on_takeover(msg)
         if self.recorder is not None:
             self.recorder.write(topics.takeover(self.cfg.robot), "Takeover", data)

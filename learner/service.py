@@ -30,6 +30,7 @@ from pvp4real.common.protocol import DecodeError, Step, Weights, decode, encode
 from pvp4real.common.recording import Recorder, read_records, record_step_for_foxglove
 from pvp4real.learner import checkpoint
 from pvp4real.learner.ingest import Ingest, Transition
+from pvp4real.learner.labels import TakeoverLedger, as_novice  # issue 12 (h4)
 
 log = logging.getLogger("pvp4real.learner")
 STATS = "stats.json"
@@ -87,6 +88,7 @@ class LearnerService:
         self.model = self._load_or_create()
         self.recorder = Recorder(run_dir / f"record-{len(record_files(run_dir))}.mcap")
         (run_dir / "learner.toml").write_text(to_toml(cfg))
+        self.labels = TakeoverLedger()  # issue 12 (h4): the Takeovers that back human labels
         self._declare()
 
     # ------------------------------------------------------------------ setup
@@ -128,6 +130,7 @@ class LearnerService:
         self.weights_pub = transport.declare_publisher(s, topics.weights(cfg.policy), transport.WEIGHTS)
         self.queryable = s.declare_queryable(topics.weights(cfg.policy), self.queries.put)
         self.token = transport.declare_token(s, topics.learner_alive(cfg.policy))
+        self.takeover_sub = self.labels.subscribe(s)  # issue 12 (h4)
 
     def _on_step(self, sample: Any) -> None:  # Zenoh callback: enqueue, nothing else
         self.inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
@@ -166,7 +169,7 @@ class LearnerService:
         self.write_stats()
 
     def close(self) -> None:
-        for entity in (self.queryable, self.weights_pub, self.token):
+        for entity in (self.queryable, self.weights_pub, self.token, self.takeover_sub):  # takeover_sub: issue 12
             entity.undeclare()
         self.recorder.close()
 
@@ -186,6 +189,9 @@ class LearnerService:
         except DecodeError as exc:
             self._bad_message(key, exc)
             return
+        if not self.labels.verify(step):  # issue 12 (h4): a human label no Takeover here backs -> novice step
+            step = as_novice(step)
+            data = encode(step)  # recorded as stored, so --resume replays the novice step
         self.recorder.write(key, "Step", data)
         record_step_for_foxglove(self.recorder, key, data)
         try:
@@ -304,7 +310,8 @@ class LearnerService:
                 "bad_messages": self.bad, "updates": self.updates, "weights_version": self.published_version,
                 "queued": self.inbox.qsize(), "takeover_rate_recent": float(np.mean(recent)) if recent else 0.0,
                 "takeover_history": _windowed(self.takeovers, 100), "resumed_from": self.resumed_from,
-                "recorded": self.recorder.count}
+                "recorded": self.recorder.count, "labels": self.labels.report(),  # labels: issue 12 (h4)
+                "human_rows": self.model.replay_buffer.human.size()}
 
     def write_stats(self) -> None:
         checkpoint.write_json_atomic(self.run_dir / STATS, self.report())
