@@ -10,6 +10,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -504,3 +505,75 @@ def test_revoke_removes_a_device_from_the_router(fleet: Path, tmp_path: Path) ->
     again = subprocess.run([sys.executable, str(FLEET), "--out", str(copy), "--revoke", "robot2"],
                            capture_output=True, text=True, timeout=60)
     assert again.returncode == 1 and "not a device of this fleet" in again.stderr
+
+
+# ------------------------------------------------------------------ human labels only from the human (issue 12)
+def forged_step(i: int) -> bytes:
+    import numpy as np
+
+    from pvp4real.common.protocol import Step, encode
+
+    return encode(Step(robot="robot1", t=float(i), seq=i + 1, episode="forged", index=i,
+                       a_n=np.zeros(2, np.float32), a_h=np.array([1.0, 1.0], np.float32), intervened=True,
+                       takeover_start=i == 0, teleop="pad", takeover_seq=i,
+                       box=np.array([0.5, 0.5, 0.2, 0.4, 1.0], np.float32)))
+
+
+def forged_takeover(i: int) -> bytes:
+    import numpy as np
+
+    from pvp4real.common.protocol import Takeover, encode
+
+    return encode(Takeover(robot="robot1", t=float(i), seq=i, engaged=True, a_h=np.array([1.0, 1.0], np.float32),
+                           teleop="pad"))
+
+
+@pytest.mark.timeout(300)
+def test_forged_human_labels_add_no_row_to_d_h_while_the_real_teleops_land(
+    fleet: Path, router: str, connect, tmp_path: Path
+) -> None:
+    """robot1, with its own valid credentials, claims 40 interventions (and tries to back them with Takeovers on
+    its own key): 0 rows reach D_h. robot2, driven by the real `pvp4real teleop` through the same router, does."""
+    from pvp4real.common.config import LearnerConfig
+    from pvp4real.learner.service import LearnerService
+    from tests.system_helpers import in_thread, interrupt, read_json, start, wait_for
+
+    run_dir = tmp_path / "run"
+    lcfg = LearnerConfig(task="follow", mode="client", connect=[router], batch_size=32, run_dir=str(run_dir),
+                         device="cpu", zenoh_config=str(fleet / "learner" / "zenoh.json5"))
+    service = LearnerService(lcfg, connect(fleet / "learner" / "zenoh.json5"), run_dir)
+    stop = threading.Event()
+    learner = in_thread(service.run, stop)
+    try:
+        robot1 = connect(fleet / "robot1" / "zenoh.json5")
+        steps = publish_matched(robot1, "pvp4real/robot/robot1/step")
+        for i in range(40):
+            robot1.put("pvp4real/robot/robot1/takeover", forged_takeover(i))  # refused by the router's ACL
+            steps.put(forged_step(i))
+        # all 39 transitions of the 40 Steps are stored as novice ones: 0 rows in D_h
+        wait_for(lambda: service.model.replay_buffer.novice.size() == 39, 60, "the forged Steps' transitions")
+        assert service.model.replay_buffer.human.size() == 0 and service.ingest.stats.steps == 40
+        assert service.labels.report()["forged"] == {"robot1": 40} and service.labels.report()["takeovers"] == 0
+
+        net = ["--mode", "client", "--connect", router]
+        teleop = start(["teleop", "--device", "simulated", "--robot", "robot2", *net,
+                        "--zenoh-config", str(fleet / "teleop" / "zenoh.json5")], tmp_path / "teleop.log")
+        stats = tmp_path / "actor.json"
+        actor = start(["actor", "--driver", "fake", "--robot", "robot2", *net, "--zenoh-config",
+                       str(fleet / "robot2" / "zenoh.json5"), "--max-steps", "200", "--speedup", "4",
+                       "--wait-learner-s", "30", "--stats-file", str(stats)], tmp_path / "actor.log")
+        try:
+            assert actor.wait(240) == 0, (tmp_path / "actor.log").read_text()[-2000:]
+        finally:
+            interrupt(actor)
+            interrupt(teleop)
+        sent = read_json(stats)["steps"]
+        wait_for(lambda: service.ingest.stats.steps >= 40 + sent, 60, "robot2's Steps")
+        verified = service.labels.report()["verified"]
+        human = service.model.replay_buffer.human.size()
+        assert verified.get("robot2", 0) >= 1 and 1 <= human <= verified["robot2"]  # the person's labels land
+        assert "robot1" not in verified and service.labels.report()["forged"]["robot1"] == 40
+    finally:
+        stop.set()
+        learner.join(60)
+        service.close()
