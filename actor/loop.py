@@ -205,7 +205,7 @@ class Actor:
 
     def _takeover_named(self, a_h: np.ndarray) -> dict[str, Any]:
         """Issue 12 (h4, minimal until h1's actor fills them): the newest Takeover that gave this a_h."""
-        for msg in reversed(self._recent_takeovers):
+        for msg in reversed(tuple(self._recent_takeovers)):  # a copy: the safety thread appends meanwhile
             if msg.engaged and np.array_equal(np.asarray(msg.a_h, np.float32), a_h):
                 return {"teleop": msg.teleop, "takeover_seq": msg.seq}
         return {}
