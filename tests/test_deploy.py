@@ -344,7 +344,7 @@ def test_router_learner_and_teleop_run_as_separate_users_that_cannot_see_each_ot
     for part in ("router", "learner", "teleop"):
         text = (ROOT / "deploy" / "systemd" / f"pvp4real-{part}.service").read_text()
         users[part] = re.search(r"^User=(.+)$", text, re.M).group(1)
-        hidden[part] = set(re.search(r"^InaccessiblePaths=(.+)$", text, re.M).group(1).replace("-", "", 1).split())
+        hidden[part] = set(re.search(r"^InaccessiblePaths=(.+)$", text, re.M).group(1).split())
     assert len(set(users.values())) == 3 and "pvp4real" not in users.values()
     for part, paths in hidden.items():
         others = {f"/etc/pvp4real/{o}" for o in users if o != part}
