@@ -35,8 +35,11 @@ from pvp4real.common.protocol import DecodeError, Step, Takeover, decode
 log = logging.getLogger("pvp4real.learner.labels")
 HORIZON_S = 20.0  # a Takeover backs Steps checked at most this long after it arrived (covers a drain backlog)
 MAX_PER_ROBOT = 1024  # Takeovers kept per robot (20 Hz x 20 s = 400 from one teleop, room for a second)
-MAX_STEPS_PER_TAKEOVER = 4  # a 5 Hz actor (0.3 s deadline) uses a Takeover for <= 2 Steps; 4: sped-up fake robots
+MAX_STEPS_PER_TAKEOVER = 16  # one Takeover drives <= ceil(deadline x tick rate) + 1 ticks: see below
 A_H_ATOL = 2 * float(np.finfo(np.float32).eps)  # |a_h| <= 1: two float32 ulps at 1
+# The actor applies one Takeover until the next arrives or its deadline (0.3 s) passes, so one Takeover backs at
+# most ceil(0.3 s x tick rate) + 1 Steps: 3 for a real robot at 5 Hz, 16 for the fake robot at speedup 10
+# (50 Hz) while its teleop stalls just under the deadline. The cap holds for both by construction.
 
 
 @dataclass
