@@ -351,11 +351,11 @@ def test_router_learner_and_teleop_run_as_separate_users_that_cannot_see_each_ot
         assert {p.lstrip("-") for p in paths} == others, part
 
 
-def run_actor(fleet: Path, router: str, robot_id: str, config_of: str) -> subprocess.CompletedProcess:
+def run_actor(fleet: Path, router: str, robot_id: str, config_of: str, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "pvp4real.common.cli", "actor", "--driver", "fake", "--robot", robot_id,
          "--mode", "client", "--connect", router, "--zenoh-config", str(fleet / config_of / "zenoh.json5"),
-         "--max-steps", "10", "--speedup", "5"],
+         "--max-steps", "10", "--speedup", "5", *extra],
         capture_output=True, text=True, timeout=120)
 
 
@@ -374,10 +374,14 @@ def keys_until(q: queue.Queue, enough: Callable[[list[str]], bool], timeout: flo
 def test_the_actor_process_streams_through_the_fleet_router(fleet: Path, router: str, connect) -> None:
     """`pvp4real actor` with robot1's fleet config: its Steps reach the learner's wildcard subscription; the
     same process claiming to be robot2 (robot1's certificate and password) gets nothing through."""
+    from pvp4real.common.transport import declare_token
+
     learner = connect(fleet / "learner" / "zenoh.json5")
     seen = collect(learner, "pvp4real/robot/*/step")
     learner.declare_subscriber("pvp4real/robot/*/status", lambda s: seen.put((str(s.key_expr), b"")))
-    run = run_actor(fleet, router, "robot1", "robot1")
+    declare_token(learner, "pvp4real/policy/default/alive/learner")  # what the actor's --wait-learner-s waits for
+    # it starts once the learner's token shows and its Steps match (it then waits out the 30 s for weights)
+    run = run_actor(fleet, router, "robot1", "robot1", "--wait-learner-s", "30")
     assert run.returncode == 0, run.stderr[-2000:]
     keys = keys_until(seen, lambda k: k.count("pvp4real/robot/robot1/step") >= 10, 5.0)
     assert keys.count("pvp4real/robot/robot1/step") == 10 and "pvp4real/robot/robot1/status" in keys
