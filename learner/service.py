@@ -47,6 +47,7 @@ from pvp4real.common.recording import Recorder, read_records, record_step_for_fo
 from pvp4real.learner import checkpoint
 from pvp4real.learner.delivery import RobotInbox, Watermarks
 from pvp4real.learner.ingest import Ingest, Transition, frame_of
+from pvp4real.learner.labels import TakeoverLedger, as_novice  # issue 12
 
 log = logging.getLogger("pvp4real.learner")
 STATS = "stats.json"
@@ -120,6 +121,7 @@ class LearnerService:
         self._start_epoch(stored_epoch)
         self.recorder = Recorder(run_dir / f"record-{len(record_files(run_dir))}.mcap")
         (run_dir / "learner.toml").write_text(to_toml(cfg))
+        self.labels = TakeoverLedger()  # issue 12 (h4): the Takeovers that back human labels
         self._declare()
 
     # ------------------------------------------------------------------ setup
@@ -181,6 +183,7 @@ class LearnerService:
         self.durable_queryable = s.declare_queryable(topics.durable(cfg.policy, topics.ANY),
                                                      lambda q: self._on_query("durable", q))
         self.token = transport.declare_token(s, topics.learner_alive(cfg.policy))
+        self.takeover_sub = self.labels.subscribe(s)  # issue 12 (h4)
 
     def _on_step(self, sample: Any) -> None:  # Zenoh callback: into the robot's bounded queue, nothing else
         key = str(sample.key_expr)
@@ -226,7 +229,7 @@ class LearnerService:
         self.write_stats()
 
     def close(self) -> None:
-        for entity in (self.queryable, self.durable_queryable, self.weights_pub, self.token):
+        for entity in (self.queryable, self.durable_queryable, self.weights_pub, self.token, self.takeover_sub):
             entity.undeclare()
         self.recorder.close()
 
@@ -279,6 +282,9 @@ class LearnerService:
             return
         if verdict == "reset":
             log.warning("robot %s numbers its Steps from %d again (its spool was lost?)", robot, step.seq)
+        if not self.labels.verify(step):  # issue 12 (h4): a human label no Takeover here backs -> novice step
+            step = as_novice(step)
+            data = encode(step)  # recorded as stored, so --resume replays the novice step
         self.recorder.write(key, "Step", data)
         record_step_for_foxglove(self.recorder, key, data)
         self.marks.advance(robot, step.seq)
@@ -450,7 +456,8 @@ class LearnerService:
                 "seq_resets": dict(self.marks.resets), "queries_dropped": self.queries_dropped,
                 "takeover_rate_recent": float(np.mean(recent)) if recent else 0.0,
                 "takeover_history": _windowed(self.takeovers, 100), "resumed_from": self.resumed_from,
-                "recorded": self.recorder.count,
+                "recorded": self.recorder.count, "labels": self.labels.report(),
+                "human_rows": self.model.replay_buffer.human.size(),
                 "durable_log": {"robot": [e[0] for e in log_], "seq": [e[1] for e in log_],
                                 "arrived": [e[2] for e in log_], "durable": [e[3] for e in log_]}}
 
