@@ -98,12 +98,15 @@ class Marks(Versions):
             self.seen.append(decode(sample.payload.to_bytes(), Message).seq)
 
 
+def has_steps(record: Path) -> bool:
+    return record.is_file() and any(True for _ in read_records([record], schema="Step"))
+
+
 def last_actor_delivering(session: Any, record: Path) -> None:
     """The last actor started has made 20 Steps and the learner acknowledges them (its spool nearly empty)."""
     status = StatusWatch(session)
     try:
-        wait_for(lambda: record.is_file() and any(True for _ in read_records([record], schema="Step")), 90,
-                 "the last actor driving")
+        wait_for(lambda: has_steps(record), 90, "the last actor driving")
         status.wait(lambda s: s.steps >= 20 and s.spooled <= 5, 90, "the last actor's Steps acknowledged")
     finally:
         status.close()
@@ -178,6 +181,7 @@ def test_learner_killed_ten_times_at_random_instants_every_step_once(hub: str, t
     serving = sum(b > a for a, b in itertools.pairwise(kills))  # kills after it acknowledged Steps
     actor_stats = read_json(tmp_path / "actor-0.json")
     assert actor_stats["spool_pending"] == 0 and actor_stats["spool_dropped"] == 0
+    assert actor_stats["resent"] > 0  # the kills cost re-sends, and the copies were dropped (recorded once)
     print(f"learner kills after watermarks {kills} ({serving} while serving); {stats['steps']} Steps, "
           f"{stats['transitions']} transitions, {stats['duplicates']} duplicates dropped, "
           f"{actor_stats['resent']} re-sent")
@@ -193,7 +197,8 @@ def test_actor_killed_and_restarted_its_spool_replayed_every_step_once(hub: str,
         try:
             wait_for(lambda: read_json(run_dir / "stats.json").get("transitions", 0) >= 10, 120, "a first run")
             for k in range(6):
-                time.sleep(rng.uniform(1.0, 3.0))
+                wait_for(lambda k=k: has_steps(tmp_path / f"actor-{k}.mcap"), 90, "the actor driving")
+                time.sleep(rng.uniform(0.0, 2.0))
                 kill(actor)
                 actor = start(actor_argv(hub, tmp_path, k + 1, spool), tmp_path / f"actor-{k + 1}.log")
             last_actor_delivering(session, tmp_path / "actor-6.mcap")
@@ -214,12 +219,16 @@ def test_learner_and_actor_killed_at_once_every_step_once(hub: str, tmp_path: Pa
         learner = start(learner_argv(hub, run_dir), tmp_path / "learner-0.log")
         teleop = start(teleop_argv(hub), tmp_path / "teleop.log")
         actor = start(actor_argv(hub, tmp_path, 0, spool), tmp_path / "actor-0.log")
+        learner_up = LivelinessWatch(session, topics.learner_alive("default"))
         try:
             wait_for(lambda: read_json(run_dir / "stats.json").get("transitions", 0) >= 10, 120, "a first run")
             for k in range(5):
-                time.sleep(rng.uniform(0.5, 3.0))
+                wait_for(lambda k=k: has_steps(tmp_path / f"actor-{k}.mcap") and learner_up.alive(), 90,
+                         "both serving")
+                time.sleep(rng.uniform(0.0, 1.5))
                 kill(actor)
                 kill(learner)
+                wait_for(lambda: not learner_up.alive(), 30, "the learner's token gone")
                 learner = start(learner_argv(hub, run_dir, "--resume"), tmp_path / f"learner-{k + 1}.log")
                 actor = start(actor_argv(hub, tmp_path, k + 1, spool), tmp_path / f"actor-{k + 1}.log")
             last_actor_delivering(session, tmp_path / "actor-5.mcap")
@@ -228,6 +237,7 @@ def test_learner_and_actor_killed_at_once_every_step_once(hub: str, tmp_path: Pa
             for proc in (actor, teleop, learner):
                 if proc.poll() is None:
                     proc.kill()
+            learner_up.close()
     check_exactly_once(tmp_path, run_dir, stats, actor_kills=5)
 
 
