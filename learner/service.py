@@ -489,7 +489,8 @@ def _windowed(flags: list[bool], window: int) -> list[float]:
 
 
 def _feed(model: Any, t: Transition) -> None:
-    model.add_transition(t.obs, t.next_obs, t.a_n, t.a_h, t.intervened, t.takeover_start, t.done, t.timeout)
+    model.add_transition(t.obs, t.next_obs, t.a_n, t.a_h, t.intervened, t.takeover_start, t.done, t.timeout,
+                         source=t.robot)  # frames linked per robot: ~1 frame a step however many robots
 
 
 def main(cfg: LearnerConfig, stop: threading.Event | None = None, live: bool = False) -> int:
