@@ -560,7 +560,7 @@ class LearnerConfig(NetConfig):
             raise ConfigError(f"gamma: must be in [0, 1), got {self.gamma}")
         if self.learning_rate <= 0:
             raise ConfigError(f"learning_rate: must be > 0, got {self.learning_rate}")
-        _at_least(self, publish_every_updates=1, publish_every_s=0, checkpoint_every_steps=1,
+        _at_least(self, publish_every_updates=0, checkpoint_every_steps=1,
                   buffer_size=self.batch_size, seed=0)
         check_id("policy", self.policy)
         check_device(self.device)
