@@ -34,9 +34,12 @@ from pvp4real.learner.networks import default_policy_kwargs, policy_spec, twin_q
 class PVP4Real(TD3):
     """TD3 with two buffers, the proxy-value critic loss and the masked BC policy loss.
 
-    Paper defaults: N = 1024, lr 1e-4, B = `proxy_value` = 1, λ_BC = `bc_weight` = 1, γ = 0.99,
+    Paper defaults: N = 1024, lr 1e-4, B = `proxy_value` = 1, λ_BC = `bc_weight` = 2 (see below), γ = 0.99,
     τ = 0.05, no exploration noise (the human is the exploration), training from the first step.
-    λ_BC weighs the BC error averaged over action dimensions, as the reference code does.
+    λ_BC weighs the BC error averaged over action dimensions, as the reference code does (so it no longer grows
+    with the action size); its default 2 equals the paper's λ_BC = 1 on the sum over 2-D actions, the setting
+    every follow result here was measured with: at 1 the mean form learned measurably worse (10 seeds of the
+    CI learning run, takeover over the last 200 steps 0.104 ± 0.071 against 0.061 ± 0.046; docs/benchmarks.md).
     `buffer_size` is the capacity of each of D_h and D_n. `policy_delay` is 1, not TD3's 2: the paper
     updates the policy at every interaction, and on the Follow task with the simulated human the
     takeover rate over steps 400-600 was 0.05 with 1 against 0.21 with 2 (N = 256, mean of 3 seeds).
@@ -47,7 +50,7 @@ class PVP4Real(TD3):
     def __init__(self, policy: str | type, env: GymEnv | str | None, variant: str = "pvp4real",
                  learning_rate: float = 1e-4, buffer_size: int = 100_000, learning_starts: int = 0,
                  batch_size: int = 1024, tau: float = 0.05, gamma: float = 0.99, proxy_value: float = 1.0,
-                 bc_weight: float = 1.0, policy_delay: int = 1, replay_buffer_class: type | None = None,
+                 bc_weight: float = 2.0, policy_delay: int = 1, replay_buffer_class: type | None = None,
                  _init_setup_model: bool = True, **kwargs: Any) -> None:
         self.variant = losses.check_variant(variant)
         self.proxy_value = float(proxy_value)
