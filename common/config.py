@@ -57,6 +57,18 @@ class NetConfig:
             raise ConfigError("connect: a client needs at least one endpoint to connect to")
 
 
+def is_loopback(host: str) -> bool:
+    """True for localhost and loopback addresses (127.0.0.0/8, ::1)."""
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def _field_types(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
@@ -354,9 +366,19 @@ class LearnerConfig(NetConfig):
     run_dir: str = option("", "run folder (empty: runs/<time>-<task>)")
     resume: bool = option(False, "rebuild from the run folder's last checkpoint and MCAP record")
     seed: int = option(0, "seed of networks and sampling")
+    view: bool = option(False, "serve a live Foxglove view of every robot over WebSocket (off: benchmarks)")
+    view_host: str = option("127.0.0.1", "address the live view listens on (non-loopback needs --insecure)")
+    view_port: int = option(8765, "TCP port of the live view (Foxglove's default 8765; 0: any free port)")
+    # merge point: issue 12 (h4) adds the project-wide --insecure to NetConfig; this field then goes
+    insecure: bool = option(False, "allow a plaintext, unauthenticated live view on a non-loopback address")
 
     def validate(self) -> None:
         super().validate()
+        if self.view and not self.insecure and not is_loopback(self.view_host):
+            raise ConfigError(f"view_host: {self.view_host} is not loopback; the live view has no TLS or "
+                              "authentication, so exposing it needs --insecure")
+        if not 0 <= self.view_port <= 65535:
+            raise ConfigError(f"view_port: must be in [0, 65535], got {self.view_port}")
         if self.batch_size < 2:
             raise ConfigError(f"batch_size: must be >= 2, got {self.batch_size}")
         if self.utd < 1:

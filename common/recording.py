@@ -2,44 +2,30 @@
 
 One file per run, one channel per key expression, msgpack payloads exactly as they travelled, each
 channel's schema named after the message type (`pvp4real.Step`, ...). Steps can also be written in forms
-Foxglove Studio opens: JSON scalars and `foxglove.CompressedImage` frames on `<key>/scalars`, `<key>/rgb`.
+Foxglove Studio opens: `common.views` (JSON scalars, `foxglove.CompressedImage`, ...) on `<key>/scalars`, ...
 Every message is written unchunked and flushed at once, so a process killed with SIGKILL leaves a file
 whose messages up to the kill are all readable (`read_records` stops cleanly at a truncated tail).
 """
 
 from __future__ import annotations
 
-import base64
 import json
 import threading
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import BinaryIO
 
-import msgpack
-import numpy as np
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from pvp4real.common.views import step_views
+
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_PREFIX = "pvp4real."
-_TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
-COMPRESSED_IMAGE_SCHEMA = {  # foxglove.CompressedImage, JSON encoding (bytes as base64)
-    "type": "object", "title": "foxglove.CompressedImage",
-    "properties": {"timestamp": _TIME, "frame_id": {"type": "string"},
-                   "data": {"type": "string", "contentEncoding": "base64"}, "format": {"type": "string"}},
-}
-STEP_SCALARS_SCHEMA = {
-    "type": "object", "title": "pvp4real.StepScalars",
-    "properties": {"index": {"type": "integer"}, "a_n": {"type": "array", "items": {"type": "number"}},
-                   "a_h": {"type": "array", "items": {"type": "number"}}, "intervened": {"type": "boolean"},
-                   "done": {"type": "boolean"}, "weights_version": {"type": "integer"},
-                   "tick_ms": {"type": "number"}, "box": {"type": "array", "items": {"type": "number"}}},
-}
 
 
 @dataclass(frozen=True)
@@ -118,23 +104,13 @@ class Recorder:
 
 
 def record_step_for_foxglove(recorder: Recorder, key: str, data: bytes, log_time_ns: int | None = None) -> None:
-    """A Step's scalars (`<key>/scalars`) and, for RGB-D, its JPEG frame (`<key>/rgb`) in Foxglove's JSON forms.
+    """A Step's Foxglove views (`common.views.step_views`: scalars, RGB JPEG as sent, depth, box) beside it.
 
-    Takes the payload as it travelled (the JPEG is copied, never re-encoded); call only on a validated Step."""
-    obj: dict[str, Any] = msgpack.unpackb(data, raw=False)
+    The same messages the learner's live view serves, so one Foxglove layout opens both; call only on a
+    validated Step."""
     stamp = time.time_ns() if log_time_ns is None else log_time_ns
-    scalars = {"index": obj["index"], "a_n": _floats(obj["a_n"]), "a_h": _floats(obj["a_h"]) if obj["a_h"] else [],
-               "intervened": obj["intervened"], "done": obj["done"], "weights_version": obj["weights_version"],
-               "tick_ms": obj["tick_ms"], "box": _floats(obj["box"]) if obj["box"] else []}
-    recorder.write_json(f"{key}/scalars", "pvp4real.StepScalars", STEP_SCALARS_SCHEMA, scalars, stamp)
-    if obj.get("rgb"):
-        image = {"timestamp": {"sec": stamp // 10**9, "nsec": stamp % 10**9}, "frame_id": obj["robot"],
-                 "data": base64.b64encode(obj["rgb"]).decode(), "format": "jpeg"}
-        recorder.write_json(f"{key}/rgb", "foxglove.CompressedImage", COMPRESSED_IMAGE_SCHEMA, image, stamp)
-
-
-def _floats(array: dict[str, Any]) -> list[float]:
-    return [float(x) for x in np.frombuffer(array["data"], dtype=array["dtype"])]
+    for view in step_views(key, data, stamp):
+        recorder.write_json(view.topic, view.schema, view.json_schema, view.message, stamp)
 
 
 def read_records(paths: Iterable[str | Path], schema: str | None = None) -> Iterator[Record]:

@@ -88,6 +88,7 @@ class LearnerService:
         self.recorder = Recorder(run_dir / f"record-{len(record_files(run_dir))}.mcap")
         (run_dir / "learner.toml").write_text(to_toml(cfg))
         self._declare()
+        self.view = _live_view(cfg, session, run_dir, lambda: self.published_version)
 
     # ------------------------------------------------------------------ setup
     def _load_or_create(self) -> Any:
@@ -166,6 +167,8 @@ class LearnerService:
         self.write_stats()
 
     def close(self) -> None:
+        if self.view is not None:
+            self.view.close()  # writes view.png into the run folder
         for entity in (self.queryable, self.weights_pub, self.token):
             entity.undeclare()
         self.recorder.close()
@@ -312,6 +315,15 @@ class LearnerService:
 
 def _windowed(flags: list[bool], window: int) -> list[float]:
     return [float(np.mean(flags[i:i + window])) for i in range(0, len(flags) - window + 1, window)]
+
+
+def _live_view(cfg: LearnerConfig, session: Any, run_dir: Path, version: Any) -> Any:
+    """The Foxglove live view (issue 16) when `--view`: its own subscribers, never in the ingest path."""
+    if not cfg.view:
+        return None
+    from pvp4real.learner.live_view import LiveView
+
+    return LiveView(session, cfg, weights_version=version, run_dir=run_dir)
 
 
 def _feed(model: Any, t: Transition) -> None:
