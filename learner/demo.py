@@ -44,6 +44,8 @@ class DemoConfig:
     seed: int = option(0, "seed of the world and the networks")
     run_dir: str = option("", "run folder (empty: runs/<time>-<task>)")
     device: str = option("auto", "learner's torch device")
+    view: bool = option(True, "serve the learner's live Foxglove view on loopback (--no-view: off)")
+    view_port: int = option(8765, "live view's port (taken: any free one; the demo prints which)")
 
     def validate(self) -> None:
         if self.steps < 10:
@@ -62,14 +64,27 @@ def _batch(cfg: DemoConfig) -> int:
     return 1024 if cfg.task == "follow" else 64  # design §10: the CNN update at N=1024 needs a GPU
 
 
-def commands(cfg: DemoConfig, run_dir: Path, port: int) -> dict[str, list[str]]:
+def view_port(cfg: DemoConfig) -> int:
+    """The live view's port: the asked one if nobody listens there, else any free one (0 when the view is off)."""
+    if not cfg.view:
+        return 0
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", cfg.view_port))
+        except OSError:
+            return free_port()
+    return cfg.view_port
+
+
+def commands(cfg: DemoConfig, run_dir: Path, port: int, view: int = 0) -> dict[str, list[str]]:
     """The three processes' command lines (the real entry points, through the `pvp4real` dispatcher)."""
     hub = f"tcp/127.0.0.1:{port}"
     base = [sys.executable, "-m", "pvp4real.common.cli"]
     return {
         "learner": [*base, "learner", "--task", cfg.task, "--listen", hub, "--run-dir", str(run_dir),
                     "--batch-size", str(_batch(cfg)), "--utd", str(cfg.utd), "--variant", cfg.variant,
-                    "--seed", str(cfg.seed), "--device", cfg.device],
+                    "--seed", str(cfg.seed), "--device", cfg.device,
+                    *(["--view", "--view-port", str(view)] if view else [])],
         "teleop": [*base, "teleop", "--device", "simulated", "--connect", hub],
         "actor": [*base, "actor", "--driver", "fake", "--task", cfg.task, "--embodiment", cfg.embodiment,
                   "--connect", hub, "--speedup", str(cfg.speedup), "--max-steps", str(cfg.steps),
@@ -161,8 +176,8 @@ def train(cfg: DemoConfig, run_dir: Path) -> dict[str, Any]:
     from pvp4real.common.config import NetConfig
     from pvp4real.common.transport import LivelinessWatch, open_session
 
-    port = free_port()
-    argv = commands(cfg, run_dir, port)
+    port, view = free_port(), view_port(cfg)
+    argv = commands(cfg, run_dir, port, view)
     (run_dir / "commands.json").write_text(json.dumps(argv, indent=1))  # how each process was started
     started = time.monotonic()
     with Processes(run_dir) as procs, open_session(NetConfig(connect=[f"tcp/127.0.0.1:{port}"])) as session:
@@ -171,6 +186,9 @@ def train(cfg: DemoConfig, run_dir: Path) -> dict[str, Any]:
         if not watch.wait(bool, 120.0):
             raise RuntimeError(f"the learner did not come up: see {run_dir / 'learner.log'}")
         watch.close()
+        if view:
+            print(f"live view: ws://127.0.0.1:{view} (Foxglove: Open connection > Foxglove WebSocket; "
+                  "layout docs/foxglove-layout.json)", flush=True)
         procs.start("teleop", argv["teleop"])
         actor = procs.start("actor", argv["actor"])
         status = StatusView(session)
@@ -210,7 +228,7 @@ def run(cfg: DemoConfig) -> dict[str, Any]:
     results["eval_detail"] = evaluation["subtasks"]
     (run_dir / "results.json").write_text(json.dumps(results, indent=1))
     print(format_table(results))
-    print(f"run folder: {run_dir}  (results.json, curves.png, policy.zip, policy.weights, record-*.mcap)")
+    print(f"run folder: {run_dir}  (results.json, curves.png, view.png, policy.zip, policy.weights, record-*.mcap)")
     return results
 
 

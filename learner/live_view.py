@@ -99,6 +99,7 @@ class LiveView:
         self.weights_version, self.run_dir = weights_version, run_dir
         self.tracks: dict[str, Track] = collections.defaultdict(Track)
         self.counts = {"steps_in": 0, "status_in": 0, "bad": 0, "errors": 0}
+        self.log_max_s = 0.0  # the longest one channel.log took: the SDK queues and returns, whatever clients do
         self._steps: collections.deque = collections.deque(maxlen=INBOX)
         self._statuses: collections.deque = collections.deque(maxlen=INBOX)
         self._channels: dict[str, Any] = {}
@@ -207,7 +208,10 @@ class LiveView:
                 channel = self._foxglove.Channel(view.topic, schema=schema, message_encoding="json",
                                                  context=self._context)
                 self._channels[view.topic] = channel
-            channel.log(json.dumps(view.message).encode())
+            data = json.dumps(view.message).encode()
+            started = time.perf_counter()
+            channel.log(data)
+            self.log_max_s = max(self.log_max_s, time.perf_counter() - started)
 
     # ------------------------------------------------------------------ exit
     def close(self) -> None:

@@ -150,3 +150,17 @@ def test_a_non_loopback_view_needs_insecure() -> None:
         check_host(LearnerConfig(view_host="192.168.1.5"))
     assert parse_or_exit(LearnerConfig, ["--view", "--view-host", "0.0.0.0", "--insecure"]).view_host == "0.0.0.0"
     check_host(LearnerConfig(view_host="::1"))
+
+
+def test_a_stalled_viewer_does_not_slow_or_lose_ingestion(capsys: Any) -> None:
+    """Ingest rate with the view off, on, and on with a client that never reads (one run); no Step lost."""
+    from pvp4real.learner.bench_view import format_table, run
+
+    rows = run("follow", 200, 32, rounds=1, progress=lambda line: None)
+    with capsys.disabled():
+        print("\n" + format_table(rows))
+    assert [r["case"] for r in rows] == ["off", "on", "stalled"]
+    for row in rows:
+        assert (row["steps_ingested"], row["gaps"], row["missing_steps"], row["bad"]) == (200, 0, 0, 0), row
+    for row in rows[1:]:  # the view kept showing while its one client was stalled
+        assert row["view_shown"] > 0, row

@@ -1,0 +1,171 @@
+"""`pvp4real bench view`: the learner's ingest rate with the live view off, on, and on with a stalled viewer.
+
+One learner service (real Zenoh sessions on loopback, real PVP4Real model) per case, in one run, fed the
+same burst of Steps as fast as a robot session can publish them: transitions per second from the first
+put to the last transition ingested. The stalled viewer is a Foxglove client (tests/foxglove_client's
+protocol: connect, subscribe to every channel) that then never reads, with a 4 KB receive buffer: the
+server queues at most `live_view.BACKLOG` messages for it and drops the oldest. Every case must ingest
+every Step (no loss, no gap); the view's own counts say what it showed and skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from tempfile import TemporaryDirectory
+from typing import Any
+
+import numpy as np
+
+from pvp4real.common import topics, transport
+from pvp4real.common.config import LearnerConfig, NetConfig
+from pvp4real.common.protocol import Step, encode
+from pvp4real.common.sim import make_sim
+
+CASES = ("off", "on", "stalled")
+WARMUP = 5  # Steps of a first episode: they make the view advertise its channels before the timed burst
+FILL = 60  # then Steps at FILL_HZ, untimed: the view shows each, so a stalled client's queue is full (and
+FILL_HZ = 20.0  # dropping) before the timed burst begins; every case gets the same input
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def make_steps(task: str, robot: str, episode: str, n: int, seed: int = 0) -> list[bytes]:
+    """`n` Steps of one episode from the fake world (real frames), encoded, with takeovers every other 10."""
+    sim = make_sim(task, seed=seed)
+    frame = sim.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        a_n = rng.uniform(-1, 1, 2).astype(np.float32)
+        engaged = (i // 10) % 2 == 1
+        step = Step(robot=robot, t=0.2 * i, seq=i, episode=episode, index=i, a_n=a_n,
+                    a_h=np.array([0.8, 0.0], np.float32) if engaged else None, intervened=engaged,
+                    takeover_start=engaged and i % 10 == 0, weights_version=0,
+                    rgb=frame.get("rgb"), depth=frame.get("depth"), box=frame.get("box"))
+        out.append(encode(step))
+        frame = sim.step(a_n) if sim.outcome is None else sim.reset(seed=seed + i)  # the frames only need to be real
+    return out
+
+
+def _stalled_client(url: str, view: Any) -> Any:
+    """Subscribes to every advertised channel, then never reads again (a tiny receive buffer fills at once)."""
+    from websockets.sync.client import connect
+
+    host, port = url.removeprefix("ws://").rsplit(":", 1)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    sock.connect((host, int(port)))
+    ws = connect(url, sock=sock, subprotocols=["foxglove.sdk.v1"], max_queue=1, compression=None).__enter__()
+    channels: dict[int, str] = {}
+    deadline = time.monotonic() + 10
+    while len(channels) < len(view._channels) and time.monotonic() < deadline:
+        frame = ws.recv(timeout=1)
+        if isinstance(frame, str) and json.loads(frame)["op"] == "advertise":
+            channels.update({c["id"]: c["topic"] for c in json.loads(frame)["channels"]})
+    ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": i, "channelId": c} for i, c in
+                                                              enumerate(channels, 1)]}))
+    return ws
+
+
+def _wait(predicate: Callable[[], bool], timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(0.01)
+
+
+def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, timeout: float = 300.0) -> dict:
+    """Ingest rate of one learner service for one case (off / on / stalled) and its no-loss counts."""
+    from pvp4real.learner.service import LearnerService
+
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    cfg = LearnerConfig(task=task, listen=[hub], batch_size=batch_size, device="cpu", run_dir=str(run_dir),
+                        view=case != "off", view_port=0, checkpoint_every_steps=10**6)
+    warm = make_steps(task, "robot0", "robot0-warm-0", WARMUP + FILL)
+    burst = make_steps(task, "robot0", "robot0-b-1", steps)
+    with transport.open_session(cfg) as learner_session, \
+            transport.open_session(NetConfig(connect=[hub])) as robot_session:
+        service = LearnerService(cfg, learner_session, run_dir)
+        stop = threading.Event()
+        thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
+        thread.start()
+        pub = transport.declare_publisher(robot_session, topics.step("robot0"), transport.STEP)
+        if not transport.wait_matching(pub, 10.0):
+            raise RuntimeError("the learner's Step subscriber never matched")
+        for data in warm[:WARMUP]:
+            pub.put(data)
+        _wait(lambda: service.ingest.stats.steps >= WARMUP, timeout, "the warm-up Steps")
+        if service.view is not None:
+            _wait(lambda: len(service.view._channels) >= 2, timeout, "the view's channels")
+        client = _stalled_client(service.view.url, service.view) if case == "stalled" else None
+        for data in warm[WARMUP:]:
+            pub.put(data)
+            time.sleep(1.0 / FILL_HZ)
+        _wait(lambda: service.ingest.stats.steps >= WARMUP + FILL, timeout, "the fill Steps")
+        started = time.monotonic()
+        for data in burst:
+            pub.put(data)
+        _wait(lambda: service.ingest.stats.steps >= WARMUP + FILL + steps, timeout, "every Step ingested")
+        elapsed = time.monotonic() - started
+        view = service.view.tracks["robot0"] if service.view is not None else None
+        stop.set()
+        thread.join(timeout)
+        if client is not None:
+            client.close_socket()
+        service.close()
+        pub.undeclare()
+    s = service.ingest.stats
+    return {"case": case, "task": task, "steps": steps, "transitions_per_s": round((steps - 1) / elapsed, 1),
+            "steps_ingested": s.steps - WARMUP - FILL, "gaps": s.gaps, "missing_steps": s.missing_steps,
+            "bad": service.bad, "view_shown": view.shown if view else 0, "view_skipped": view.skipped if view else 0,
+            "view_log_max_ms": round(service.view.log_max_s * 1e3, 3) if service.view else 0.0}
+
+
+def run(task: str, steps: int, batch_size: int, rounds: int = 1, cases: tuple[str, ...] = CASES,
+        progress: Callable[[str], None] = print) -> list[dict]:
+    """Every case once a round, rounds alternating, so load from other processes hits all cases alike."""
+    rows = []
+    with TemporaryDirectory(prefix="pvp4real-bench-view-") as tmp:
+        for r in range(rounds):
+            for case in cases:
+                progress(f"round {r + 1}/{rounds}, view {case}: {steps} {task} Steps ...")
+                rows.append({"round": r + 1, **measure(case, task, steps, batch_size, Path(tmp) / f"{case}-{r}")})
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    out = [f"{'round':>5} {'view':<8} {'transitions/s':>13} {'ingested':>9} {'gaps':>5} {'shown':>6} {'skipped':>8} "
+           f"{'log max ms':>10}"]
+    for r in rows:
+        out.append(f"{r['round']:>5} {r['case']:<8} {r['transitions_per_s']:>13.1f} {r['steps_ingested']:>9d} "
+                   f"{r['gaps']:>5d} {r['view_shown']:>6d} {r['view_skipped']:>8d} {r['view_log_max_ms']:>10.3f}")
+    for case in dict.fromkeys(r["case"] for r in rows):
+        rates = [r["transitions_per_s"] for r in rows if r["case"] == case]
+        out.append(f"median {case:<8} {float(np.median(rates)):>11.1f} transitions/s over {len(rates)} round(s)")
+    return "\n".join(out)
+
+
+def cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="pvp4real bench view", description=__doc__.splitlines()[0])
+    parser.add_argument("--task", choices=("follow", "nav"), default="follow")
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--rounds", type=int, default=3, help="each case once a round, alternating")
+    parser.add_argument("--json", type=Path, help="write the rows to this file")
+    args = parser.parse_args(argv)
+    rows = run(args.task, args.steps, args.batch_size, args.rounds)
+    print(format_table(rows))
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0 if all(r["steps_ingested"] == args.steps and r["gaps"] == 0 for r in rows) else 1
