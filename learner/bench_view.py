@@ -2,17 +2,20 @@
 
 One learner service (real Zenoh sessions on loopback, real PVP4Real model) per case, in one run, fed the
 same burst of Steps as fast as a robot session can publish them: transitions per second from the first
-put to the last transition ingested. The stalled viewer is a Foxglove client (tests/foxglove_client's
-protocol: connect, subscribe to every channel) that then never reads, with a 4 KB receive buffer: the
-server queues at most `live_view.BACKLOG` messages for it and drops the oldest. Every case must ingest
+put to the last transition ingested. The stalled viewer is a Foxglove WebSocket client that subscribes to
+every channel and then never reads, with a 4 KB receive buffer: the server queues at most
+`live_view.BACKLOG` messages for it and drops the oldest. Every case must ingest
 every Step (no loss, no gap); the view's own counts say what it showed and skipped.
 """
 
 from __future__ import annotations
 
 import argparse
+import base64
 import json
+import os
 import socket
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -26,6 +29,7 @@ from pvp4real.common import topics, transport
 from pvp4real.common.config import LearnerConfig, NetConfig
 from pvp4real.common.protocol import Step, encode
 from pvp4real.common.sim import make_sim
+from pvp4real.learner.live_view import SUBPROTOCOL
 
 CASES = ("off", "on", "stalled")
 WARMUP = 5  # Steps of a first episode: they make the view advertise its channels before the timed burst
@@ -57,24 +61,38 @@ def make_steps(task: str, robot: str, episode: str, n: int, seed: int = 0) -> li
     return out
 
 
-def _stalled_client(url: str, view: Any) -> Any:
-    """Subscribes to every advertised channel, then never reads again (a tiny receive buffer fills at once)."""
-    from websockets.sync.client import connect
+def _stalled_client(view: Any) -> socket.socket:
+    """A raw WebSocket client: handshake, subscribe to every channel of `view`, then never read again.
 
-    host, port = url.removeprefix("ws://").rsplit(":", 1)
+    Its receive buffer is 4 KB, so the server's send path to it is full at once and the SDK's per-client
+    queue (`live_view.BACKLOG`) drops the oldest from then on."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    sock.connect((host, int(port)))
-    ws = connect(url, sock=sock, subprotocols=["foxglove.sdk.v1"], max_queue=1, compression=None).__enter__()
-    channels: dict[int, str] = {}
-    deadline = time.monotonic() + 10
-    while len(channels) < len(view._channels) and time.monotonic() < deadline:
-        frame = ws.recv(timeout=1)
-        if isinstance(frame, str) and json.loads(frame)["op"] == "advertise":
-            channels.update({c["id"]: c["topic"] for c in json.loads(frame)["channels"]})
-    ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": i, "channelId": c} for i, c in
-                                                              enumerate(channels, 1)]}))
-    return ws
+    sock.connect((view.host, view.port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    sock.sendall((f"GET / HTTP/1.1\r\nHost: {view.host}:{view.port}\r\nUpgrade: websocket\r\n"
+                  f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+                  f"Sec-WebSocket-Protocol: {SUBPROTOCOL}\r\n\r\n").encode())
+    reply = b""
+    while b"\r\n\r\n" not in reply:
+        chunk = sock.recv(1)  # byte by byte: not one byte of the first data frame is read
+        if not chunk:
+            raise RuntimeError("the view closed the connection during the handshake")
+        reply += chunk
+    if not reply.startswith(b"HTTP/1.1 101"):
+        raise RuntimeError(f"handshake refused: {reply.splitlines()[0]!r}")
+    ids = [channel.id() for channel in list(view._channels.values())]
+    sock.sendall(_masked_text(json.dumps({"op": "subscribe", "subscriptions": [
+        {"id": i, "channelId": c} for i, c in enumerate(ids, 1)]}).encode()))
+    return sock
+
+
+def _masked_text(payload: bytes) -> bytes:
+    """One client-to-server text frame (clients must mask, RFC 6455 5.3)."""
+    mask = os.urandom(4)
+    size = len(payload)
+    head = bytes([0x81, 0x80 | size]) if size < 126 else bytes([0x81, 0x80 | 126]) + struct.pack(">H", size)
+    return head + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
 
 
 def _wait(predicate: Callable[[], bool], timeout: float, what: str) -> None:
@@ -108,7 +126,7 @@ def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, ti
         _wait(lambda: service.ingest.stats.steps >= WARMUP, timeout, "the warm-up Steps")
         if service.view is not None:
             _wait(lambda: len(service.view._channels) >= 2, timeout, "the view's channels")
-        client = _stalled_client(service.view.url, service.view) if case == "stalled" else None
+        client = _stalled_client(service.view) if case == "stalled" else None
         for data in warm[WARMUP:]:
             pub.put(data)
             time.sleep(1.0 / FILL_HZ)
@@ -122,7 +140,7 @@ def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, ti
         stop.set()
         thread.join(timeout)
         if client is not None:
-            client.close_socket()
+            client.close()
         service.close()
         pub.undeclare()
     s = service.ingest.stats
