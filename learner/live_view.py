@@ -61,6 +61,7 @@ class Shown:
     a_n: np.ndarray
     a_h: np.ndarray | None
     intervened: bool
+    weights_version: int = -1
 
 
 @dataclasses.dataclass
@@ -174,7 +175,7 @@ class LiveView:
         stamp = time.time_ns()
         self._log(step_views(key, data, stamp))
         self._log([View(f"{key}/link", "pvp4real.StepLink", LINK_SCHEMA, self._link(track, step, arrival))])
-        track.history.append(Shown(step.index, step.episode, step.a_n, step.a_h, step.intervened))
+        track.history.append(Shown(step.index, step.episode, step.a_n, step.a_h, step.intervened, step.weights_version))
         track.frame = step.rgb if step.rgb is not None else track.frame
         track.box = step.box if step.box is not None else track.box
 
@@ -234,8 +235,9 @@ class LiveView:
         robot, track = max(self.tracks.items(), key=lambda item: item[1].shown)
         if not track.history:
             return False
-        reason = track.status.reason if track.status is not None else ""
-        render_view(list(track.history), track.frame, track.box, path, f"{robot}{': ' + reason if reason else ''}")
+        status = track.status
+        last = f", last status {status.mode}{' (' + status.reason + ')' if status.reason else ''}" if status else ""
+        render_view(list(track.history), track.frame, track.box, path, robot + last)
         return True
 
 
@@ -278,17 +280,22 @@ def render_view(history: Sequence[Shown], frame: np.ndarray | None, box: np.ndar
     ticks = np.arange(len(history))
     for row, (dim, name) in enumerate(((0, "linear"), (1, "angular"))):
         ax = fig.add_subplot(grid[row, 1])
-        ax.plot(ticks, [s.a_n[dim] for s in history], color=MODE_COLORS["agent"], lw=1.3, label="a_n (policy)")
+        ax.plot(ticks, [s.a_n[dim] for s in history], color=MODE_COLORS["agent"], lw=1.3, drawstyle="steps-mid",
+                label="a_n (policy)")
         a_h = [s.a_h[dim] if s.a_h is not None else np.nan for s in history]
-        ax.plot(ticks, a_h, color=MODE_COLORS["human"], lw=1.6, label="a_h (person)")
-        ax.set_ylim(-1.05, 1.05)
+        ax.plot(ticks, a_h, color=MODE_COLORS["human"], lw=1.3, marker=".", ms=4, drawstyle="steps-mid",
+                label="a_h (person)")
+        ax.set_ylim(-1.1, 1.1)
+        ax.set_xlim(-0.5, max(len(history), 1) - 0.5)
         ax.set_ylabel(name)
         ax.tick_params(labelbottom=False)
         ax.grid(alpha=0.3)
         if row == 0:
             ax.legend(loc="upper left", fontsize=8, ncol=2)
     _mode_strip(fig.add_subplot(grid[2, 1]), history)
-    fig.suptitle(f"pvp4real live view: {title}", fontsize=11)
+    rate = float(np.mean([s.intervened for s in history]))
+    fig.suptitle(f"pvp4real live view: {title}; weights v{history[-1].weights_version}, takeover {rate:.0%} "
+                 f"over the last {len(history)} Steps", fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
@@ -312,11 +319,17 @@ def _mode_strip(ax: Any, history: Sequence[Shown]) -> None:
         if prev is not None and prev.episode == cur.episode and cur.index > prev.index + 1:
             modes += ["stopped"] * min(cur.index - prev.index - 1, HISTORY)
         modes.append("human" if cur.intervened else "agent")
-    for i, mode in enumerate(modes):
-        ax.axvspan(i, i + 1, color=MODE_COLORS[mode], lw=0)
-    ax.set_xlim(0, max(len(modes), 1))
+    colors = np.array([matplotlib_rgb(MODE_COLORS[m]) for m in modes] or [matplotlib_rgb("#ffffff")])
+    ax.imshow(colors[None, :, :], aspect="auto", interpolation="nearest", extent=(0, len(colors), 0, 1))
     ax.set_yticks([])
-    ax.set_xlabel("steps (newest right)   mode: blue agent, orange human, grey stopped", fontsize=8)
+    ax.set_xlabel("Steps shown, newest right; mode: blue agent, orange human, grey stopped (no Step sent)",
+                  fontsize=8)
+
+
+def matplotlib_rgb(color: str) -> tuple[float, float, float]:
+    from matplotlib.colors import to_rgb
+
+    return to_rgb(color)
 
 
 def history_from_records(paths: Iterable[str | Path], robot: str | None = None,
@@ -332,7 +345,7 @@ def history_from_records(paths: Iterable[str | Path], robot: str | None = None,
         robot = robot or step.robot
         if step.robot != robot:
             continue
-        history.append(Shown(step.index, step.episode, step.a_n, step.a_h, step.intervened))
+        history.append(Shown(step.index, step.episode, step.a_n, step.a_h, step.intervened, step.weights_version))
         frame = step.rgb if step.rgb is not None else frame
         box = step.box if step.box is not None else box
     return list(history), frame, box, robot or ""

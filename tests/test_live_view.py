@@ -164,3 +164,30 @@ def test_a_stalled_viewer_does_not_slow_or_lose_ingestion(capsys: Any) -> None:
         assert (row["steps_ingested"], row["gaps"], row["missing_steps"], row["bad"]) == (200, 0, 0, 0), row
     for row in rows[1:]:  # the view kept showing while its one client was stalled
         assert row["view_shown"] > 0, row
+
+
+def test_the_record_and_the_layout_use_the_views_topics(tmp_path: Path) -> None:
+    """One layout serves both: the MCAP record has the view's Step topics and schemas; the layout names no other."""
+    import json
+    import re
+
+    from pvp4real.common.recording import Recorder, read_records, record_step_for_foxglove
+    from pvp4real.common.views import status_views, step_views
+
+    live: dict[str, str] = {}
+    with Recorder(tmp_path / "r.mcap") as rec:
+        for key, step in ((topics.step(NAV), nav_step(3, True)), (topics.step(FOLLOW), box_step(3))):
+            data = encode(step)
+            record_step_for_foxglove(rec, key, data)
+            live |= {v.topic: v.schema for v in step_views(key, data, 0)}
+    recorded = {r.key: r.schema for r in read_records([tmp_path / "r.mcap"])}
+    assert recorded == {t: name.removeprefix("pvp4real.") for t, name in live.items()} and len(live) == 6
+    live |= {v.topic: v.schema for v in status_views(topics.status(NAV), Status(robot=NAV), 0)}
+    live |= dict.fromkeys(step_topics(NAV, "link"), "pvp4real.StepLink")
+
+    layout = json.loads((Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text())
+    text = json.dumps(layout["configById"])
+    named = set(re.findall(r"pvp4real/robot/robot0/[a-z_/]+", text))
+    in_views = {re.sub(f"/robot/({NAV}|{FOLLOW})/", "/robot/robot0/", t) for t in live}
+    assert named and named <= in_views, named - in_views
+    assert {"pvp4real/robot/robot0/step/rgb", "pvp4real/robot/robot0/step/box"} <= named
