@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -15,11 +16,11 @@ from pvp4real.common import topics, transport
 from pvp4real.common.config import ConfigError, LearnerConfig, parse_or_exit
 from pvp4real.common.protocol import Status, Step, encode
 from pvp4real.learner.live_view import LiveView, check_host
+from pvp4real.learner.service import LearnerService
 from tests.foxglove_client import FoxgloveClient
 from tests.messages import corridor_frame
 
 NAV, FOLLOW = "r0", "r1"
-WEIGHTS_AT_LEARNER = 7
 
 
 def nav_step(index: int, intervened: bool) -> Step:
@@ -60,14 +61,24 @@ class Robots:
 
 
 @pytest.fixture
-def view(hub: str, sessions: Any, tmp_path: Path) -> Any:
-    cfg = LearnerConfig(view=True, view_port=0, listen=[hub])
-    live = LiveView(sessions(listen=[hub]), cfg, weights_version=lambda: WEIGHTS_AT_LEARNER, run_dir=tmp_path)
-    yield live
-    live.close()
+def learner(hub: str, sessions: Any, tmp_path: Path) -> Any:
+    """A real learner service (navigation task) with the view on, running in a thread."""
+    cfg = LearnerConfig(task="nav", view=True, view_port=0, listen=[hub], batch_size=2, device="cpu",
+                        run_dir=str(tmp_path / "run"))
+    service = LearnerService(cfg, sessions(listen=[hub]), tmp_path / "run")
+    stop = threading.Event()
+    thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    thread.start()
+    yield service
+    stop.set()
+    thread.join(60)
+    service.close()
 
 
-def test_every_channel_carries_what_the_robots_sent(view: LiveView, hub: str, sessions: Any, tmp_path: Path) -> None:
+def test_every_channel_carries_what_the_robots_sent(learner: Any, hub: str, sessions: Any) -> None:
+    """The learner's view, a Foxglove protocol client subscribed to every channel, two robots (the box robot's
+    Steps are the wrong task for this learner, which drops them; the view shows what every robot sends)."""
+    view = learner.view
     robots = Robots(sessions(connect=[hub]))
     with FoxgloveClient(view.url) as client:
         client.pump(lambda c: c.server_info, 10, "serverInfo")
@@ -95,11 +106,12 @@ def test_every_channel_carries_what_the_robots_sent(view: LiveView, hub: str, se
                     and c.latest(f"{topics.status(NAV)}/scalars", lambda m: m["mode"] == "stopped"),
                     20, "the second round")
         client.pump(lambda c: all(c.latest(t) for t in NAV_TOPICS + FOLLOW_TOPICS), 20, "a message on every channel")
-    check_nav(client, sent_nav)
+    check_nav(client, sent_nav, learner.published_version)
     check_follow(client)
+    assert learner.ingest.stats.steps == 2 and learner.ingest.stats.transitions == 1  # the learner had them too
 
 
-def check_nav(client: FoxgloveClient, sent: bytes) -> None:
+def check_nav(client: FoxgloveClient, sent: bytes, published: int) -> None:
     wire = msgpack.unpackb(sent, raw=False)
     scalars = client.latest(f"{topics.step(NAV)}/scalars", lambda m: m["index"] == 1)
     assert scalars["mode"] == "human" and scalars["intervened"] is True and scalars["weights_version"] == 5
@@ -111,7 +123,8 @@ def check_nav(client: FoxgloveClient, sent: bytes) -> None:
     got = np.frombuffer(base64.b64decode(depth["data"]), "<u2").reshape(depth["height"], depth["width"])
     assert depth["encoding"] == "16UC1" and depth["step"] == 2 * depth["width"] and np.array_equal(got, png)
     link = client.latest(f"{topics.step(NAV)}/link")
-    assert link["weights_lag"] == WEIGHTS_AT_LEARNER - 5 and link["learner_weights_version"] == WEIGHTS_AT_LEARNER
+    assert 0 <= link["learner_weights_version"] <= published and link["weights_lag"] == link[
+        "learner_weights_version"] - 5
     assert link["sender_gap_ms"] == pytest.approx(200.0) and link["arrival_gap_ms"] > 0  # Steps 0 and 1, seq 0 -> 1
     status = client.latest(f"{topics.status(NAV)}/scalars", lambda m: m["mode"] == "stopped")
     assert status["reason"] == "teleop gone" and status["mode_code"] == 2 and status["takeover_rate"] == 0.25
