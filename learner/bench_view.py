@@ -5,7 +5,8 @@ same burst of Steps as fast as a robot session can publish them: transitions per
 put to the last transition ingested. The stalled viewer is a Foxglove WebSocket client that subscribes to
 every channel and then never reads, with a 4 KB receive buffer: the server queues at most
 `live_view.BACKLOG` messages for it and drops the oldest. Every case must ingest
-every Step (no loss, no gap); the view's own counts say what it showed and skipped.
+every Step (no loss, no gap); the view's own counts say what it showed, skipped (older than the newest at a
+wake-up) and dropped (arrived while its 64-deep inbox was full).
 """
 
 from __future__ import annotations
@@ -137,6 +138,7 @@ def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, ti
         _wait(lambda: service.ingest.stats.steps >= WARMUP + FILL + steps, timeout, "every Step ingested")
         elapsed = time.monotonic() - started
         view = service.view.tracks["robot0"] if service.view is not None else None
+        dropped = service.view.dropped_steps() if service.view is not None else 0
         stop.set()
         thread.join(timeout)
         if client is not None:
@@ -147,6 +149,7 @@ def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, ti
     return {"case": case, "task": task, "steps": steps, "transitions_per_s": round((steps - 1) / elapsed, 1),
             "steps_ingested": s.steps - WARMUP - FILL, "gaps": s.gaps, "missing_steps": s.missing_steps,
             "bad": service.bad, "view_shown": view.shown if view else 0, "view_skipped": view.skipped if view else 0,
+            "view_dropped": dropped,
             "view_log_max_ms": round(service.view.log_max_s * 1e3, 3) if service.view else 0.0}
 
 
@@ -164,10 +167,11 @@ def run(task: str, steps: int, batch_size: int, rounds: int = 1, cases: tuple[st
 
 def format_table(rows: list[dict]) -> str:
     out = [f"{'round':>5} {'view':<8} {'transitions/s':>13} {'ingested':>9} {'gaps':>5} {'shown':>6} {'skipped':>8} "
-           f"{'log max ms':>10}"]
+           f"{'dropped':>8} {'log max ms':>10}"]
     for r in rows:
         out.append(f"{r['round']:>5} {r['case']:<8} {r['transitions_per_s']:>13.1f} {r['steps_ingested']:>9d} "
-                   f"{r['gaps']:>5d} {r['view_shown']:>6d} {r['view_skipped']:>8d} {r['view_log_max_ms']:>10.3f}")
+                   f"{r['gaps']:>5d} {r['view_shown']:>6d} {r['view_skipped']:>8d} "
+                   f"{r['view_dropped']:>8d} {r['view_log_max_ms']:>10.3f}")
     for case in dict.fromkeys(r["case"] for r in rows):
         rates = [r["transitions_per_s"] for r in rows if r["case"] == case]
         out.append(f"median {case:<8} {float(np.median(rates)):>11.1f} transitions/s over {len(rates)} round(s)")

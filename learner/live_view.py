@@ -99,7 +99,7 @@ class LiveView:
         self._foxglove = foxglove
         self.weights_version, self.run_dir = weights_version, run_dir
         self.tracks: dict[str, Track] = collections.defaultdict(Track)
-        self.counts = {"steps_in": 0, "status_in": 0, "bad": 0, "errors": 0}
+        self.counts = {"steps_in": 0, "steps_taken": 0, "status_in": 0, "bad": 0, "errors": 0}
         self.log_max_s = 0.0  # the longest one channel.log took: the SDK queues and returns, whatever clients do
         self._steps: collections.deque = collections.deque(maxlen=INBOX)
         self._statuses: collections.deque = collections.deque(maxlen=INBOX)
@@ -114,6 +114,10 @@ class LiveView:
         self._thread = threading.Thread(target=self._loop, name="view", daemon=True)
         self._thread.start()
         log.info("live view: %s (Foxglove: Open connection > Foxglove WebSocket)", self.url)
+
+    def dropped_steps(self) -> int:
+        """Steps that arrived while the inbox was full (newest wins): never shown, and never missed by the learner."""
+        return self.counts["steps_in"] - self.counts["steps_taken"] - len(self._steps)
 
     @property
     def url(self) -> str:
@@ -140,7 +144,9 @@ class LiveView:
     def _show_newest(self) -> None:
         for arrival, key, data in _newest_per_key(_drain(self._statuses)).values():
             self._show_status(key, data, arrival)
-        for arrival, key, data in _newest_per_key(_drain(self._steps), count=self._count_skipped).values():
+        steps = _drain(self._steps)
+        self.counts["steps_taken"] += len(steps)
+        for arrival, key, data in _newest_per_key(steps, count=self._count_skipped).values():
             self._show_step(key, data, arrival)
 
     def _count_skipped(self, key: str) -> None:
