@@ -105,8 +105,12 @@ class LiveView:
         self._statuses: collections.deque = collections.deque(maxlen=INBOX)
         self._channels: dict[str, Any] = {}
         self._context = foxglove.Context()
-        self.server = foxglove.start_server(name="pvp4real learner", host=cfg.view_host, port=cfg.view_port,
-                                            context=self._context, message_backlog_size=BACKLOG)
+        try:
+            self.server = foxglove.start_server(name="pvp4real learner", host=cfg.view_host, port=cfg.view_port,
+                                                context=self._context, message_backlog_size=BACKLOG)
+        except RuntimeError as exc:
+            raise RuntimeError(f"live view: cannot serve on {cfg.view_host}:{cfg.view_port} ({exc}); choose another "
+                               "--view-port (0: any free one)") from exc
         self.host, self.port = cfg.view_host, self.server.port
         self._wake, self._stop = threading.Event(), threading.Event()
         self._subs = [session.declare_subscriber(topics.step(topics.ANY), self._on_step),

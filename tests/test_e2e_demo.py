@@ -25,13 +25,15 @@ def test_short_demo_writes_a_complete_run_folder(tmp_path: Path) -> None:
         capture_output=True, text=True, timeout=280)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "sub-task" in proc.stdout and "robot:" in proc.stdout  # the table, and progress while it ran
+    assert "live view: ws://127.0.0.1:" in proc.stdout  # the demo serves the Foxglove view (issue 16)
     results = json.loads((run_dir / "results.json").read_text())
     training = results["training"]
     assert training["transitions"] >= steps - 10 and training["updates"] >= training["transitions"]
     assert training["gaps"] == 0 and training["duplicates"] == 0 and training["weights_version_at_robot"] >= 1
     assert set(results["eval"]) >= {"straight", "sudden_stop"}
     assert all(0.0 <= v <= 1.0 for v in results["eval"].values())
-    for name in ("policy.zip", "checkpoint.json", "policy.weights", "curves.png", "demo.toml", "learner.toml"):
+    for name in ("policy.zip", "checkpoint.json", "policy.weights", "curves.png", "demo.toml", "learner.toml",
+                 "view.png"):
         assert (run_dir / name).is_file(), name
     recorded = list(read_records([run_dir / "record-0.mcap"], schema="Step"))
     assert len(recorded) >= steps

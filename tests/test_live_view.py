@@ -156,6 +156,17 @@ def test_the_picture_is_written_at_close(hub: str, sessions: Any, tmp_path: Path
     assert image is not None and image.shape[1] > 600
 
 
+def test_a_taken_port_is_a_clear_error(hub: str, sessions: Any) -> None:
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        cfg = LearnerConfig(view=True, view_port=taken.getsockname()[1])
+        with pytest.raises(RuntimeError, match="choose another --view-port"):
+            LiveView(sessions(listen=[hub]), cfg)
+
+
 def test_a_non_loopback_view_needs_insecure() -> None:
     with pytest.raises(ConfigError, match="insecure"):
         LearnerConfig(view=True, view_host="0.0.0.0").validate()
