@@ -4,15 +4,17 @@ One learner service (real Zenoh sessions on loopback, real PVP4Real model) per c
 same burst of Steps as fast as a robot session can publish them: transitions per second from the first
 put to the last transition ingested. The stalled viewer is a Foxglove WebSocket client that subscribes to
 every channel and then never reads, with a 4 KB receive buffer: the server queues at most
-`live_view.BACKLOG` messages for it and drops the oldest. Every case must ingest
-every Step (no loss, no gap); the view's own counts say what it showed, skipped (older than the newest at a
-wake-up) and dropped (arrived while its 64-deep inbox was full).
+`live_view.BACKLOG` messages for it and drops the oldest. Every case must ingest every Step (no loss, no
+gap). Rates on a shared box move with other processes; the view's own cost over the burst (its thread's
+CPU time plus the time in its Zenoh callbacks) does not. The view's counts say what it showed, skipped
+(older than the newest at a wake-up) and dropped (arrived while its 64-deep inbox was full).
 """
 
 from __future__ import annotations
 
 import argparse
 import base64
+import contextlib
 import json
 import os
 import socket
@@ -88,12 +90,38 @@ def _stalled_client(view: Any) -> socket.socket:
     return sock
 
 
+def _count_frames(sock: socket.socket, quiet_s: float = 1.0) -> int:
+    """Reads what the server sent a (formerly stalled) client until it is quiet; the data frames in it."""
+    sock.settimeout(quiet_s)
+    buf = bytearray()
+    with contextlib.suppress(OSError):
+        while chunk := sock.recv(1 << 16):
+            buf += chunk
+    count, at = 0, buf.find(b"\r\n\r\n") + 4 if buf.startswith(b"HTTP") else 0
+    while at + 2 <= len(buf):
+        size, head = buf[at + 1] & 0x7F, 2
+        if size == 126:
+            size, head = struct.unpack_from(">H", buf, at + 2)[0], 4
+        elif size == 127:
+            size, head = struct.unpack_from(">Q", buf, at + 2)[0], 10
+        if at + head + size > len(buf):
+            break
+        count += buf[at] & 0x0F == 0x2  # binary: message data
+        at += head + size
+    return count
+
+
 def _masked_text(payload: bytes) -> bytes:
     """One client-to-server text frame (clients must mask, RFC 6455 5.3)."""
     mask = os.urandom(4)
     size = len(payload)
     head = bytes([0x81, 0x80 | size]) if size < 126 else bytes([0x81, 0x80 | 126]) + struct.pack(">H", size)
     return head + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+
+
+def _view_cpu(view: Any) -> float:
+    """The view's own cost so far: its thread's CPU time plus the time spent in its Zenoh callbacks."""
+    return view.thread_cpu_s + view.callback_s if view is not None else 0.0
 
 
 def _wait(predicate: Callable[[], bool], timeout: float, what: str) -> None:
@@ -128,6 +156,8 @@ def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, ti
         if service.view is not None:
             _wait(lambda: len(service.view._channels) >= 2, timeout, "the view's channels")
         client = _stalled_client(service.view) if case == "stalled" else None
+        logged_before = service.view.counts["logged"] if service.view is not None else 0
+        cpu_before = _view_cpu(service.view)
         for data in warm[WARMUP:]:
             pub.put(data)
             time.sleep(1.0 / FILL_HZ)
@@ -137,11 +167,15 @@ def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, ti
             pub.put(data)
         _wait(lambda: service.ingest.stats.steps >= WARMUP + FILL + steps, timeout, "every Step ingested")
         elapsed = time.monotonic() - started
+        view_cpu = _view_cpu(service.view) - cpu_before
         view = service.view.tracks["robot0"] if service.view is not None else None
         dropped = service.view.dropped_steps() if service.view is not None else 0
         stop.set()
         thread.join(timeout)
+        logged = service.view.counts["logged"] - logged_before if service.view is not None else 0
+        delivered = -1
         if client is not None:
+            delivered = _count_frames(client)  # what it would have read: the rest was dropped for it
             client.close()
         service.close()
         pub.undeclare()
@@ -149,8 +183,35 @@ def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, ti
     return {"case": case, "task": task, "steps": steps, "transitions_per_s": round((steps - 1) / elapsed, 1),
             "steps_ingested": s.steps - WARMUP - FILL, "gaps": s.gaps, "missing_steps": s.missing_steps,
             "bad": service.bad, "view_shown": view.shown if view else 0, "view_skipped": view.skipped if view else 0,
-            "view_dropped": dropped,
+            "view_dropped": dropped, "logged_while_stalled": logged if client is not None else 0,
+            "delivered_to_stalled": max(delivered, 0), "view_cpu_ms": round(view_cpu * 1e3, 1),
+            "view_cpu_share": round(view_cpu / elapsed, 4),
             "view_log_max_ms": round(service.view.log_max_s * 1e3, 3) if service.view else 0.0}
+
+
+def measure_drops(steps: int = 800) -> dict:
+    """A stalled client of a live view that shows `steps` RGB-D Steps (about 27 KB of views each, more than
+    the kernel's socket buffers and the SDK's queue hold): what was logged, what reached the client."""
+    from pvp4real.common.transport import open_session
+    from pvp4real.learner.live_view import LiveView
+
+    with open_session(NetConfig(listen=[f"tcp/127.0.0.1:{free_port()}"])) as session:
+        view = LiveView(session, LearnerConfig(view=True, view_port=0))
+        data = make_steps("nav", "robot0", "robot0-d-0", 2)
+        key = topics.step("robot0")
+        view._show_step(key, data[0], time.monotonic())  # advertises the channels
+        client = _stalled_client(view)
+        time.sleep(0.5)  # the subscription reaches the server
+        logged_before, started = view.counts["logged"], time.monotonic()
+        for _ in range(steps):
+            view._show_step(key, data[1], time.monotonic())
+        elapsed = time.monotonic() - started
+        logged = view.counts["logged"] - logged_before
+        delivered = _count_frames(client)
+        client.close()
+        view.close()
+    return {"steps_shown": steps, "messages_logged": logged, "delivered_to_stalled": delivered,
+            "log_max_ms": round(view.log_max_s * 1e3, 3), "show_ms_per_step": round(elapsed / steps * 1e3, 3)}
 
 
 def run(task: str, steps: int, batch_size: int, rounds: int = 1, cases: tuple[str, ...] = CASES,
@@ -167,11 +228,15 @@ def run(task: str, steps: int, batch_size: int, rounds: int = 1, cases: tuple[st
 
 def format_table(rows: list[dict]) -> str:
     out = [f"{'round':>5} {'view':<8} {'transitions/s':>13} {'ingested':>9} {'gaps':>5} {'shown':>6} {'skipped':>8} "
-           f"{'dropped':>8} {'log max ms':>10}"]
+           f"{'dropped':>8} {'log max ms':>10} {'view cpu ms':>11}"]
     for r in rows:
         out.append(f"{r['round']:>5} {r['case']:<8} {r['transitions_per_s']:>13.1f} {r['steps_ingested']:>9d} "
                    f"{r['gaps']:>5d} {r['view_shown']:>6d} {r['view_skipped']:>8d} "
-                   f"{r['view_dropped']:>8d} {r['view_log_max_ms']:>10.3f}")
+                   f"{r['view_dropped']:>8d} {r['view_log_max_ms']:>10.3f} {r['view_cpu_ms']:>11.1f}")
+    for r in rows:
+        if r["case"] == "stalled":
+            out.append(f"round {r['round']}: the stalled client was sent {r['delivered_to_stalled']} of the "
+                       f"{r['logged_while_stalled']} messages logged after it subscribed (the rest dropped for it)")
     for case in dict.fromkeys(r["case"] for r in rows):
         rates = [r["transitions_per_s"] for r in rows if r["case"] == case]
         out.append(f"median {case:<8} {float(np.median(rates)):>11.1f} transitions/s over {len(rates)} round(s)")
@@ -188,6 +253,10 @@ def cli(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     rows = run(args.task, args.steps, args.batch_size, args.rounds)
     print(format_table(rows))
+    drops = measure_drops()
+    print(f"a stalled client of a view showing {drops['steps_shown']} RGB-D Steps was sent "
+          f"{drops['delivered_to_stalled']} of {drops['messages_logged']} messages (the rest dropped for it); "
+          f"showing a Step took {drops['show_ms_per_step']:.2f} ms, the longest log call {drops['log_max_ms']:.2f} ms")
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+        args.json.write_text(json.dumps({"rows": rows, "stalled_client": drops}, indent=1))
     return 0 if all(r["steps_ingested"] == args.steps and r["gaps"] == 0 for r in rows) else 1

@@ -99,8 +99,10 @@ class LiveView:
         self._foxglove = foxglove
         self.weights_version, self.run_dir = weights_version, run_dir
         self.tracks: dict[str, Track] = collections.defaultdict(Track)
-        self.counts = {"steps_in": 0, "steps_taken": 0, "status_in": 0, "bad": 0, "errors": 0}
+        self.counts = {"steps_in": 0, "steps_taken": 0, "status_in": 0, "bad": 0, "errors": 0, "logged": 0}
         self.log_max_s = 0.0  # the longest one channel.log took: the SDK queues and returns, whatever clients do
+        self.thread_cpu_s = 0.0  # CPU time of the view thread (load from other processes does not count)
+        self.callback_s = 0.0  # wall time inside this view's Zenoh callbacks (Zenoh's threads)
         self._steps: collections.deque = collections.deque(maxlen=INBOX)
         self._statuses: collections.deque = collections.deque(maxlen=INBOX)
         self._channels: dict[str, Any] = {}
@@ -129,21 +131,27 @@ class LiveView:
 
     # ------------------------------------------------------------------ Zenoh callbacks: stamp and append only
     def _on_step(self, sample: Any) -> None:
-        self._steps.append((time.monotonic(), str(sample.key_expr), sample.payload.to_bytes()))
+        arrival = time.monotonic()
+        self._steps.append((arrival, str(sample.key_expr), sample.payload.to_bytes()))
         self.counts["steps_in"] += 1
+        self.callback_s += time.monotonic() - arrival
 
     def _on_status(self, sample: Any) -> None:
-        self._statuses.append((time.monotonic(), str(sample.key_expr), sample.payload.to_bytes()))
+        arrival = time.monotonic()
+        self._statuses.append((arrival, str(sample.key_expr), sample.payload.to_bytes()))
         self.counts["status_in"] += 1
+        self.callback_s += time.monotonic() - arrival
 
     # ------------------------------------------------------------------ view thread
     def _loop(self) -> None:
         while not self._stop.wait(1.0 / VIEW_HZ):
+            started = time.thread_time()
             try:
                 self._show_newest()
             except Exception:  # a bad message or a bug in a view must not end the view (nor the learner)
                 self.counts["errors"] += 1
                 log.exception("live view: dropped a batch (%d errors so far)", self.counts["errors"])
+            self.thread_cpu_s += time.thread_time() - started
 
     def _show_newest(self) -> None:
         for arrival, key, data in _newest_per_key(_drain(self._statuses)).values():
@@ -222,6 +230,7 @@ class LiveView:
             data = json.dumps(view.message).encode()
             started = time.perf_counter()
             channel.log(data)
+            self.counts["logged"] += 1
             self.log_max_s = max(self.log_max_s, time.perf_counter() - started)
 
     # ------------------------------------------------------------------ exit
