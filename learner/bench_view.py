@@ -124,6 +124,15 @@ def _view_cpu(view: Any) -> float:
     return view.thread_cpu_s + view.callback_s if view is not None else 0.0
 
 
+def _wait_progress(count: Callable[[], int], target: int, idle_s: float) -> None:
+    """Until `count()` reaches `target`, or stops growing for `idle_s` (a lost Step: the row then says so)."""
+    last, since = count(), time.monotonic()
+    while last < target and time.monotonic() - since < idle_s:
+        time.sleep(0.01)
+        if (now := count()) != last:
+            last, since = now, time.monotonic()
+
+
 def _wait(predicate: Callable[[], bool], timeout: float, what: str) -> None:
     deadline = time.monotonic() + timeout
     while not predicate():
@@ -132,7 +141,8 @@ def _wait(predicate: Callable[[], bool], timeout: float, what: str) -> None:
         time.sleep(0.01)
 
 
-def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, timeout: float = 300.0) -> dict:
+def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, timeout: float = 300.0,
+            idle_s: float = 30.0) -> dict:
     """Ingest rate of one learner service for one case (off / on / stalled) and its no-loss counts."""
     from pvp4real.learner.service import LearnerService
 
@@ -161,11 +171,11 @@ def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, ti
         for data in warm[WARMUP:]:
             pub.put(data)
             time.sleep(1.0 / FILL_HZ)
-        _wait(lambda: service.ingest.stats.steps >= WARMUP + FILL, timeout, "the fill Steps")
+        _wait_progress(lambda: service.ingest.stats.steps, WARMUP + FILL, idle_s)
         started = time.monotonic()
         for data in burst:
             pub.put(data)
-        _wait(lambda: service.ingest.stats.steps >= WARMUP + FILL + steps, timeout, "every Step ingested")
+        _wait_progress(lambda: service.ingest.stats.steps, WARMUP + FILL + steps, idle_s)
         elapsed = time.monotonic() - started
         view_cpu = _view_cpu(service.view) - cpu_before
         view = service.view.tracks["robot0"] if service.view is not None else None

@@ -114,7 +114,7 @@ class LiveView:
             raise RuntimeError(f"live view: cannot serve on {cfg.view_host}:{cfg.view_port} ({exc}); choose another "
                                "--view-port (0: any free one)") from exc
         self.host, self.port = cfg.view_host, self.server.port
-        self._wake, self._stop = threading.Event(), threading.Event()
+        self._stop = threading.Event()
         self._subs = [session.declare_subscriber(topics.step(topics.ANY), self._on_step),
                       session.declare_subscriber(topics.status(topics.ANY), self._on_status)]
         self._thread = threading.Thread(target=self._loop, name="view", daemon=True)
