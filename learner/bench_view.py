@@ -5,7 +5,7 @@ same burst of Steps as fast as a robot session can publish them: transitions per
 put to the last transition ingested. The stalled viewer is a Foxglove WebSocket client that subscribes to
 every channel and then never reads, with a 4 KB receive buffer: the server queues at most
 `live_view.BACKLOG` messages for it and drops the oldest. Every case must ingest every Step (no loss, no
-gap). Rates on a shared box move with other processes; the view's own cost over the burst (its thread's
+gap). Rates on a shared box move with other processes; the view's own cost over the fill and the burst (its thread's
 CPU time plus the time in its Zenoh callbacks) does not. The view's counts say what it showed, skipped
 (older than the newest at a wake-up) and dropped (arrived while its 64-deep inbox was full).
 """
@@ -167,7 +167,7 @@ def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, ti
             _wait(lambda: len(service.view._channels) >= 2, timeout, "the view's channels")
         client = _stalled_client(service.view) if case == "stalled" else None
         logged_before = service.view.counts["logged"] if service.view is not None else 0
-        cpu_before = _view_cpu(service.view)
+        cpu_before = _view_cpu(service.view)  # the view's cost from here: fill and burst
         for data in warm[WARMUP:]:
             pub.put(data)
             time.sleep(1.0 / FILL_HZ)
@@ -246,7 +246,8 @@ def format_table(rows: list[dict]) -> str:
     for r in rows:
         if r["case"] == "stalled":
             out.append(f"round {r['round']}: the stalled client was sent {r['delivered_to_stalled']} of the "
-                       f"{r['logged_while_stalled']} messages logged after it subscribed (the rest dropped for it)")
+                       f"{r['logged_while_stalled']} messages logged after it subscribed (socket buffers hold the rest "
+                       "of a box-task run; the RGB-D line below overflows them)")
     for case in dict.fromkeys(r["case"] for r in rows):
         rates = [r["transitions_per_s"] for r in rows if r["case"] == case]
         out.append(f"median {case:<8} {float(np.median(rates)):>11.1f} transitions/s over {len(rates)} round(s)")
