@@ -256,7 +256,7 @@ class LiveView:
             return False
         status = track.status
         last = f", last status {status.mode}{' (' + status.reason + ')' if status.reason else ''}" if status else ""
-        render_view(list(track.history), track.frame, track.box, path, robot + last)
+        render_view(list(track.history), track.frame, track.box, path, robot + last, GAP_LIVE)
         return True
 
 
@@ -283,11 +283,16 @@ def _newest_per_key(items: list[tuple[float, str, bytes]],
 MODE_COLORS = {"agent": "#2b8cbe", "human": "#e6550d", "stopped": "#bdbdbd"}
 
 
+GAP_RECORD = "stopped (no Step sent)"
+GAP_LIVE = "no Step shown (stopped, or skipped by the view)"
+
+
 def render_view(history: Sequence[Shown], frame: np.ndarray | None, box: np.ndarray | None, path: Path,
-                title: str) -> None:
+                title: str, gap: str = GAP_RECORD) -> None:
     """A screenshot-like PNG: the camera (with the person's box), a_n beside a_h, and the mode strip.
 
-    Steps missing from an episode's index run (periods the robot was stopped) show as `stopped`."""
+    Steps missing from an episode's index run show grey: in a record, periods the robot was stopped (it sends
+    no Step then); live, also Steps the view skipped (more than `VIEW_HZ` a second, e.g. a sped-up fake robot)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -311,10 +316,10 @@ def render_view(history: Sequence[Shown], frame: np.ndarray | None, box: np.ndar
         ax.grid(alpha=0.3)
         if row == 0:
             ax.legend(loc="upper left", fontsize=8, ncol=2)
-    _mode_strip(fig.add_subplot(grid[2, 1]), history)
+    _mode_strip(fig.add_subplot(grid[2, 1]), history, gap)
     rate = float(np.mean([s.intervened for s in history]))
     fig.suptitle(f"pvp4real live view: {title}; weights v{history[-1].weights_version}, takeover {rate:.0%} "
-                 f"over the last {len(history)} Steps", fontsize=10)
+                 f"of the last {len(history)} Steps shown", fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
@@ -332,7 +337,7 @@ def _camera(ax: Any, frame: np.ndarray | None, box: np.ndarray | None) -> None:
     ax.axis("off")
 
 
-def _mode_strip(ax: Any, history: Sequence[Shown]) -> None:
+def _mode_strip(ax: Any, history: Sequence[Shown], gap: str) -> None:
     modes = []
     for prev, cur in zip([None, *history[:-1]], history, strict=True):
         if prev is not None and prev.episode == cur.episode and cur.index > prev.index + 1:
@@ -341,8 +346,7 @@ def _mode_strip(ax: Any, history: Sequence[Shown]) -> None:
     colors = np.array([matplotlib_rgb(MODE_COLORS[m]) for m in modes] or [matplotlib_rgb("#ffffff")])
     ax.imshow(colors[None, :, :], aspect="auto", interpolation="nearest", extent=(0, len(colors), 0, 1))
     ax.set_yticks([])
-    ax.set_xlabel("Steps shown, newest right; mode: blue agent, orange human, grey stopped (no Step sent)",
-                  fontsize=8)
+    ax.set_xlabel(f"Steps, newest right; mode: blue agent, orange human, grey {gap}", fontsize=8)
 
 
 def matplotlib_rgb(color: str) -> tuple[float, float, float]:
