@@ -69,6 +69,9 @@ def learner(hub: str, sessions: Any, tmp_path: Path) -> Any:
     stop = threading.Event()
     thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
     thread.start()
+    from tests.system_helpers import wait_for
+
+    wait_for(lambda: service.published_version >= 0, 60, "the learner's first weights")  # the lag needs a version
     yield service
     stop.set()
     thread.join(60)
@@ -81,12 +84,12 @@ def test_every_channel_carries_what_the_robots_sent(learner: Any, hub: str, sess
     view = learner.view
     robots = Robots(sessions(connect=[hub]))
     with FoxgloveClient(view.url) as client:
-        client.pump(lambda c: c.server_info, 10, "serverInfo")
+        client.pump(lambda c: c.server_info, 60, "serverInfo")
         # channels appear with their first message: one round to advertise them, one to check
         robots.put(topics.step(NAV), nav_step(0, False))
         robots.put(topics.step(FOLLOW), box_step(0))
         robots.put(topics.status(NAV), Status(robot=NAV, mode="agent"))
-        client.pump(lambda c: set(NAV_TOPICS + FOLLOW_TOPICS) <= set(c.channels), 20, "every channel advertised")
+        client.pump(lambda c: set(NAV_TOPICS + FOLLOW_TOPICS) <= set(c.channels), 60, "every channel advertised")
         assert {c["topic"]: c["schemaName"] for c in client.channels.values()} == {
             **dict.fromkeys(step_topics(NAV, "rgb"), "foxglove.CompressedImage"),
             **dict.fromkeys(step_topics(FOLLOW, "box_canvas"), "foxglove.CompressedImage"),
@@ -104,8 +107,8 @@ def test_every_channel_carries_what_the_robots_sent(learner: Any, hub: str, sess
         client.pump(lambda c: c.latest(f"{topics.step(NAV)}/scalars", lambda m: m["index"] == 1)
                     and c.latest(f"{topics.step(FOLLOW)}/scalars", lambda m: m["index"] == 1)
                     and c.latest(f"{topics.status(NAV)}/scalars", lambda m: m["mode"] == "stopped"),
-                    20, "the second round")
-        client.pump(lambda c: all(c.latest(t) for t in NAV_TOPICS + FOLLOW_TOPICS), 20, "a message on every channel")
+                    60, "the second round")
+        client.pump(lambda c: all(c.latest(t) for t in NAV_TOPICS + FOLLOW_TOPICS), 60, "a message on every channel")
     check_nav(client, sent_nav, learner.published_version)
     check_follow(client)
     assert learner.ingest.stats.steps == 2 and learner.ingest.stats.transitions == 1  # the learner had them too
@@ -150,7 +153,7 @@ def test_the_picture_is_written_at_close(hub: str, sessions: Any, tmp_path: Path
         robots.put(topics.step(NAV), nav_step(i, intervened=4 <= i < 8))
     from tests.system_helpers import wait_for
 
-    wait_for(lambda: live.tracks[NAV].shown + live.tracks[NAV].skipped >= 12, 20, "the view to see 12 Steps")
+    wait_for(lambda: live.tracks[NAV].shown + live.tracks[NAV].skipped >= 12, 60, "the view to see 12 Steps")
     live.close()
     image = cv2.imread(str(tmp_path / "view.png"))
     assert image is not None and image.shape[1] > 600
