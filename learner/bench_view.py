@@ -246,8 +246,8 @@ def format_table(rows: list[dict]) -> str:
     for r in rows:
         if r["case"] == "stalled":
             out.append(f"round {r['round']}: the stalled client was sent {r['delivered_to_stalled']} of the "
-                       f"{r['logged_while_stalled']} messages logged after it subscribed (socket buffers hold the rest "
-                       "of a box-task run; the RGB-D line below overflows them)")
+                       f"{r['logged_while_stalled']} messages logged after it subscribed (socket buffers hold "
+                       "a box-task run's messages; bench view's RGB-D line overflows them)")
     for case in dict.fromkeys(r["case"] for r in rows):
         rates = [r["transitions_per_s"] for r in rows if r["case"] == case]
         out.append(f"median {case:<8} {float(np.median(rates)):>11.1f} transitions/s over {len(rates)} round(s)")
