@@ -13,8 +13,9 @@ needs the Foxglove SDK. Per Step key `pvp4real/robot/<id>/step`:
 | `<key>/box` | `foxglove.ImageAnnotations` | the person's box, in the pixels of `rgb` or `box_canvas` |
 
 Per Status key `pvp4real/robot/<id>/status`: `<key>/scalars` (`pvp4real.StatusScalars`: mode and reason,
-owner, warning, weights version, takeover rate, loop rate). A Foxglove image panel shows a 16-bit PNG
-squeezed to 8 bits by the browser (depth in mm would look black), hence `RawImage` `16UC1` for depth.
+owner, warning, weights version, takeover rate, loop rate). Foxglove decodes compressed images in the browser
+at 8 bits a channel (depth in mm would look near black), hence depth as a `RawImage` `16UC1`, a documented
+Image-panel encoding with a colour map.
 """
 
 from __future__ import annotations
