@@ -123,6 +123,7 @@ class LearnerService:
         (run_dir / "learner.toml").write_text(to_toml(cfg))
         self.labels = TakeoverLedger()  # issue 12 (h4): the Takeovers that back human labels
         self._declare()
+        self.view = _live_view(cfg, session, run_dir, lambda: self.published_version)
 
     # ------------------------------------------------------------------ setup
     def _load_or_create(self) -> tuple[int, Any]:
@@ -229,6 +230,8 @@ class LearnerService:
         self.write_stats()
 
     def close(self) -> None:
+        if self.view is not None:
+            self.view.close()  # writes view.png into the run folder
         for entity in (self.queryable, self.durable_queryable, self.weights_pub, self.token, self.takeover_sub):
             entity.undeclare()
         self.recorder.close()
@@ -486,6 +489,15 @@ def _read_epoch(run_dir: Path) -> int:
 
 def _windowed(flags: list[bool], window: int) -> list[float]:
     return [float(np.mean(flags[i:i + window])) for i in range(0, len(flags) - window + 1, window)]
+
+
+def _live_view(cfg: LearnerConfig, session: Any, run_dir: Path, version: Any) -> Any:
+    """The Foxglove live view (issue 16) when `--view`: its own subscribers, never in the ingest path."""
+    if not cfg.view:
+        return None
+    from pvp4real.learner.live_view import LiveView
+
+    return LiveView(session, cfg, weights_version=version, run_dir=run_dir)
 
 
 def _feed(model: Any, t: Transition) -> None:
