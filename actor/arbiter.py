@@ -1,30 +1,55 @@
 """Takeover arbitration and safety (design §4.3-4.4, §7): who drives the robot right now.
 
-Three modes: `agent` (the policy's a_n), `human` (the newest fresh Takeover's a_h) and `stopped`
-(zero velocity). Every command to the driver goes through `Arbiter`, under its lock, from two threads:
-- the control loop at each tick (`tick`), with the policy's new a_n;
-- the safety thread at once when a Takeover arrives (`on_takeover`: an engage is applied immediately,
-  not at the next tick), when the teleop's liveliness token vanishes, or when the newest Takeover
-  goes stale (`check`): an engaged robot then stops and stays stopped until a fresh Takeover arrives.
-The deadline is measured on the actor's own clock from the message's arrival, never from its stamp.
+It runs in the guard process (`actor/guard.py`), which owns the driver's command side; nothing else
+commands the robot. Inputs: Takeover payloads (`offer`, from the Zenoh callback: decoded, one slot per
+teleop), the set of live teleop tokens (`set_alive`), and the policy's proposals (`propose`, from the
+actor over a pipe). `update()` (the guard's safety thread, at once on any input and every few ms) decides
+and commands. Modes: `agent` (the policy's a_n), `human` (the owner's a_h) and `stopped` (zero velocity).
+
+Rules, in order:
+1. a latched stop (e-stop, the owner lost while engaged) holds until the teleop it names sends a fresh
+   Takeover without e-stop or, once that teleop is gone, another live teleop engages;
+2. one person in control: the first live teleop to engage owns the robot until it releases or is lost
+   (token vanished or Takeover stale: a latched stop); other teleops are ignored and told so (`warning`);
+3. no motion without a person: unless `unattended`, the robot moves only while a live teleop's Takeover
+   stream (released messages count: the deadman channel) is fresh;
+4. the policy's a_n drives, unless it is non-finite (zero for that tick, counted) or older than
+   `proposal_timeout_s` (a stalled actor: zero, never its old command repeated).
+A Takeover counts as fresh while `now - sent_at <= deadline_s`, with `sent_at` its arrival corrected by the
+sender's clock (`takeovers.SenderClock`); one that arrives already older is not applied.
 """
 
 from __future__ import annotations
 
 import collections
+import logging
 import math
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
-import numpy as np
+from pvp4real.actor.takeovers import RateLimit, SenderClock, TakeoverError, TakeoverMsg, decode_takeover
 
-from pvp4real.actor.driver import RobotDriver
-from pvp4real.actor.inbox import history
-from pvp4real.common.protocol import Takeover
+log = logging.getLogger("pvp4real.guard")
+ZERO = (0.0, 0.0)
+KEEPALIVE_S = 0.1  # the command is re-sent this often: a base's own command timeout never fires while we live
+MAX_SLOTS = 32
+RATE_HZ = 200.0
+RATE_BURST = 40.0
+WARNING_HOLD_S = 2.0
+HISTORY = 20_000
 
-ZERO = np.zeros(2, np.float32)
+
+class Commander(Protocol):
+    """The command side of a driver: what the guard drives."""
+
+    def velocity(self, action: tuple[float, float]) -> tuple[float, float]: ...
+
+    def send_velocity(self, linear_mps: float, angular_rps: float) -> None: ...
+
+    def stop(self) -> None: ...
 
 
 @dataclass
@@ -32,8 +57,30 @@ class Period:
     """What drove the robot at the end of a control period (it becomes that tick's Step)."""
 
     mode: str
-    a_h: np.ndarray | None
+    a_h: tuple[float, float] | None
     reason: str = ""
+    teleop: str = ""
+    takeover_seq: int = -1
+
+
+@dataclass
+class Slot:
+    """One teleop's newest accepted Takeover and what is known of its sender."""
+
+    teleop: str
+    clock: SenderClock = field(default_factory=SenderClock)
+    rate: RateLimit = field(default_factory=lambda: RateLimit(RATE_HZ, RATE_BURST))
+    msg: TakeoverMsg | None = None
+    arrival: float = -math.inf
+    sent_at: float = -math.inf  # estimated send time on our clock (arrival minus estimated age)
+    engaged_since: float = math.inf
+
+
+@dataclass
+class Latch:
+    reason: str
+    teleop: str
+    since: float
 
 
 @dataclass
@@ -41,26 +88,238 @@ class ArbiterStats:
     nan_actions: int = 0
     stops: int = 0
     engages: int = 0
-    engage_latency_ms: collections.deque = field(default_factory=history)  # Takeover stamp → driver command (same host)
+    engage_latency_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=HISTORY))
+    takeovers: collections.Counter = field(default_factory=collections.Counter)  # outcome of every payload
 
 
 class Arbiter:
-    """The single place that commands velocities; thread-safe."""
+    """The single place that decides and commands velocities; thread-safe."""
 
-    def __init__(self, driver: RobotDriver, deadline_s: float, clock: Callable[[], float] = time.monotonic,
+    def __init__(self, commander: Commander, deadline_s: float, proposal_timeout_s: float, robot: str = "",
+                 unattended: bool = False, clock: Callable[[], float] = time.monotonic,
                  on_mode: Callable[[str, str], None] | None = None) -> None:
-        self.driver = driver
-        self.deadline_s = deadline_s
-        self.clock = clock
-        self.on_mode = on_mode  # called (outside the lock) when the mode changes: publishes Status
+        self.commander, self.deadline_s, self.proposal_timeout_s = commander, deadline_s, proposal_timeout_s
+        self.robot, self.unattended, self.clock, self.on_mode = robot, unattended, clock, on_mode
         self.stats = ArbiterStats()
+        self.wake = threading.Event()  # set by every input: the safety thread decides at once
         self._lock = threading.Lock()
-        self._mode = "agent"
-        self._reason = ""
-        self._a_n = ZERO.copy()
-        self._a_h: np.ndarray | None = None
-        self._received_at = -math.inf
-        self._latched = ""  # non-empty: stopped for this reason until a fresh Takeover arrives
+        self._slots: dict[str, Slot] = {}
+        self._alive: set[str] = set()
+        self._owner = ""
+        self._latch: Latch | None = None
+        self._a_n: tuple[float, float] | None = None
+        self._a_n_at = -math.inf
+        self._a_n_finite = True
+        self._mode, self._reason, self._action = "stopped", "starting", ZERO
+        self._applied: Slot | None = None  # the owner's slot whose a_h is being applied
+        self._applied_msg: TakeoverMsg | None = None
+        self._commanded_at = -math.inf
+        self._commanded: tuple[str, tuple[float, float]] | None = None
+        self._ignored: tuple[str, float] = ("", -math.inf)
+
+    # ------------------------------------------------------------------ inputs (any thread)
+    def offer(self, data: bytes, now: float | None = None) -> str:
+        """A payload from the takeover key; returns what became of it (also counted in stats.takeovers)."""
+        now = self.clock() if now is None else now
+        try:
+            msg = decode_takeover(data)
+        except TakeoverError:
+            outcome = "malformed"
+        else:
+            with self._lock:
+                outcome = self._route(msg, now)
+        self.stats.takeovers[outcome] += 1
+        if outcome == "accepted":
+            self.wake.set()
+        return outcome
+
+    def _route(self, msg: TakeoverMsg, now: float) -> str:
+        if msg.robot != self.robot or not msg.teleop:
+            return "foreign"  # another robot's, or from a teleop without identity
+        slot = self._slots.get(msg.teleop) or self._new_slot(msg.teleop)
+        if slot is None:
+            return "no_slot"
+        if slot.msg is not None and msg.seq <= slot.msg.seq:
+            return "old"  # replayed or out of order
+        critical = slot.msg is None or (msg.engaged, msg.estop) != (slot.msg.engaged, slot.msg.estop)
+        if not slot.rate.take(now) and not critical:
+            return "rate_limited"
+        age = slot.clock.age(now, msg.t)
+        if age > self.deadline_s:
+            return "stale"  # composed long before it arrived (a frozen sender): never applied
+        if msg.engaged and not (slot.msg is not None and slot.msg.engaged):
+            slot.engaged_since = now
+        elif not msg.engaged:
+            slot.engaged_since = math.inf
+        slot.msg, slot.arrival, slot.sent_at = msg, now, now - age
+        return "accepted"
+
+    def _new_slot(self, teleop: str) -> Slot | None:
+        if len(self._slots) >= MAX_SLOTS:
+            spare = [s for s in self._slots.values() if s.teleop != self._owner and s.teleop not in self._alive
+                     and not (s.msg is not None and s.msg.estop)
+                     and not (self._latch is not None and self._latch.teleop == s.teleop)]
+            if not spare:
+                return None
+            del self._slots[min(spare, key=lambda s: s.arrival).teleop]
+        slot = self._slots[teleop] = Slot(teleop)
+        return slot
+
+    def set_alive(self, teleops: set[str]) -> None:
+        with self._lock:
+            self._alive = set(teleops)
+        self.wake.set()
+
+    def propose(self, a_n: tuple[float, float], now: float | None = None) -> None:
+        """The policy's action for this tick (the actor's control loop, through the guard's pipe)."""
+        with self._lock:
+            self._a_n_finite = all(math.isfinite(x) for x in a_n)
+            self._a_n = (min(1.0, max(-1.0, a_n[0])), min(1.0, max(-1.0, a_n[1]))) if self._a_n_finite else ZERO
+            self._a_n_at = self.clock() if now is None else now
+            self.stats.nan_actions += int(not self._a_n_finite)
+        self.wake.set()
+
+    # ------------------------------------------------------------------ deciding (the safety thread)
+    def update(self) -> None:
+        """Decides who drives now and commands it (on a change, else every KEEPALIVE_S)."""
+        changes: list[tuple[str, str]] = []
+        with self._lock:
+            now = self.clock()
+            mode, action, reason, applied = self._decide(now)
+            self._command(mode, action, reason, applied, now, changes)
+        if self.on_mode is not None:
+            for mode_, reason_ in changes:
+                self.on_mode(mode_, reason_)
+
+    def _fresh(self, slot: Slot, now: float) -> bool:
+        return slot.msg is not None and now - slot.sent_at <= self.deadline_s
+
+    def _decide(self, now: float) -> tuple[str, tuple[float, float], str, Slot | None]:
+        self._check_estop()
+        self._check_owner(now)
+        self._check_latch(now)
+        if self._latch is not None:
+            return "stopped", ZERO, self._latch.reason, None
+        if not self._owner:
+            self._pick_owner()
+        self._note_ignored(now)
+        if self._owner:
+            slot = self._slots[self._owner]
+            return "human", slot.msg.a_h, f"takeover by {self._owner}", slot
+        if not self.unattended:
+            absent = self._absence(now)
+            if absent:
+                return "stopped", ZERO, absent, None
+        return self._policy(now)
+
+    def _check_estop(self) -> None:
+        for slot in self._slots.values():
+            if slot.msg is not None and slot.msg.estop and not (self._latch and self._latch.teleop == slot.teleop
+                                                                and self._latch.reason.startswith("e-stop")):
+                self._latch = Latch(f"e-stop by teleop {slot.teleop}", slot.teleop, slot.arrival)
+                self._owner = ""
+                return
+
+    def _check_owner(self, now: float) -> None:
+        if not self._owner:
+            return
+        slot = self._slots[self._owner]
+        if self._owner not in self._alive:
+            self._latch = Latch(f"teleop {self._owner} gone while engaged (liveliness token vanished)", self._owner,
+                                now)
+        elif not self._fresh(slot, now):
+            self._latch = Latch(f"takeover stale (> {self.deadline_s:.2f} s) from {self._owner}", self._owner, now)
+        elif not slot.msg.engaged:
+            self._owner = ""  # released: the policy drives again (if a person still watches)
+            return
+        else:
+            return
+        self._owner = ""
+
+    def _check_latch(self, now: float) -> None:
+        latch = self._latch
+        if latch is None:
+            return
+        slot = self._slots.get(latch.teleop)
+        if slot is not None and slot.arrival > latch.since and self._fresh(slot, now) and not slot.msg.estop:
+            self._latch = None  # the teleop it names is back and says it is not e-stopped
+        elif latch.teleop not in self._alive:
+            takers = [s for s in self._engaged(now) if s.arrival > latch.since]
+            if takers:
+                self._latch = None  # that teleop is gone: a person engaging elsewhere takes control
+                self._owner = min(takers, key=lambda s: s.engaged_since).teleop
+
+    def _engaged(self, now: float) -> list[Slot]:
+        return [s for s in self._slots.values() if s.teleop in self._alive and self._fresh(s, now)
+                and s.msg.engaged and not s.msg.estop]
+
+    def _pick_owner(self) -> None:
+        takers = self._engaged(self.clock())
+        if takers:
+            self._owner = min(takers, key=lambda s: s.engaged_since).teleop
+
+    def _note_ignored(self, now: float) -> None:
+        others = [s.teleop for s in self._engaged(now) if s.teleop != self._owner]
+        if others and self._owner:
+            if self._ignored[0] != others[0]:
+                log.warning("teleop %s ignored: %s has control", others[0], self._owner)
+            self._ignored = (others[0], now)
+            self.stats.takeovers["ignored"] += 1
+
+    def _absence(self, now: float) -> str:
+        live = [s for s in self._slots.values() if s.teleop in self._alive]
+        if any(self._fresh(s, now) for s in live):
+            return ""
+        if not self._alive:
+            return "no teleop alive: the robot moves only while a person watches (--unattended: the policy alone)"
+        return f"no fresh Takeover from a live teleop (deadman channel silent > {self.deadline_s:.2f} s)"
+
+    def _policy(self, now: float) -> tuple[str, tuple[float, float], str, Slot | None]:
+        if self._a_n is None:
+            return "stopped", ZERO, "waiting for the policy's first action", None
+        if now - self._a_n_at > self.proposal_timeout_s:
+            return "stopped", ZERO, f"policy proposals stale (actor stalled > {self.proposal_timeout_s:.2f} s)", None
+        if not self._a_n_finite:
+            return "stopped", ZERO, "policy output NaN/inf", None
+        return "agent", self._a_n, "", None
+
+    def _command(self, mode: str, action: tuple[float, float], reason: str, applied: Slot | None, now: float,
+                 changes: list[tuple[str, str]]) -> None:
+        decision = (mode, action)
+        if decision != self._commanded or now - self._commanded_at >= KEEPALIVE_S:
+            if mode == "stopped":
+                self.commander.stop()
+            else:
+                self.commander.send_velocity(*self.commander.velocity(action))
+            self._commanded, self._commanded_at = decision, now
+        if mode != self._mode:
+            self.stats.stops += int(mode == "stopped")
+            if mode == "human" and applied is not None:
+                self.stats.engages += 1
+                self.stats.engage_latency_ms.append((time.monotonic() - applied.msg.t) * 1000.0)
+            changes.append((mode, reason))
+        elif reason != self._reason:
+            changes.append((mode, reason))
+        self._mode, self._reason, self._action = mode, reason, action
+        self._applied_msg = applied.msg if applied is not None else None
+
+    # ------------------------------------------------------------------ reading (any thread)
+    def end_period(self) -> Period:
+        """What drove the robot during the period that ends now."""
+        with self._lock:
+            msg = self._applied_msg if self._mode == "human" else None
+            if msg is None:
+                return Period(self._mode, None, self._reason)
+            return Period(self._mode, msg.a_h, self._reason, msg.teleop, msg.seq)
+
+    def snapshot(self) -> dict[str, Any]:
+        """Mode, reason, owner and the warning a person must see (Status fields)."""
+        with self._lock:
+            now = self.clock()
+            ignored, at = self._ignored
+            warning = f"teleop {ignored} ignored: {self._owner or 'another teleop'} has control" \
+                if ignored and now - at <= WARNING_HOLD_S else ""
+            return {"mode": self._mode, "reason": self._reason, "owner": self._owner, "warning": warning}
 
     @property
     def mode(self) -> str:
@@ -70,87 +329,6 @@ class Arbiter:
     def reason(self) -> str:
         return self._reason
 
-    # ------------------------------------------------------------------ safety thread
-    def on_takeover(self, msg: Takeover) -> None:
-        """A new Takeover: applied now (engage, new a_h, release or e-stop)."""
-        changes: list[tuple[str, str]] = []
-        with self._lock:
-            self._received_at = self.clock()
-            self._latched = ""
-            if msg.estop:
-                self._latched = "e-stop"
-                self._apply("stopped", ZERO, "e-stop", changes)
-            elif msg.engaged:
-                engaging = self._mode != "human"
-                self._a_h = msg.a_h.astype(np.float32)
-                self._apply("human", self._a_h, "takeover", changes)
-                if engaging:
-                    self.stats.engages += 1
-                    self.stats.engage_latency_ms.append((time.monotonic() - msg.t) * 1000.0)
-            else:
-                self._apply("agent", self._a_n, "", changes)
-        self._notify(changes)
-
-    def on_teleop_gone(self) -> None:
-        """The teleop's liveliness token vanished: an engaged robot stops at once."""
-        self._stop_if_engaged("teleop gone (liveliness token vanished)")
-
-    def check(self) -> None:
-        """Stops an engaged robot whose newest Takeover is older than the deadline (called every few ms)."""
-        if self._mode == "human" and self.clock() - self._received_at > self.deadline_s:
-            self._stop_if_engaged(f"takeover stale (> {self.deadline_s:.2f} s)")
-
-    def _stop_if_engaged(self, reason: str) -> None:
-        changes: list[tuple[str, str]] = []
-        with self._lock:
-            if self._mode == "human":
-                self._latched = reason
-                self._apply("stopped", ZERO, reason, changes)
-        self._notify(changes)
-
-    # ------------------------------------------------------------------ control loop
-    def end_period(self) -> Period:
-        """What drove the robot during the period that ends now (read before `tick`)."""
-        with self._lock:
-            a_h = None if self._mode != "human" or self._a_h is None else self._a_h.copy()
-            return Period(self._mode, a_h, self._reason)
-
-    def tick(self, a_n: np.ndarray) -> Period:
-        """The tick's command: stopped if latched or the policy gave NaN, a_h if engaged and fresh, else a_n."""
-        changes: list[tuple[str, str]] = []
-        with self._lock:
-            finite = bool(np.isfinite(a_n).all())
-            self._a_n = np.clip(a_n, -1.0, 1.0).astype(np.float32) if finite else ZERO.copy()
-            fresh = self.clock() - self._received_at <= self.deadline_s
-            if self._mode == "human" and not fresh:
-                self._latched = f"takeover stale (> {self.deadline_s:.2f} s)"
-            if self._latched:
-                self._apply("stopped", ZERO, self._latched, changes)
-            elif not finite:
-                self.stats.nan_actions += 1
-                self._apply("stopped", ZERO, "policy output NaN/inf", changes)
-            elif self._mode == "human" and self._a_h is not None:
-                self._apply("human", self._a_h, "takeover", changes)
-            else:
-                self._apply("agent", self._a_n, "", changes)
-            period = Period(self._mode, None if self._a_h is None else self._a_h.copy(), self._reason)
-        self._notify(changes)
-        return period
-
-    # ------------------------------------------------------------------ both
-    def _apply(self, mode: str, action: np.ndarray, reason: str, changes: list[tuple[str, str]]) -> None:
-        """Commands the driver (lock held); clamps, maps to velocities; records a mode change."""
-        linear, angular = self.driver.velocity(np.clip(action, -1.0, 1.0))
-        if mode == "stopped":
-            self.driver.stop()
-        else:
-            self.driver.send_velocity(linear, angular)
-        if mode != self._mode:
-            self.stats.stops += int(mode == "stopped")
-            changes.append((mode, reason))
-        self._mode, self._reason = mode, reason
-
-    def _notify(self, changes: list[tuple[str, str]]) -> None:
-        if self.on_mode is not None:
-            for mode, reason in changes:
-                self.on_mode(mode, reason)
+    @property
+    def owner(self) -> str:
+        return self._owner

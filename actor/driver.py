@@ -1,5 +1,9 @@
 """The robot-driver interface: a driver reads sensors, takes velocity commands and can stop.
 
+A driver is split in two (design §4, safety invariants): its sensor side is this class, in the actor; its
+command side is built in the guard process from `command_spec()` (`actor/commanders.py`), and only the guard
+drives the robot. `send_velocity` / `stop` here remain for the actor's own last word (the guard died: stop).
+
 Drivers register by name and are chosen by `ActorConfig.driver`; the fake robot registers exactly
 like a real one. A driver whose hardware or optional extra is missing raises `DriverUnavailableError`
 from `connect()` with a message naming what is missing (the actor prints it, no traceback).
@@ -52,6 +56,10 @@ class RobotDriver(ABC):
     @abstractmethod
     def send_velocity(self, linear_mps: float, angular_rps: float) -> None:
         """Commands a velocity; the robot keeps it until the next command or stop()."""
+
+    def command_spec(self) -> Any:
+        """What the guard builds this driver's command side from (`commanders.CommandSpec`)."""
+        raise DriverUnavailableError(f"driver {self.name!r}: no command side for the guard (command_spec)")
 
     def stop(self) -> None:
         """Zero velocity now (the safe state)."""

@@ -1,8 +1,10 @@
 """The actor: the 5 Hz tick of design §4 and the threads around it.
 
-Threads: the control loop (this module's `Actor.run`), the safety thread (Takeover in, liveliness,
-freshness deadline → `Arbiter`), the weights thread (Weights in, late-joiner query, verify, swap) and
-the Step sender (publisher + spool). Zenoh callbacks only fill mailboxes.
+Threads: the control loop (this module's `Actor.run`), the weights thread (Weights in, late-joiner query,
+verify, swap) and the Step sender (publisher + spool). Zenoh callbacks only fill mailboxes. The safety
+path (Takeover in, teleop liveliness, freshness deadline, arbitration, the driver's command side) is not
+here: it is the guard process (`actor/guard.py`), which shares no interpreter lock with this one. Each tick
+the loop sends the guard the policy's proposal and asks what drove the robot in the period that ended.
 
 A Step describes one control period: the frame seen at its start, the policy's a_n, and what drove
 the robot at its end (the person's a_h if a takeover was engaged then). It is published when the
@@ -13,6 +15,7 @@ there and never bridges it. A terminal Step (`done`) carries the last frame and 
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import os
 import threading
@@ -23,8 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from pvp4real.actor.arbiter import Arbiter, Period
+from pvp4real.actor.arbiter import Period
 from pvp4real.actor.driver import RobotDriver
+from pvp4real.actor.guard import GuardClient, GuardConfig, GuardLostError, guard_net
 from pvp4real.actor.inbox import BadMessages, Latest, history
 from pvp4real.actor.observation import Frame, ObservationPipeline, normalise_frame
 from pvp4real.actor.spool import Spool
@@ -32,13 +36,14 @@ from pvp4real.actor.steps import StepSender
 from pvp4real.actor.weights import PolicyHolder
 from pvp4real.common import topics, transport
 from pvp4real.common.config import ActorConfig
-from pvp4real.common.protocol import DecodeError, Status, Step, Takeover, Weights, decode, encode
+from pvp4real.common.protocol import DecodeError, Status, Step, Weights, decode, encode
 from pvp4real.common.recording import Recorder
 
 log = logging.getLogger("pvp4real.actor")
 STATUS_PERIOD_S = 0.5
-SAFETY_POLL_S = 0.005
 QUERY_TIMEOUT_S = 2.0
+PROPOSAL_PERIODS = 1.5  # the guard commands zero once the newest proposal is older than this many periods ...
+PROPOSAL_MIN_S = 0.25  # ... and than this (a sped-up fake robot's 20 ms period would flap on a loaded box)
 SPIN_S = 0.002
 
 
@@ -72,16 +77,21 @@ class LoopStats:
 
 
 class Actor:
-    """One robot's actor on an open session; `run(stop)` drives until `stop` is set or max_steps ticks."""
+    """One robot's actor on an open session; `run(stop)` drives until `stop` is set or max_steps ticks.
 
-    def __init__(self, cfg: ActorConfig, session: Any, driver: RobotDriver) -> None:
+    It starts the guard process, which reaches the teleops through its own session (`guard.guard_net`: the
+    actor's connect endpoints, its listen endpoints and `guard_connect`)."""
+
+    def __init__(self, cfg: ActorConfig, session: Any, driver: RobotDriver,
+                 guard_connect: list[str] | None = None) -> None:
         self.cfg, self.session, self.driver = cfg, session, driver
         self.boot = uuid.uuid4().hex[:8]  # new episode ids after every restart
         self.stats = LoopStats()
         self.bad = BadMessages(log)
         self.policy = PolicyHolder(cfg.task, cfg.seed)
         self.pipeline = ObservationPipeline(cfg.task)
-        self.arbiter = Arbiter(driver, cfg.takeover_deadline_s, on_mode=self._on_mode)
+        self.guard = GuardClient(self._guard_config(guard_connect), on_mode=self._on_mode)
+        self.guard_report: dict[str, Any] = {}
         self.recorder = Recorder(cfg.record) if cfg.record else None
         self._seq = 0
         self._status_seq = 0
@@ -98,32 +108,52 @@ class Actor:
         cfg, s = self.cfg, self.session
         self.step_pub = transport.declare_publisher(s, topics.step(cfg.robot), transport.STEP)
         self.status_pub = transport.declare_publisher(s, topics.status(cfg.robot), transport.STATUS)
-        self.takeover_box, self.weights_box = Latest(), Latest()
-        self.takeover_sub = s.declare_subscriber(topics.takeover(cfg.robot), self.takeover_box)
+        self.weights_box = Latest()
         self.weights_sub = s.declare_subscriber(topics.weights(cfg.policy), self.weights_box)
-        self.teleop_watch = transport.LivelinessWatch(s, topics.robot_alive(cfg.robot, "teleop"))
         self.learner_watch = transport.LivelinessWatch(s, topics.learner_alive(cfg.policy))
         self.token = transport.declare_token(s, topics.robot_alive(cfg.robot, "actor"))
         spool_dir = cfg.spool_dir or _temp_spool_dir(cfg.robot, self.boot)
         self.sender = StepSender(self.step_pub, Spool(spool_dir, cfg.spool_max_mb << 20))
 
+    def _guard_config(self, guard_connect: list[str] | None) -> GuardConfig:
+        cfg = self.cfg
+        period = 1.0 / (cfg.rate_hz * cfg.speedup)
+        if cfg.unattended:
+            log.warning("UNATTENDED: the policy drives with no teleop alive (--unattended); nobody can take over")
+        return GuardConfig(robot=cfg.robot, net=guard_net(cfg, guard_connect), spec=self.driver.command_spec(),
+                           deadline_s=cfg.takeover_deadline_s,
+                           proposal_timeout_s=max(PROPOSAL_PERIODS * period, PROPOSAL_MIN_S),
+                           unattended=cfg.unattended, realtime_priority=cfg.realtime_priority)
+
     def close(self) -> None:
         self._stop.set()
         for thread in self._threads:
             thread.join(2.0)
+        self.guard_report = self.guard.close() or self.guard_report
         self.sender.close()
-        for entity in (self.takeover_sub, self.weights_sub, self.status_pub, self.step_pub, self.token):
+        for entity in (self.weights_sub, self.status_pub, self.step_pub, self.token):
             entity.undeclare()
-        self.teleop_watch.close()
         self.learner_watch.close()
         if self.recorder is not None:
             self.recorder.close()
 
     # ------------------------------------------------------------------ run
     def run(self, stop: threading.Event) -> LoopStats:
+        """Ticks until `stop`; raises GuardLostError (the robot stopped) if the guard dies or stops answering."""
         _realtime(self.cfg.realtime_priority, "control loop")
+        if not self.guard.wait_ready():
+            raise GuardLostError(f"the guard (pid {self.guard.pid}) did not start (exit code {self.guard.process.exitcode})")
+        log.info("guard pid %d holds the takeover path and the driver's command side", self.guard.pid)
         self._start_threads()
         self._wait_for_learner(stop)
+        try:
+            self._loop(stop)
+        except GuardLostError:
+            self._last_word()
+            raise
+        return self.stats
+
+    def _loop(self, stop: threading.Event) -> None:
         period = 1.0 / (self.cfg.rate_hz * self.cfg.speedup)
         next_t = time.perf_counter()
         next_status = 0.0
@@ -138,10 +168,17 @@ class Actor:
                 next_status = start + STATUS_PERIOD_S
             next_t = max(next_t + period, time.perf_counter() - period)  # after an overrun, don't burst
         self._finish()
-        return self.stats
+
+    def _last_word(self) -> None:
+        """The guard is gone: the actor stops the robot itself (its driver keeps a way to), then exits."""
+        log.error("guard lost (pid %d, exit code %s): stopping the robot", self.guard.pid, self.guard.process.exitcode)
+        try:
+            self.driver.stop()
+        except Exception as exc:  # nothing else to try; the base's own timeout remains
+            log.error("could not stop the robot after losing the guard: %s", exc)
 
     def _start_threads(self) -> None:
-        for target, name in ((self._safety_loop, "safety"), (self._weights_loop, "weights")):
+        for target, name in ((self._weights_loop, "weights"),):
             thread = threading.Thread(target=target, name=name, daemon=True)
             thread.start()
             self._threads.append(thread)
@@ -159,7 +196,7 @@ class Actor:
     def tick(self) -> None:
         t0 = time.perf_counter()
         raw = self.driver.read()
-        self._end_period(self.arbiter.end_period())
+        self._end_period(self.guard.end_period())
         outcome = self.driver.episode_outcome()
         if outcome is not None or not self._episode:
             if outcome is not None:
@@ -171,7 +208,7 @@ class Actor:
         else:
             frame, obs = self.pipeline.push(raw)
         a_n, version = self.policy.act(obs)
-        self.arbiter.tick(a_n)
+        self.guard.propose(a_n)  # the guard applies it at once (or zero: NaN, nobody watching, a latched stop)
         self.driver.on_policy_action(a_n, self._episode, self._index)
         wire_a_n = np.clip(np.nan_to_num(a_n, nan=0.0, posinf=0.0, neginf=0.0), -1.0, 1.0).astype(np.float32)
         self._pending = Draft(self._index, frame, wire_a_n, version)
@@ -195,8 +232,10 @@ class Actor:
             self._prev_intervened = False
             return
         intervened = period.mode == "human" and period.a_h is not None
-        step = self._step(draft, a_h=period.a_h if intervened else None, intervened=intervened,
-                          takeover_start=intervened and not self._prev_intervened)
+        a_h = np.asarray(period.a_h, np.float32) if intervened else None
+        step = self._step(draft, a_h=a_h, intervened=intervened,
+                          takeover_start=intervened and not self._prev_intervened, teleop=period.teleop if intervened else "",
+                          takeover_seq=period.takeover_seq if intervened else -1)
         self._prev_intervened = intervened
         self.stats.intervened.append(intervened)
         self._send(step)
@@ -224,17 +263,18 @@ class Actor:
             self.recorder.write(topics.step(self.cfg.robot), "Step", data)
 
     def _finish(self) -> None:
-        """The last period's Step goes out too (stopped: nothing), then the robot stops."""
-        self._end_period(self.arbiter.end_period())
-        self.driver.stop()
+        """The last period's Step goes out too (stopped: nothing); the guard stops the robot as it closes."""
+        self._end_period(self.guard.end_period())
 
     # ------------------------------------------------------------------ status
     def publish_status(self, mode: str | None = None, reason: str | None = None) -> None:
         ticks = list(self.stats.tick_ms)
         recent = list(self.stats.intervened)
         self._status_seq += 1
+        snap = self.guard.snapshot
         msg = Status(robot=self.cfg.robot, t=time.monotonic(), seq=self._status_seq,
-                     mode=mode or self.arbiter.mode, reason=(self.arbiter.reason if reason is None else reason)[:200],
+                     mode=mode or snap["mode"], reason=(snap["reason"] if reason is None else reason)[:200],
+                     owner=snap.get("owner", "")[:200], warning=snap.get("warning", "")[:200],
                      weights_version=self.policy.version,
                      takeover_rate=float(np.mean(recent)) if recent else 0.0,
                      tick_hz=self.cfg.rate_hz * self.cfg.speedup,
@@ -246,33 +286,8 @@ class Actor:
             self.recorder.write(topics.status(self.cfg.robot), "Status", data)
 
     def _on_mode(self, mode: str, reason: str) -> None:
-        if mode == "stopped":
-            log.warning("robot stopped: %s", reason)
-        self.publish_status(mode, reason)  # at once: the teleop shows why
-
-    # ------------------------------------------------------------------ safety thread
-    def _safety_loop(self) -> None:
-        _realtime(self.cfg.realtime_priority, "safety thread")
-        teleop_was_alive = False
-        while not self._stop.is_set():
-            data = self.takeover_box.take(SAFETY_POLL_S)
-            if data is not None:
-                self._take_takeover(data)
-            alive = bool(self.teleop_watch.alive())
-            if teleop_was_alive and not alive:
-                self.arbiter.on_teleop_gone()
-            teleop_was_alive = alive
-            self.arbiter.check()
-
-    def _take_takeover(self, data: bytes) -> None:
-        try:
-            msg = decode(data, Takeover)
-        except DecodeError as exc:
-            self.bad.add("takeover", exc)
-            return
-        self.arbiter.on_takeover(msg)
-        if self.recorder is not None:
-            self.recorder.write(topics.takeover(self.cfg.robot), "Takeover", data)
+        """The guard changed mode (the guard-reader thread): Status at once, so the teleop shows why."""
+        self.publish_status(mode, reason)
 
     # ------------------------------------------------------------------ weights thread
     def _weights_loop(self) -> None:
@@ -311,22 +326,36 @@ class Actor:
     def report(self) -> dict[str, Any]:
         """Counters and timings (the stats file of tests and benchmarks)."""
         driver_log = list(getattr(self.driver, "commands", []))[-5000:]
-        arbiter, weights = self.arbiter.stats, self.policy.stats
+        weights, guard = self.policy.stats, self._guard_stats()
+        takeovers = guard.get("takeovers", {})
+        bad = dict(self.bad.counts)
+        rejected = sum(takeovers.get(k, 0) for k in ("malformed", "oversized", "foreign"))
+        if rejected:
+            bad["takeover"] = rejected
         return {
             "ticks": self.stats.ticks, "steps": self.stats.steps,
             "sent_live": self.sender.sent_live, "spooled": self.sender.spooled, "resent": self.sender.resent,
             "spool_delivered": self.sender.spool.delivered, "spool_dropped": self.sender.spool.dropped,
             "spool_pending": len(self.sender.spool),
             "episodes": [vars(e) for e in self.stats.episodes],
-            "bad_messages": dict(self.bad.counts),
-            "takeovers_received": self.takeover_box.received, "weights_received": self.weights_box.received,
+            "bad_messages": bad, "takeovers": takeovers, "guard_pid": self.guard.pid,
+            "guard_errors": guard.get("errors", 0),
+            "takeovers_received": sum(takeovers.values()) - takeovers.get("ignored", 0),
+            "weights_received": self.weights_box.received,
             "weights_version": self.policy.version, "weights_accepted": weights.accepted,
             "weights_rejected": weights.rejected, "weights_latency_ms": list(weights.latencies_ms),
-            "nan_actions": arbiter.nan_actions, "stops": arbiter.stops,
-            "engages": arbiter.engages, "engage_latency_ms": list(arbiter.engage_latency_ms),
+            "nan_actions": guard.get("nan_actions", 0), "stops": guard.get("stops", 0),
+            "engages": guard.get("engages", 0), "engage_latency_ms": guard.get("engage_latency_ms", []),
             "jitter_ms": list(self.stats.jitter_ms), "tick_ms": list(self.stats.tick_ms),
-            "driver_commands": driver_log,
+            "driver_commands": driver_log, "base_timeouts": getattr(self.driver, "timeouts", 0),
         }
+
+    def _guard_stats(self) -> dict[str, Any]:
+        """The guard's counters: asked now while it runs, else what it said as it closed."""
+        if self.guard.process.is_alive() and not self.guard.lost.is_set():
+            with contextlib.suppress(GuardLostError):
+                self.guard_report = self.guard.report()
+        return self.guard_report
 
 
 def _realtime(priority: int, what: str) -> None:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import signal
+import socket
 import sys
 import threading
 from typing import Any
@@ -30,6 +32,7 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
 
     import pvp4real.actor.drivers  # noqa: F401 - registers the drivers
     from pvp4real.actor.driver import DriverUnavailableError, make_driver
+    from pvp4real.actor.guard import GuardLostError
     from pvp4real.actor.loop import Actor
     from pvp4real.common.transport import open_session
 
@@ -39,6 +42,8 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     stop = stop or threading.Event()
     _install_stop_signals(stop)
+    cfg = concrete_listen(cfg)
+    code = 0
     with open_session(cfg) as session:
         try:
             driver = make_driver(cfg, session)
@@ -51,12 +56,32 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
             log.info("actor %s: driver %s, task %s, %.1f Hz x%.0f", cfg.robot, cfg.driver, cfg.task,
                      cfg.rate_hz, cfg.speedup)
             actor.run(stop)
+        except GuardLostError as exc:
+            print(f"pvp4real actor: {exc}; the robot was stopped", file=sys.stderr)
+            code = 3
         finally:
             actor.close()
             driver.close()
             if cfg.stats_file:
                 write_json_atomic(cfg.stats_file, actor.report())
-    return 0
+    return code
+
+
+def concrete_listen(cfg: ActorConfig) -> ActorConfig:
+    """A peer's listen endpoint with its port fixed now (not the OS's pick at open), so the guard can dial it."""
+    if cfg.mode != "peer" or cfg.zenoh_config or (cfg.listen and not any(e.endswith(":0") for e in cfg.listen)):
+        return cfg
+    listen = [_with_free_port(e) for e in (cfg.listen or ["tcp/127.0.0.1:0"])]
+    return dataclasses.replace(cfg, listen=listen)
+
+
+def _with_free_port(endpoint: str) -> str:
+    if not endpoint.endswith(":0") or not endpoint.startswith("tcp/"):
+        return endpoint
+    host = endpoint[4:].rsplit(":", 1)[0]
+    with socket.socket(socket.AF_INET6 if host.startswith("[") else socket.AF_INET) as s:
+        s.bind((host.strip("[]"), 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
 
 
 def cli(argv: list[str]) -> int:

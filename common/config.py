@@ -295,6 +295,18 @@ class Go2Config:
 
 
 @dataclasses.dataclass
+class FakeConfig:
+    """The fake robot (`[fake]`): what its base does by itself."""
+
+    command_timeout_s: float = option(0.5, "the base stops by itself after this long without a command (0: never, "
+                                           "keeps the last one)")
+
+    def validate(self) -> None:
+        if self.command_timeout_s < 0:
+            raise ConfigError(f"fake.command_timeout_s: must be >= 0, got {self.command_timeout_s}")
+
+
+@dataclasses.dataclass
 class ActorConfig(NetConfig):
     """pvp4real actor: drives the robot at 5 Hz with the newest policy and streams every step."""
 
@@ -316,6 +328,9 @@ class ActorConfig(NetConfig):
     wait_learner_s: float = option(0.0, "before the first tick, wait up to this long for a learner (0: don't)")
     realtime_priority: int = option(0, "SCHED_FIFO priority of the control and safety threads (0: normal; "
                                        "Linux, needs CAP_SYS_NICE)")
+    unattended: bool = option(False, "let the policy drive with no teleop alive (default: no motion without a "
+                                     "person; logs a warning)")
+    fake: FakeConfig = option(FakeConfig(), "fake robot's base: its own command timeout")
     camera: CameraConfig = option(CameraConfig(), "camera of real-robot drivers")
     ros2: Ros2Config = option(Ros2Config(), "ros2 driver: topics, namespace, type hashes")
     go2: Go2Config = option(Go2Config(), "go2 driver: network interface and limits")
@@ -448,6 +463,8 @@ class TeleopConfig(NetConfig):
     """pvp4real teleop: turns an input device (or the simulated human) into Takeover messages."""
 
     robot: str = option("robot0", "robot id to take over")
+    teleop_id: str = option("", "this teleop's identity in Takeovers and its liveliness token (empty: "
+                                "<hostname>-<pid>-<4 hex>)")
     device: str = option("keyboard", "input device: gamepad, joystick, keyboard, simulated")
     rate_hz: float = option(20.0, "Takeover messages per second (>= 20 while running)")
     dry_run: bool = option(False, "print what would be sent instead of publishing it")
@@ -463,5 +480,8 @@ class TeleopConfig(NetConfig):
         super().validate()
         if self.rate_hz < 20:
             raise ConfigError(f"rate_hz: the actor's deadline needs >= 20 Hz, got {self.rate_hz}")
+        if self.teleop_id and (len(self.teleop_id) > 64 or any(c in self.teleop_id for c in "/*$?#@ ")):
+            raise ConfigError(f"teleop_id: at most 64 characters, without '/', '*', '$', '?', '#', '@' or spaces, "
+                              f"got {self.teleop_id!r}")
         if self.sigma_steer <= 0 or self.sigma_throttle <= 0:
             raise ConfigError("sigma_steer/sigma_throttle: must be > 0")

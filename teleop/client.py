@@ -13,7 +13,11 @@ from __future__ import annotations
 
 import importlib
 import math
+import os
+import re
+import secrets
 import signal
+import socket
 import sys
 import threading
 import time
@@ -133,13 +137,19 @@ class ClientStats:
     last: Takeover | None = None
 
 
-def takeover_of(state: DeviceInput, cfg: TeleopConfig, seq: int) -> Takeover:
+def default_teleop_id() -> str:
+    """`<hostname>-<pid>-<4 hex>`: unique per process start, one key chunk (the liveliness token's last)."""
+    host = re.sub(r"[^A-Za-z0-9_.-]", "_", socket.gethostname())[:40] or "teleop"
+    return f"{host}-{os.getpid()}-{secrets.token_hex(2)}"
+
+
+def takeover_of(state: DeviceInput, cfg: TeleopConfig, seq: int, teleop: str = "") -> Takeover:
     """The message for a device state: engaged only while connected and not e-stopped; a_h clamped."""
     engaged = bool(state.engaged and state.connected and not state.estop)
     action = np.nan_to_num(np.asarray(state.action, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
     a_h = np.clip(action, -1.0, 1.0).astype(np.float32) if engaged else np.zeros(2, np.float32)
     return Takeover(robot=cfg.robot, t=time.monotonic(), seq=seq, engaged=engaged, a_h=a_h,
-                    device=cfg.device, estop=bool(state.estop))
+                    device=cfg.device, estop=bool(state.estop), teleop=teleop or cfg.teleop_id)
 
 
 def same_intent(a: Takeover | None, b: Takeover) -> bool:
@@ -154,6 +164,7 @@ class Client:
                  sink: TakeoverSink, display: Any = None, recorder: Recorder | None = None) -> None:
         self.cfg, self.session, self.device, self.sink, self.display = cfg, session, device, sink, display
         self.recorder = recorder
+        self.teleop = cfg.teleop_id or default_teleop_id()
         self.period = 1.0 / cfg.rate_hz
         self.stats = ClientStats()
         self.robot = RobotView()
@@ -173,7 +184,7 @@ class Client:
         timeout = max(0.0, wake - time.monotonic())
         self.state = self.device.poll(timeout)
         now = time.monotonic()
-        msg = takeover_of(self.state, self.cfg, self.stats.sent)
+        msg = takeover_of(self.state, self.cfg, self.stats.sent, self.teleop)
         changed = not same_intent(self.stats.last, msg)
         if changed or now >= self._next_send:
             self.publish(msg, changed)
@@ -202,7 +213,7 @@ class Client:
     def release(self) -> None:
         """The last word on exit: released, so the actor never holds a stale engage."""
         estop = self.stats.last.estop if self.stats.last is not None else False
-        msg = takeover_of(DeviceInput(connected=False, estop=estop), self.cfg, self.stats.sent)
+        msg = takeover_of(DeviceInput(connected=False, estop=estop), self.cfg, self.stats.sent, self.teleop)
         self.publish(msg, not same_intent(self.stats.last, msg))
 
     def close(self) -> None:
@@ -214,7 +225,8 @@ class Client:
 def run_client(cfg: TeleopConfig, session: zenoh.Session | None, device: InputDevice,
                stop_event: threading.Event, display: Any = None, sink: TakeoverSink | None = None) -> ClientStats:
     """Runs the client until `stop_event` is set: connects and closes `device`, declares the publisher
-    and the liveliness token `pvp4real/robot/<id>/alive/teleop` (both withdrawn on return).
+    and the liveliness token `pvp4real/robot/<id>/alive/teleop/<teleop>` (both withdrawn on return); the
+    teleop id is `cfg.teleop_id` or `<hostname>-<pid>-<4 hex>`, in every Takeover too.
 
     With `session=None` (dry run) nothing goes on the network and messages are printed. With
     `cfg.record` set, the Takeovers sent and the Status received go to that MCAP file."""
@@ -222,8 +234,8 @@ def run_client(cfg: TeleopConfig, session: zenoh.Session | None, device: InputDe
     recorder = Recorder(cfg.record) if cfg.record and not cfg.dry_run else None
     if sink is None:
         sink = PrintSink() if session is None or cfg.dry_run else ZenohSink(session, cfg.robot, recorder)
-    token = transport.declare_token(session, topics.robot_alive(cfg.robot, "teleop")) if session else None
     client = Client(cfg, session, device, sink, display, recorder)
+    token = transport.declare_token(session, topics.teleop_alive(cfg.robot, client.teleop)) if session else None
     try:
         client.open()
         while not stop_event.is_set():

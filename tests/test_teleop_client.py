@@ -84,12 +84,12 @@ def test_an_estop_is_sent_not_engaged(sessions, hub) -> None:
 
 
 def test_stopping_sends_released_and_withdraws_the_liveliness_token(sessions, hub) -> None:
-    listener, inbox, device, client = start(sessions, hub)
-    watch = transport.LivelinessWatch(listener, topics.robot_alive("*", "teleop"))
-    key = topics.robot_alive("r0", "teleop")
+    listener, inbox, device, client = start(sessions, hub, teleop_id="pad-1")
+    watch = transport.LivelinessWatch(listener, topics.teleop_alive("*", "*"))
+    key = topics.teleop_alive("r0", "pad-1")
     assert watch.wait(lambda alive: key in alive, WAIT_S)
     device.push(engaged=True, action=(0.2, 0.0))
-    inbox.wait_for(lambda m: m.engaged)
+    assert inbox.wait_for(lambda m: m.engaged).teleop == "pad-1"  # every Takeover names its teleop
     client.stop()
     assert device.closed.is_set()
     assert watch.wait(lambda alive: key not in alive, WAIT_S)
@@ -151,16 +151,19 @@ def test_the_teleop_command_drives_over_the_network_and_releases_on_sigterm(sess
     writer = os.open(fifo, os.O_RDWR)  # the pad exists before the teleop opens it
     listener = sessions(listen=[hub])
     inbox = TakeoverInbox(listener)
-    watch = transport.LivelinessWatch(listener, topics.robot_alive("r0", "teleop"))
+    watch = transport.LivelinessWatch(listener, topics.teleop_alive("r0", "*"))
     proc = subprocess.Popen([sys.executable, "-m", "pvp4real.common.cli", "teleop", "--robot", "r0",
                              "--device", "joystick", "--joystick.path", fifo, "--connect", hub],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        assert watch.wait(lambda alive: topics.robot_alive("r0", "teleop") in alive, 60)
+        assert watch.wait(lambda alive: len(alive) == 1, 60)
         os.write(writer, js_event(JS_EVENT_AXIS, 1, -32767) + js_event(JS_EVENT_BUTTON, 5, 1))
         msg = inbox.wait_for(lambda m: m.engaged, 30)
         np.testing.assert_allclose(msg.a_h, [1.0, 0.0], atol=1e-3)
         assert msg.device == "joystick"
+        # the default identity: <hostname>-<pid>-<4 hex>, the last chunk of its own liveliness token
+        assert msg.teleop.split("-")[-2] == str(proc.pid) and len(msg.teleop.split("-")[-1]) == 4
+        assert watch.alive() == {topics.teleop_alive("r0", msg.teleop)}
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(30) == 0
         assert watch.wait(lambda alive: not alive, WAIT_S)
@@ -221,7 +224,7 @@ def test_a_device_that_cannot_start_leaves_no_token_and_the_command_says_why(ses
     cfg = TeleopConfig(robot="r0", device="joystick")
     cfg.joystick.path = str(tmp_path / "no-such-js")
     listener = sessions(listen=[hub])
-    watch = transport.LivelinessWatch(listener, topics.robot_alive("r0", "teleop"))
+    watch = transport.LivelinessWatch(listener, topics.teleop_alive("r0", "*"))
     import threading
 
     with pytest.raises(DeviceUnavailableError, match="no-such-js"):

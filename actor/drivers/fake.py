@@ -1,7 +1,11 @@
 """The `fake` driver: the fake robot of `common.sim` behind the same interface as a real robot.
 
-`read()` advances the simulated world by one control period under the velocity commanded last (a real
-robot keeps its last command too), so a takeover applied between ticks is what the world executes.
+`read()` advances the simulated world by one control period under the velocity in the motor register
+(`actor/motor.py`, shared memory written by the guard process: the driver's command side), so a takeover
+applied between ticks is what the world executes. Like a real base it has a command timeout: a command
+older than `[fake] command_timeout_s` (0.5 s) is not obeyed, the base stops by itself (a frozen actor
+or guard cannot leave it moving). `commands` is the register's log: the instant (monotonic) each command
+reached it; `applied` logs what each simulation step obeyed.
 Each tick it publishes `SimState` (privileged state, the policy's a_n and the expert's action) for the
 simulated human. The world steps once per tick whatever the wall clock: `ActorConfig.speedup` only
 shortens the loop's period, which is how the fake robot runs faster than real time.
@@ -16,7 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from pvp4real.actor.commanders import CommandSpec
 from pvp4real.actor.driver import DriverUnavailableError, Frame, RobotDriver, VelocityLimits, register_driver
+from pvp4real.actor.motor import MotorRegister
 from pvp4real.common import topics, transport
 from pvp4real.common.config import ActorConfig
 from pvp4real.common.protocol import SimState, encode
@@ -41,11 +47,12 @@ class FakeDriver(RobotDriver):
         self.sim: Any = None
         self.limits = VelocityLimits(1.0, 1.0)
         self._lock = threading.Lock()
-        self._action = np.zeros(2, np.float32)
         self._fresh = True  # the next read() returns the episode's first frame without stepping
         self._publisher: Any = None
         self._seq = 0
-        self.commands: deque[tuple[float, float, float]] = deque(maxlen=COMMAND_LOG)  # (monotonic, lin, ang)
+        self.register: MotorRegister | None = None
+        self.timeouts = 0  # simulation steps the base stopped by its own command timeout
+        self.applied: deque[tuple[float, float, float]] = deque(maxlen=COMMAND_LOG)  # (monotonic, lin, ang) obeyed
 
     def connect(self) -> None:
         try:
@@ -54,6 +61,7 @@ class FakeDriver(RobotDriver):
             raise DriverUnavailableError(f"fake driver: the simulator cannot be imported ({exc})") from None
         self.sim = make_sim(self.cfg.task, embodiment=self.cfg.embodiment, seed=self.cfg.seed)
         self.limits = VelocityLimits(self.sim.profile.v_max, self.sim.profile.w_max)
+        self.register = MotorRegister.create()
         if self.session is not None:
             key = topics.sim_state(self.cfg.robot)
             self._publisher = transport.declare_publisher(self.session, key, transport.SIM_STATE)
@@ -61,18 +69,36 @@ class FakeDriver(RobotDriver):
     def velocity(self, action: np.ndarray) -> tuple[float, float]:
         return self.sim.profile.command(action)
 
+    def command_spec(self) -> CommandSpec:
+        profile = self.sim.profile
+        return CommandSpec("fake", profile.v_max, profile.v_reverse, profile.w_max, register=self.register.path)
+
     def send_velocity(self, linear_mps: float, angular_rps: float) -> None:
-        action = self.sim.profile.normalise(linear_mps, angular_rps).astype(np.float32)
-        with self._lock:
-            self._action = action
-            self.commands.append((time.monotonic(), float(linear_mps), float(angular_rps)))
+        if self.register is not None:
+            with self._lock:
+                self.register.write(float(linear_mps), float(angular_rps))
+
+    @property
+    def commands(self) -> list[tuple[float, float, float]]:
+        """Every command (monotonic instant it reached the register, linear, angular), oldest first."""
+        return self.register.log() if self.register is not None else []
+
+    def obeyed(self) -> tuple[float, float]:
+        """The velocity the base executes now: the register's, or zero once it is older than the timeout."""
+        stamp, linear, angular = self.register.read()
+        now = time.monotonic()
+        timeout = self.cfg.fake.command_timeout_s
+        if stamp == -float("inf") or (timeout > 0 and now - stamp > timeout):
+            self.timeouts += int(stamp != -float("inf"))
+            linear, angular = 0.0, 0.0
+        self.applied.append((now, linear, angular))
+        return linear, angular
 
     def read(self) -> Frame:
-        with self._lock:
-            action = self._action.copy()
         if self._fresh:
             self._fresh = False
             return dict(self.sim.frame)
+        action = self.sim.profile.normalise(*self.obeyed()).astype(np.float32)
         return dict(self.sim.step(action))
 
     def episode_outcome(self) -> str | None:
@@ -107,3 +133,6 @@ class FakeDriver(RobotDriver):
         if self._publisher is not None:
             self._publisher.undeclare()
             self._publisher = None
+        if self.register is not None:
+            self.register.close()
+            self.register = None

@@ -15,6 +15,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pvp4real.actor.commanders import CommandSpec
 from pvp4real.actor.driver import DriverUnavailableError, Frame, RobotDriver, VelocityLimits, register_driver
 from pvp4real.actor.drivers.cameras import Camera, FrameMaker, FrameWorker, make_camera
 from pvp4real.common.config import ActorConfig, CameraConfig
@@ -96,6 +97,11 @@ class Go2Driver(RobotDriver):
         if self._worker is None:
             return FrameMaker(self.cfg.task).blank()
         return self._worker.latest()
+
+    def command_spec(self) -> CommandSpec:
+        """The guard drives the sport client of its own (this one stops, stands down and damps at close)."""
+        return CommandSpec("go2", self.limits.linear_mps, self.limits.linear_mps, self.limits.angular_rps,
+                           go2=self.cfg.go2)
 
     def send_velocity(self, linear_mps: float, angular_rps: float) -> None:
         if self._sport is None:

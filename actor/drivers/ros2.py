@@ -13,7 +13,6 @@ A topic written with a leading `/` is absolute (the namespace is not prepended),
 
 from __future__ import annotations
 
-import struct
 import threading
 import time
 import uuid
@@ -24,41 +23,12 @@ import cv2
 import numpy as np
 import zenoh
 
+from pvp4real.actor.commanders import CommandSpec, rmw_attachment, topic_key
 from pvp4real.actor.driver import DriverUnavailableError, Frame, RobotDriver, VelocityLimits, register_driver
 from pvp4real.actor.drivers import cdr
 from pvp4real.actor.drivers.cameras import FrameMaker, FrameWorker
 from pvp4real.common.config import ActorConfig, NetConfig, Ros2Config
 from pvp4real.common.transport import open_session
-
-DDS_TYPES = {
-    "Twist": "geometry_msgs::msg::dds_::Twist_",
-    "Image": "sensor_msgs::msg::dds_::Image_",
-    "CompressedImage": "sensor_msgs::msg::dds_::CompressedImage_",
-}
-GID_SIZE = 16
-
-
-def ros_name(namespace: str, topic: str) -> str:
-    """The fully qualified ROS name without its leading slash: `robot1` + `cmd_vel` → `robot1/cmd_vel`."""
-    if topic.startswith("/"):
-        return topic.strip("/")
-    return "/".join(part for part in (namespace.strip("/"), topic.strip("/")) if part)
-
-
-def topic_key(cfg: Ros2Config, topic: str, type_name: str, type_hash: str) -> str:
-    """The Zenoh key expression of a ROS 2 topic for the configured flavour."""
-    name = ros_name(cfg.namespace, topic)
-    if cfg.flavor == "bridge":
-        return name
-    return f"{cfg.domain_id}/{name}/{DDS_TYPES[type_name]}/{type_hash}"
-
-
-def rmw_attachment(sequence_number: int, source_timestamp_ns: int, gid: bytes) -> bytes:
-    """rmw_zenoh's per-sample attachment (33 bytes)."""
-    if len(gid) != GID_SIZE:
-        raise ValueError(f"gid must be {GID_SIZE} bytes, got {len(gid)}")
-    return struct.pack("<qqB", sequence_number, source_timestamp_ns, GID_SIZE) + gid
-
 
 # --- images: ROS messages → numpy --------------------------------------------------------------------------
 
@@ -222,6 +192,11 @@ class Ros2Driver(RobotDriver):
 
     def read(self) -> Frame:
         return self._worker.latest() if self._worker is not None else FrameMaker(self.cfg.task).blank()
+
+    def command_spec(self) -> CommandSpec:
+        """The guard drives cmd_vel with its own publisher (this one only stops the robot at close)."""
+        return CommandSpec("ros2", self.limits.linear_mps, self.limits.linear_mps, self.limits.angular_rps,
+                           ros2=self.ros)
 
     def send_velocity(self, linear_mps: float, angular_rps: float) -> None:
         if self._publisher is None:

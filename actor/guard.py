@@ -1,0 +1,349 @@
+"""The guard: a small process between the actor and the robot's command channel (design §4, safety invariants).
+
+It holds everything the robot's safety depends on, in a process that shares no interpreter lock with the
+actor's decoding, network building or inference: its own Zenoh session with the Takeover subscription and
+the teleops' liveliness watch (`topics.teleop_alive(robot, "*")`), the freshness deadline, the arbitration
+(`actor/arbiter.py`) and the driver's command side (`actor/commanders.py`). The actor's control loop sends
+the policy's proposal each tick over a pipe and asks what drove the robot in the period that ended; the
+guard commands zero if those proposals go stale. Imports are light (numpy-free: zenoh, msgpack, stdlib).
+
+Threads in the guard: the Zenoh callback (size check, decode, one slot per teleop: `Arbiter.offer`), the
+safety thread (wakes at once on any input and every `POLL_S`: liveliness, deadlines, decision, command)
+and the main thread (the actor's pipe). If the actor's pipe closes (the actor died) the guard stops the
+robot and exits; if the guard dies, the actor stops the robot and exits non-zero.
+
+Started with multiprocessing's *spawn* context: a forked child of a process holding a Zenoh session hangs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import itertools
+import logging
+import os
+import sys
+import threading
+import time
+import traceback
+from multiprocessing.connection import Connection
+from typing import Any
+
+from pvp4real.actor.arbiter import Arbiter, Period
+from pvp4real.actor.commanders import CommandSpec, make_commander
+from pvp4real.actor.takeovers import TAKEOVER_MAX_BYTES
+from pvp4real.common import topics
+from pvp4real.common.config import NetConfig
+
+log = logging.getLogger("pvp4real.guard")
+POLL_S = 0.005  # the safety thread's period when nothing arrives: a stale takeover is seen within this
+READY_TIMEOUT_S = 60.0
+REPLY_TIMEOUT_S = 2.0
+SWITCH_INTERVAL_S = 0.0005
+
+
+@dataclasses.dataclass(frozen=True)
+class GuardConfig:
+    """What the guard process is started with (picklable)."""
+
+    robot: str
+    net: NetConfig
+    spec: CommandSpec
+    deadline_s: float
+    proposal_timeout_s: float
+    unattended: bool = False
+    realtime_priority: int = 0
+
+
+def guard_net(cfg: Any, extra_connect: list[str] | None = None) -> NetConfig:
+    """The guard's own session: it must reach the same teleops as the actor. A client goes through the same
+    router; a peer connects to the actor's connect endpoints and to the actor's own listen endpoints (two
+    peers cannot listen on one port), and listens on the actor's listen host, port chosen by the OS."""
+    if cfg.mode == "client":
+        return NetConfig(mode="client", connect=list(cfg.connect), zenoh_config=cfg.zenoh_config,
+                         lease_ms=cfg.lease_ms, multicast_scouting=cfg.multicast_scouting)
+    own = [_local(e) for e in cfg.listen if not e.endswith(":0")]
+    connect = list(dict.fromkeys([*cfg.connect, *own, *(extra_connect or [])]))
+    host = _host(cfg.listen[0]) if cfg.listen else "127.0.0.1"
+    return NetConfig(mode="peer", connect=connect, listen=[f"tcp/{host}:0"], zenoh_config=cfg.zenoh_config,
+                     lease_ms=cfg.lease_ms, multicast_scouting=cfg.multicast_scouting)
+
+
+def _host(endpoint: str) -> str:
+    return endpoint.split("/", 1)[-1].rsplit(":", 1)[0]
+
+
+def _local(endpoint: str) -> str:
+    """A listen endpoint as a local process dials it (0.0.0.0 / [::] → loopback)."""
+    proto, rest = endpoint.split("/", 1)
+    host, port = rest.rsplit(":", 1)
+    return f"{proto}/{'127.0.0.1' if host in ('0.0.0.0', '[::]') else host}:{port}"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The guard process
+
+
+class Guard:
+    """The guard's state inside its process (also usable in-process with a given session, for tests)."""
+
+    def __init__(self, cfg: GuardConfig, session: Any, send: Any) -> None:
+        from pvp4real.common.transport import LivelinessWatch
+
+        self.cfg, self.session, self.send = cfg, session, send
+        self.commander = make_commander(cfg.spec, session)
+        self.arbiter = Arbiter(self.commander, cfg.deadline_s, cfg.proposal_timeout_s, robot=cfg.robot,
+                               unattended=cfg.unattended, on_mode=self._on_mode)
+        self.errors = 0
+        self._stop = threading.Event()
+        self._prefix = topics.teleop_alive(cfg.robot, "")
+        self.watch = LivelinessWatch(session, topics.teleop_alive(cfg.robot, "*"))
+        self.sub = session.declare_subscriber(topics.takeover(cfg.robot), self._on_sample)
+        self.thread = threading.Thread(target=self._safety_loop, name="guard-safety", daemon=True)
+
+    def _on_sample(self, sample: Any) -> None:  # Zenoh callback: bounded work only, never raises
+        try:
+            if len(sample.payload) > TAKEOVER_MAX_BYTES:
+                self.arbiter.stats.takeovers["oversized"] += 1
+                return
+            self.arbiter.offer(sample.payload.to_bytes())
+        except Exception:  # pragma: no cover - a bug here must not kill Zenoh's thread
+            self.errors += 1
+            log.error("takeover callback failed:\n%s", traceback.format_exc())
+
+    def _on_mode(self, mode: str, reason: str) -> None:
+        if mode == "stopped":
+            log.warning("robot stopped: %s", reason)
+        self.send(("mode", mode, reason, self.arbiter.owner))
+
+    def _teleops(self) -> set[str]:
+        return {key[len(self._prefix):] for key in self.watch.alive() if key.startswith(self._prefix)}
+
+    def _safety_loop(self) -> None:
+        _realtime(self.cfg.realtime_priority)
+        alive: set[str] | None = None
+        while not self._stop.is_set():
+            self.arbiter.wake.wait(POLL_S)
+            self.arbiter.wake.clear()
+            try:
+                now_alive = self._teleops()
+                if now_alive != alive:
+                    alive = now_alive
+                    self.arbiter.set_alive(alive)
+                    self.arbiter.wake.clear()
+                self.arbiter.update()
+            except Exception:  # logged and counted; the next iteration decides again (zero if in doubt)
+                self.errors += 1
+                log.error("guard safety loop error (%d):\n%s", self.errors, traceback.format_exc())
+                self._safe_stop()
+
+    def _safe_stop(self) -> None:
+        try:
+            self.commander.stop()
+        except Exception:
+            log.error("guard could not stop the robot:\n%s", traceback.format_exc())
+
+    def handle(self, request: tuple) -> Any:
+        """One request from the actor; returns the reply (None: no reply)."""
+        kind = request[0]
+        if kind == "propose":
+            self.arbiter.propose((request[1], request[2]))
+            return None
+        if kind == "end":
+            return ("reply", request[1], dataclasses.astuple(self.arbiter.end_period()), self.arbiter.snapshot())
+        if kind == "report":
+            return ("reply", request[1], self.report(), None)
+        raise ValueError(f"unknown guard request {kind!r}")
+
+    def report(self) -> dict[str, Any]:
+        s = self.arbiter.stats
+        return {"nan_actions": s.nan_actions, "stops": s.stops, "engages": s.engages,
+                "engage_latency_ms": list(s.engage_latency_ms), "takeovers": dict(s.takeovers),
+                "errors": self.errors, "pid": os.getpid()}
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(2.0)
+        self._safe_stop()
+        self.sub.undeclare()
+        self.watch.close()
+        try:
+            self.commander.close()
+        except Exception:
+            log.error("guard: closing the command side failed:\n%s", traceback.format_exc())
+
+
+def _realtime(priority: int) -> None:
+    if priority <= 0:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        log.warning("guard: no real-time priority (%s)", exc)
+
+
+def guard_main(cfg: GuardConfig, inbox: Connection, outbox: Connection) -> None:
+    """The guard process: serves the actor's pipe until it closes or says close, then stops the robot."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s guard %(levelname)s %(message)s")
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # the safety thread gets the lock back quickly from callbacks
+    from pvp4real.common.transport import open_session
+
+    lock = threading.Lock()
+
+    def send(message: tuple) -> None:
+        with lock, contextlib.suppress(OSError, ValueError):  # the actor gone: the pipe loop below ends too
+            outbox.send(message)
+
+    with open_session(cfg.net) as session:
+        guard = Guard(cfg, session, send)
+        guard.start()
+        send(("ready", os.getpid()))
+        try:
+            _serve(guard, inbox, send)
+        finally:
+            guard.close()
+            log.info("guard: robot stopped, exiting")
+
+
+def _serve(guard: Guard, inbox: Connection, send: Any) -> None:
+    while True:
+        try:
+            request = inbox.recv()
+        except (EOFError, OSError):
+            log.warning("guard: the actor's pipe closed (actor gone): stopping the robot")
+            return
+        if request[0] == "close":
+            send(("reply", request[1], guard.report(), None))
+            return
+        try:
+            reply = guard.handle(request)
+        except Exception:
+            guard.errors += 1
+            log.error("guard: bad request %r:\n%s", request[:1], traceback.format_exc())
+            continue
+        if reply is not None:
+            send(reply)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The actor's side
+
+
+class GuardLostError(RuntimeError):
+    """The guard process died or stopped answering: the robot is stopped and the actor exits non-zero."""
+
+
+class GuardClient:
+    """Starts the guard (spawn) and talks to it: `propose(a_n)`, `end_period()`, `report()`, `close()`."""
+
+    def __init__(self, cfg: GuardConfig, on_mode: Any = None) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        inbox_r, self._to_guard = ctx.Pipe(duplex=False)
+        self._from_guard, outbox_w = ctx.Pipe(duplex=False)
+        self.cfg, self.on_mode = cfg, on_mode
+        self.process = ctx.Process(target=guard_main, args=(cfg, inbox_r, outbox_w), name="pvp4real-guard",
+                                   daemon=True)
+        self.process.start()
+        inbox_r.close()
+        outbox_w.close()
+        self.pid = self.process.pid
+        self.lost = threading.Event()
+        self.snapshot: dict[str, Any] = {"mode": "stopped", "reason": "starting", "owner": "", "warning": ""}
+        self._ready = threading.Event()
+        self._ids = itertools.count(1)
+        self._replies: dict[int, Any] = {}
+        self._reply_event = threading.Condition()
+        self._send_lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read, name="guard-reader", daemon=True)
+        self._reader.start()
+
+    def wait_ready(self, timeout: float = READY_TIMEOUT_S) -> bool:
+        deadline = time.monotonic() + timeout
+        while not self._ready.wait(0.1):
+            if self.lost.is_set() or not self.process.is_alive() or time.monotonic() > deadline:
+                return False
+        return True
+
+    def _read(self) -> None:
+        while True:
+            try:
+                message = self._from_guard.recv()
+            except (EOFError, OSError):
+                self.lost.set()
+                with self._reply_event:
+                    self._reply_event.notify_all()
+                return
+            self._dispatch(message)
+
+    def _dispatch(self, message: tuple) -> None:
+        kind = message[0]
+        if kind == "ready":
+            self._ready.set()
+        elif kind == "mode":
+            self.snapshot = {**self.snapshot, "mode": message[1], "reason": message[2], "owner": message[3]}
+            if self.on_mode is not None:
+                try:
+                    self.on_mode(message[1], message[2])
+                except Exception:
+                    log.error("status on mode change failed:\n%s", traceback.format_exc())
+        elif kind == "reply":
+            with self._reply_event:
+                self._replies[message[1]] = message[2:]
+                self._reply_event.notify_all()
+
+    def _request(self, kind: str, timeout: float = REPLY_TIMEOUT_S) -> tuple:
+        rid = next(self._ids)
+        self._put((kind, rid))
+        with self._reply_event:
+            if not self._reply_event.wait_for(lambda: rid in self._replies or self.lost.is_set(), timeout):
+                raise GuardLostError(f"the guard (pid {self.pid}) did not answer within {timeout:.1f} s")
+            if rid not in self._replies:
+                raise GuardLostError(f"the guard (pid {self.pid}) is gone (exit code {self.process.exitcode})")
+            return self._replies.pop(rid)
+
+    def _put(self, message: tuple) -> None:
+        try:
+            with self._send_lock:
+                self._to_guard.send(message)
+        except (OSError, ValueError) as exc:
+            self.lost.set()
+            raise GuardLostError(f"the guard (pid {self.pid}) is gone: {exc}") from None
+
+    def propose(self, a_n: Any) -> None:
+        self._put(("propose", float(a_n[0]), float(a_n[1])))
+
+    def end_period(self) -> Period:
+        fields, snapshot = self._request("end")
+        self.snapshot = snapshot
+        return Period(*fields)
+
+    def report(self) -> dict[str, Any]:
+        return self._request("report")[0]
+
+    @property
+    def mode(self) -> str:
+        return self.snapshot["mode"]
+
+    @property
+    def reason(self) -> str:
+        return self.snapshot["reason"]
+
+    def close(self, timeout: float = 10.0) -> dict[str, Any]:
+        """Asks the guard to stop the robot and exit; returns its last report ({} if it was gone)."""
+        report: dict[str, Any] = {}
+        if not self.lost.is_set():
+            try:
+                report = self._request("close", timeout)[0]
+            except GuardLostError as exc:
+                log.warning("%s", exc)
+        self.process.join(timeout)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join(timeout)
+        self._to_guard.close()
+        return report
