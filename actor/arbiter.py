@@ -74,13 +74,14 @@ class Slot:
     arrival: float = -math.inf
     sent_at: float = -math.inf  # estimated send time on our clock (arrival minus estimated age)
     engaged_since: float = math.inf
+    order: int = 0  # which accepted message (all teleops counted) is its newest: "after a latch" is order-based
 
 
 @dataclass
 class Latch:
     reason: str
     teleop: str
-    since: float
+    after: int  # only messages accepted after this order number clear it
 
 
 @dataclass
@@ -116,6 +117,7 @@ class Arbiter:
         self._commanded_at = -math.inf
         self._commanded: tuple[str, tuple[float, float]] | None = None
         self._ignored: tuple[str, float] = ("", -math.inf)
+        self._accepted = 0
 
     # ------------------------------------------------------------------ inputs (any thread)
     def offer(self, data: bytes, now: float | None = None) -> str:
@@ -151,7 +153,8 @@ class Arbiter:
             slot.engaged_since = now
         elif not msg.engaged:
             slot.engaged_since = math.inf
-        slot.msg, slot.arrival, slot.sent_at = msg, now, now - age
+        self._accepted += 1
+        slot.msg, slot.arrival, slot.sent_at, slot.order = msg, now, now - age, self._accepted
         return "accepted"
 
     def _new_slot(self, teleop: str) -> Slot | None:
@@ -216,7 +219,7 @@ class Arbiter:
         for slot in self._slots.values():
             if slot.msg is not None and slot.msg.estop and not (self._latch and self._latch.teleop == slot.teleop
                                                                 and self._latch.reason.startswith("e-stop")):
-                self._latch = Latch(f"e-stop by teleop {slot.teleop}", slot.teleop, slot.arrival)
+                self._latch = Latch(f"e-stop by teleop {slot.teleop}", slot.teleop, slot.order)
                 self._owner = ""
                 return
 
@@ -226,9 +229,10 @@ class Arbiter:
         slot = self._slots[self._owner]
         if self._owner not in self._alive:
             self._latch = Latch(f"teleop {self._owner} gone while engaged (liveliness token vanished)", self._owner,
-                                now)
+                                self._accepted)
         elif not self._fresh(slot, now):
-            self._latch = Latch(f"takeover stale (> {self.deadline_s:.2f} s) from {self._owner}", self._owner, now)
+            self._latch = Latch(f"takeover stale (> {self.deadline_s:.2f} s) from {self._owner}", self._owner,
+                                self._accepted)
         elif not slot.msg.engaged:
             self._owner = ""  # released: the policy drives again (if a person still watches)
             return
@@ -241,10 +245,10 @@ class Arbiter:
         if latch is None:
             return
         slot = self._slots.get(latch.teleop)
-        if slot is not None and slot.arrival > latch.since and self._fresh(slot, now) and not slot.msg.estop:
+        if slot is not None and slot.order > latch.after and self._fresh(slot, now) and not slot.msg.estop:
             self._latch = None  # the teleop it names is back and says it is not e-stopped
         elif latch.teleop not in self._alive:
-            takers = [s for s in self._engaged(now) if s.arrival > latch.since]
+            takers = [s for s in self._engaged(now) if s.order > latch.after]
             if takers:
                 self._latch = None  # that teleop is gone: a person engaging elsewhere takes control
                 self._owner = min(takers, key=lambda s: s.engaged_since).teleop

@@ -142,7 +142,8 @@ class Actor:
         """Ticks until `stop`; raises GuardLostError (the robot stopped) if the guard dies or stops answering."""
         _realtime(self.cfg.realtime_priority, "control loop")
         if not self.guard.wait_ready():
-            raise GuardLostError(f"the guard (pid {self.guard.pid}) did not start (exit code {self.guard.process.exitcode})")
+            code = self.guard.process.exitcode
+            raise GuardLostError(f"the guard (pid {self.guard.pid}) did not start (exit code {code})")
         log.info("guard pid %d holds the takeover path and the driver's command side", self.guard.pid)
         self._start_threads()
         self._wait_for_learner(stop)
@@ -234,7 +235,8 @@ class Actor:
         intervened = period.mode == "human" and period.a_h is not None
         a_h = np.asarray(period.a_h, np.float32) if intervened else None
         step = self._step(draft, a_h=a_h, intervened=intervened,
-                          takeover_start=intervened and not self._prev_intervened, teleop=period.teleop if intervened else "",
+                          takeover_start=intervened and not self._prev_intervened,
+                          teleop=period.teleop if intervened else "",
                           takeover_seq=period.takeover_seq if intervened else -1)
         self._prev_intervened = intervened
         self.stats.intervened.append(intervened)

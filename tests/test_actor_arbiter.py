@@ -1,31 +1,33 @@
-"""Arbitration and safety: immediate engage, freshness deadline, liveliness loss, NaN guard, e-stop."""
+"""Arbitration and safety (the guard's core): immediate engage, freshness by arrival and by the sender's clock,
+one person in control, no motion without a person, liveliness loss, NaN guard, e-stop, stale proposals."""
 
 from __future__ import annotations
 
+import math
+
+import msgpack
 import numpy as np
+import pytest
 
 from pvp4real.actor.arbiter import Arbiter
-from pvp4real.actor.driver import Frame, RobotDriver, VelocityLimits
-from pvp4real.common.protocol import Takeover
+from pvp4real.actor.takeovers import SenderClock, TakeoverError, decode_takeover
+from pvp4real.common.protocol import Takeover, encode
 
 
-class RecordingRobot(RobotDriver):
-    """A robot whose only hardware is a list of the velocities it was sent."""
-
-    name = "recording"
+class RecordingRobot:
+    """A command side whose only hardware is a list of the velocities it was sent."""
 
     def __init__(self) -> None:
-        self.limits = VelocityLimits(2.0, 1.0)
         self.sent: list[tuple[float, float]] = []
 
-    def connect(self) -> None:
-        pass
+    def velocity(self, action: tuple[float, float]) -> tuple[float, float]:
+        return float(np.clip(action[0], -1, 1)) * 2.0, float(np.clip(action[1], -1, 1)) * 1.0
 
-    def read(self) -> Frame:
-        return {"box": np.zeros(5, np.float32)}
+    def send_velocity(self, linear: float, angular: float) -> None:
+        self.sent.append((linear, angular))
 
-    def send_velocity(self, linear_mps: float, angular_rps: float) -> None:
-        self.sent.append((linear_mps, angular_rps))
+    def stop(self) -> None:
+        self.send_velocity(0.0, 0.0)
 
 
 class Clock:
@@ -36,81 +38,232 @@ class Clock:
         return self.now
 
 
-def takeover(engaged: bool, a_h: tuple[float, float] = (0.5, -0.5), estop: bool = False) -> Takeover:
-    return Takeover(engaged=engaged, a_h=np.array(a_h if engaged else (0, 0), np.float32), estop=estop)
+class Teleop:
+    """One teleop's Takeovers, stamped with its own clock (here: ours minus an offset)."""
+
+    def __init__(self, clock: Clock, name: str = "pad-a", offset: float = 5.0) -> None:
+        self.clock, self.name, self.offset, self.seq = clock, name, offset, 0
+
+    def msg(self, engaged: bool, a_h: tuple[float, float] = (0.5, -0.5), estop: bool = False,
+            composed_ago: float = 0.0) -> bytes:
+        self.seq += 1
+        return encode(Takeover(robot="r0", t=self.clock.now - self.offset - composed_ago, seq=self.seq,
+                               engaged=engaged, a_h=np.array(a_h if engaged else (0, 0), np.float32), estop=estop,
+                               device="pad", teleop=self.name))
 
 
-def make() -> tuple[Arbiter, RecordingRobot, Clock, list[tuple[str, str]]]:
+def make(unattended: bool = False) -> tuple[Arbiter, RecordingRobot, Clock, list[tuple[str, str]]]:
     robot, clock, modes = RecordingRobot(), Clock(), []
-    arbiter = Arbiter(robot, deadline_s=0.3, clock=clock, on_mode=lambda m, r: modes.append((m, r)))
+    arbiter = Arbiter(robot, deadline_s=0.3, proposal_timeout_s=0.3, robot="r0", unattended=unattended, clock=clock,
+                      on_mode=lambda m, r: modes.append((m, r)))
     return arbiter, robot, clock, modes
 
 
-def test_policy_action_is_clamped_and_mapped_to_velocity() -> None:
-    arbiter, robot, _, _ = make()
-    arbiter.tick(np.array([0.5, 3.0], np.float32))
+def attended(teleops: tuple[str, ...] = ("pad-a",)) -> tuple[Arbiter, RecordingRobot, Clock, list, Teleop]:
+    arbiter, robot, clock, modes = make()
+    arbiter.set_alive(set(teleops))
+    pad = Teleop(clock, teleops[0])
+    assert arbiter.offer(pad.msg(False)) == "accepted"
+    arbiter.propose((0.1, 0.0))
+    arbiter.update()
+    return arbiter, robot, clock, modes, pad
+
+
+def test_policy_action_is_clamped_and_mapped_to_velocity_when_unattended() -> None:
+    arbiter, robot, _, _ = make(unattended=True)
+    arbiter.propose((0.5, 3.0))
+    arbiter.update()
     assert robot.sent[-1] == (1.0, 1.0) and arbiter.mode == "agent"
 
 
-def test_engage_is_applied_at_once_not_at_the_next_tick() -> None:
-    arbiter, robot, _, modes = make()
-    arbiter.tick(np.array([0.1, 0.0], np.float32))
-    arbiter.on_takeover(takeover(True, (0.5, -0.5)))
+def test_no_teleop_no_motion_and_status_says_why() -> None:
+    arbiter, robot, clock, _ = make()
+    arbiter.propose((0.5, 0.0))
+    arbiter.update()
+    assert arbiter.mode == "stopped" and robot.sent[-1] == (0.0, 0.0) and "no teleop alive" in arbiter.reason
+    arbiter.set_alive({"pad-a"})
+    arbiter.update()
+    assert arbiter.mode == "stopped" and "deadman channel silent" in arbiter.reason  # alive but no Takeover yet
+    arbiter.offer(Teleop(clock).msg(False))  # released messages count: someone watches
+    arbiter.update()
+    assert arbiter.mode == "agent" and robot.sent[-1] == (1.0, 0.0)
+    clock.now += 0.31  # the stream goes silent: no one is known to watch any more
+    arbiter.update()
+    assert arbiter.mode == "stopped" and robot.sent[-1] == (0.0, 0.0)
+
+
+def test_engage_is_applied_at_once_and_release_hands_back_to_the_policy() -> None:
+    arbiter, robot, _, modes, pad = attended()
+    arbiter.offer(pad.msg(True, (0.5, -0.5)))
+    arbiter.update()
     assert robot.sent[-1] == (1.0, -0.5) and arbiter.mode == "human" and modes[-1][0] == "human"
     period = arbiter.end_period()
-    assert period.mode == "human" and np.allclose(period.a_h, [0.5, -0.5])
-    arbiter.on_takeover(takeover(False))  # release: back to this tick's policy action at once
-    assert np.allclose(robot.sent[-1], (0.2, 0.0)) and arbiter.mode == "agent" and arbiter.end_period().a_h is None
+    assert period.mode == "human" and period.a_h == (0.5, -0.5) and period.teleop == "pad-a"
+    assert period.takeover_seq == pad.seq and arbiter.owner == "pad-a"
+    arbiter.offer(pad.msg(False))
+    arbiter.update()
+    assert robot.sent[-1] == (0.2, 0.0) and arbiter.mode == "agent" and arbiter.end_period().a_h is None
+    assert arbiter.stats.engages == 1
 
 
-def test_stale_takeover_stops_and_stays_stopped_until_a_fresh_one() -> None:
-    arbiter, robot, clock, modes = make()
-    arbiter.on_takeover(takeover(True))
+def test_stale_takeover_stops_and_stays_stopped_until_that_teleop_is_fresh_again() -> None:
+    arbiter, robot, clock, modes, pad = attended()
+    arbiter.offer(pad.msg(True))
+    arbiter.update()
     clock.now += 0.2
-    arbiter.check()
+    arbiter.update()
     assert arbiter.mode == "human"
-    clock.now += 0.2
-    arbiter.check()
+    clock.now += 0.11
+    arbiter.update()
     assert arbiter.mode == "stopped" and robot.sent[-1] == (0.0, 0.0) and "stale" in modes[-1][1]
     for _ in range(3):
-        arbiter.tick(np.array([0.9, 0.9], np.float32))
+        arbiter.propose((0.9, 0.9))
+        arbiter.update()
         assert robot.sent[-1] == (0.0, 0.0) and arbiter.end_period().mode == "stopped"
-    arbiter.on_takeover(takeover(False))
-    arbiter.tick(np.array([0.5, 0.0], np.float32))
+    arbiter.offer(pad.msg(False))
+    arbiter.propose((0.5, 0.0))
+    arbiter.update()
     assert arbiter.mode == "agent" and robot.sent[-1] == (1.0, 0.0)
 
 
-def test_a_tick_also_enforces_the_deadline() -> None:
-    arbiter, robot, clock, _ = make()
-    arbiter.on_takeover(takeover(True))
-    clock.now += 0.31
-    arbiter.tick(np.array([0.5, 0.0], np.float32))
-    assert arbiter.mode == "stopped" and robot.sent[-1] == (0.0, 0.0)
+def test_a_message_composed_long_before_it_arrived_is_not_applied() -> None:
+    """SIGSTOP right after composing, SIGCONT 0.5 s later: the engaged message arrives 'new' but is old."""
+    arbiter, robot, clock, _, pad = attended()
+    for _ in range(5):
+        clock.now += 0.05
+        arbiter.offer(pad.msg(False))
+    clock.now += 0.5
+    assert arbiter.offer(pad.msg(True, (1.0, 1.0), composed_ago=0.5)) == "stale"
+    arbiter.update()
+    assert arbiter.mode != "human" and (2.0, 1.0) not in robot.sent
+    assert arbiter.offer(pad.msg(True, (1.0, 1.0))) == "accepted"  # composed now: applied
+    arbiter.update()
+    assert arbiter.mode == "human"
 
 
-def test_teleop_liveliness_loss_stops_an_engaged_robot_only() -> None:
-    arbiter, robot, _, _ = make()
-    arbiter.tick(np.array([0.5, 0.0], np.float32))
-    arbiter.on_teleop_gone()
-    assert arbiter.mode == "agent"
-    arbiter.on_takeover(takeover(True))
-    arbiter.on_teleop_gone()
-    assert arbiter.mode == "stopped" and robot.sent[-1] == (0.0, 0.0) and "teleop" in arbiter.reason
+def test_sender_clock_bound_frozen_sender_and_slow_route() -> None:
+    clock = SenderClock()
+    assert clock.age(10.0, 3.0) == 0.0  # the first message: judged by arrival only
+    assert clock.age(10.05, 3.05) == pytest.approx(0.0)
+    # composed, then frozen 1.95 s before it was sent: seen at most RISE_PER_S x gap (2 s) short of its true age
+    assert 1.95 - 0.01 * 2.0 - 1e-9 <= clock.age(12.05, 3.1) <= 1.95
+    # the route gets 0.1 s slower for good: the excess is forgotten at 10 ms a second, never faster
+    ages = [clock.age(13.0 + k, 13.0 + k - 7.1) for k in range(20)]
+    # (the reference rose 10 ms/s since its last minimum, at 10.05 s)
+    assert ages[0] == pytest.approx(0.1 - 0.01 * (13.0 - 10.05)) and ages[-1] < ages[0] and min(ages) >= 0
+
+
+def test_teleop_gone_while_engaged_stops_and_the_policy_does_not_take_over() -> None:
+    arbiter, robot, clock, _, pad = attended(("pad-a", "pad-b"))
+    other = Teleop(clock, "pad-b")
+    arbiter.offer(other.msg(False))
+    arbiter.offer(pad.msg(True))
+    arbiter.update()
+    assert arbiter.owner == "pad-a"
+    arbiter.set_alive({"pad-b"})
+    arbiter.update()
+    assert arbiter.mode == "stopped" and robot.sent[-1] == (0.0, 0.0) and "gone" in arbiter.reason
+    for _ in range(5):  # the bystander's released stream does not hand the robot to the policy
+        clock.now += 0.05
+        arbiter.offer(other.msg(False))
+        arbiter.propose((0.5, 0.0))
+        arbiter.update()
+        assert arbiter.mode == "stopped"
+    arbiter.offer(other.msg(True, (0.2, 0.0)))  # a person engages: they take control
+    arbiter.update()
+    assert arbiter.mode == "human" and arbiter.owner == "pad-b" and robot.sent[-1] == pytest.approx((0.4, 0.0))
+
+
+def test_the_first_teleop_to_engage_owns_the_robot_others_are_ignored_and_told() -> None:
+    arbiter, robot, clock, _, pad = attended(("pad-a", "pad-b"))
+    other = Teleop(clock, "pad-b", offset=-3.0)
+    arbiter.offer(pad.msg(True, (0.5, 0.0)))
+    arbiter.update()
+    for _ in range(10):
+        clock.now += 0.01
+        arbiter.offer(other.msg(True, (-1.0, 1.0)))
+        arbiter.offer(pad.msg(True, (0.5, 0.0)))
+        arbiter.update()
+        assert arbiter.owner == "pad-a" and robot.sent[-1] == (1.0, 0.0)
+    snap = arbiter.snapshot()
+    assert snap["owner"] == "pad-a" and "pad-b ignored" in snap["warning"]
+    arbiter.offer(pad.msg(False))  # the owner releases: the other, still engaged, takes over
+    arbiter.update()
+    assert arbiter.owner == "pad-b" and robot.sent[-1] == (-2.0, 1.0)
+
+
+def test_garbage_and_floods_cannot_displace_the_owner_or_cause_a_stale_stop() -> None:
+    arbiter, robot, clock, _, pad = attended()
+    flood = Teleop(clock, "intruder")
+    rng = np.random.default_rng(0)
+    arbiter.offer(pad.msg(True, (0.5, 0.0)))
+    for step in range(60):  # 3 s: the owner re-sends at 20 Hz, 500 foreign payloads between each
+        clock.now += 0.05
+        for _ in range(250):
+            arbiter.offer(rng.bytes(int(rng.integers(1, 900))))
+            arbiter.offer(flood.msg(bool(step % 2), (-1.0, -1.0)))
+        arbiter.offer(pad.msg(True, (0.5, 0.0)))
+        arbiter.update()
+        assert arbiter.mode == "human" and robot.sent[-1] == (1.0, 0.0)
+    counts = arbiter.stats.takeovers
+    assert counts["malformed"] == 60 * 250 and counts["rate_limited"] > 0
+
+
+def test_container_bombs_and_wrong_shapes_are_rejected_before_allocation() -> None:
+    bomb = msgpack.packb({"k": "Takeover", "v": 1, "a_h": [[]] * 200})
+    with pytest.raises(TakeoverError):
+        decode_takeover(bomb)
+    with pytest.raises(TakeoverError):
+        decode_takeover(b"\xdd\xff\xff\xff\xff")  # an array header claiming 4 billion items
+    good = Teleop(Clock()).msg(True, (0.25, -1.0))
+    assert decode_takeover(good).a_h == (0.25, -1.0) and decode_takeover(good).teleop == "pad-a"
+    with pytest.raises(TakeoverError):
+        decode_takeover(good + b"\0" * 1024)
 
 
 def test_nan_policy_output_gives_zero_velocity_for_that_tick_and_is_counted() -> None:
-    arbiter, robot, _, _ = make()
-    arbiter.tick(np.array([np.nan, 0.2], np.float32))
+    arbiter, robot, _, _, _ = attended()
+    arbiter.propose((math.nan, 0.2))
+    arbiter.update()
     assert robot.sent[-1] == (0.0, 0.0) and arbiter.mode == "stopped" and arbiter.stats.nan_actions == 1
-    arbiter.tick(np.array([0.5, 0.0], np.float32))
+    arbiter.propose((0.5, 0.0))
+    arbiter.update()
     assert robot.sent[-1] == (1.0, 0.0) and arbiter.mode == "agent"
 
 
-def test_estop_latches_until_a_takeover_without_it() -> None:
-    arbiter, robot, _, _ = make()
-    arbiter.on_takeover(takeover(False, estop=True))
-    arbiter.tick(np.array([0.5, 0.0], np.float32))
-    assert arbiter.mode == "stopped" and robot.sent[-1] == (0.0, 0.0)
-    arbiter.on_takeover(takeover(False))
-    arbiter.tick(np.array([0.5, 0.0], np.float32))
+def test_stale_proposals_give_zero_never_the_old_command() -> None:
+    arbiter, robot, clock, _, pad = attended()
+    arbiter.propose((0.5, 0.0))
+    arbiter.update()
+    clock.now += 0.2
+    arbiter.offer(pad.msg(False))
+    arbiter.update()
+    assert robot.sent[-1] == (1.0, 0.0)
+    clock.now += 0.11  # no proposal for 0.31 s: the actor is stalled
+    arbiter.offer(pad.msg(False))
+    arbiter.update()
+    assert robot.sent[-1] == (0.0, 0.0) and "stale" in arbiter.reason
+
+
+def test_estop_from_any_teleop_latches_until_that_teleop_clears_it() -> None:
+    arbiter, robot, clock, _, pad = attended(("pad-a", "pad-b"))
+    other = Teleop(clock, "pad-b")
+    arbiter.offer(other.msg(False, estop=True))
+    arbiter.update()
+    assert arbiter.mode == "stopped" and robot.sent[-1] == (0.0, 0.0) and "e-stop" in arbiter.reason
+    arbiter.offer(pad.msg(False))
+    arbiter.update()
+    assert arbiter.mode == "stopped"  # only the one who pressed it clears it
+    arbiter.offer(other.msg(False))
+    arbiter.update()
     assert arbiter.mode == "agent"
+
+
+def test_a_takeover_for_another_robot_or_replayed_is_dropped() -> None:
+    arbiter, _, clock, _, pad = attended()
+    replay = pad.msg(True)
+    assert arbiter.offer(replay) == "accepted"
+    assert arbiter.offer(replay) == "old"
+    foreign = encode(Takeover(robot="r9", t=clock.now, seq=99, engaged=True, a_h=np.zeros(2, np.float32),
+                              teleop="pad-a"))
+    assert arbiter.offer(foreign) == "foreign"
