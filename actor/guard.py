@@ -96,7 +96,7 @@ class Guard:
                                unattended=cfg.unattended, on_mode=self._on_mode)
         self.errors = 0
         self._stop = threading.Event()
-        self._prefix = topics.teleop_alive(cfg.robot, "")
+        self._prefix = topics.teleop_alive(cfg.robot, "*")[:-1]
         self.watch = LivelinessWatch(session, topics.teleop_alive(cfg.robot, "*"))
         self.sub = session.declare_subscriber(topics.takeover(cfg.robot), self._on_sample)
         self.thread = threading.Thread(target=self._safety_loop, name="guard-safety", daemon=True)

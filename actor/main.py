@@ -61,9 +61,10 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
             code = 3
         finally:
             actor.close()
+            report = actor.report() if cfg.stats_file else None  # before the driver closes its command log
             driver.close()
-            if cfg.stats_file:
-                write_json_atomic(cfg.stats_file, actor.report())
+            if report is not None:
+                write_json_atomic(cfg.stats_file, report)
     return code
 
 

@@ -37,7 +37,9 @@ def test_weights_rise_transitions_arrive_in_order_takeovers_engage_and_release(h
     teleop_stop = threading.Event()
     teleop = in_thread(run_client, tcfg, teleop_session, make_device(tcfg, teleop_session), teleop_stop)
 
-    acfg = ActorConfig(task=TASK, speedup=10, max_steps=TICKS, wait_learner_s=30, spool_dir=str(tmp_path / "spool"))
+    # connect: the guard's own session joins there (the actor's session below is opened by the test)
+    acfg = ActorConfig(task=TASK, speedup=10, max_steps=TICKS, wait_learner_s=30, spool_dir=str(tmp_path / "spool"),
+                       connect=[hub])
     actor_session = sessions(connect=[hub])
     driver = make_driver(acfg, actor_session)
     driver.connect()
@@ -70,5 +72,9 @@ def test_weights_rise_transitions_arrive_in_order_takeovers_engage_and_release(h
     flags = [s.intervened for s in steps if not s.done]
     starts = [s.takeover_start for s in steps]
     released_after_engage = any(a and not b for a, b in itertools.pairwise(flags))
-    assert actor.arbiter.stats.engages >= 1 and any(starts) and released_after_engage
+    assert actor.report()["engages"] >= 1 and any(starts) and released_after_engage
     assert all(s.a_h is not None for s in steps if s.intervened)
+    # every intervened Step names the teleop and the Takeover (its seq) that gave its a_h
+    teleops = {s.teleop for s in steps if s.intervened}
+    assert len(teleops) == 1 and "" not in teleops and all(s.takeover_seq >= 0 for s in steps if s.intervened)
+    assert all(s.teleop == "" and s.takeover_seq == -1 for s in steps if not s.intervened)
