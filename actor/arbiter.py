@@ -11,6 +11,8 @@ Rules, in order:
    Takeover without e-stop or, once that teleop is gone, another live teleop engages;
 2. one person in control: the first live teleop to engage owns the robot until it releases or is lost
    (token vanished or Takeover stale: a latched stop); other teleops are ignored and told so (`warning`);
+   once the robot is free again, only an engage begun after that takes it (a person who kept the deadman
+   down while ignored must press it anew: control never jumps to a stick nobody expected to drive);
 3. no motion without a person: unless `unattended`, the robot moves only while a live teleop's Takeover
    stream (released messages count: the deadman channel) is fresh;
 4. the policy's a_n drives, unless it is non-finite (zero for that tick, counted) or older than
@@ -74,6 +76,7 @@ class Slot:
     arrival: float = -math.inf
     sent_at: float = -math.inf  # estimated send time on our clock (arrival minus estimated age)
     engaged_since: float = math.inf
+    engaged_order: int = 0  # order number of the message that began its current engaged streak (0: released)
     order: int = 0  # which accepted message (all teleops counted) is its newest: "after a latch" is order-based
 
 
@@ -118,6 +121,7 @@ class Arbiter:
         self._commanded: tuple[str, tuple[float, float]] | None = None
         self._ignored: tuple[str, float] = ("", -math.inf)
         self._accepted = 0
+        self._free_after = 0  # the robot became ownerless at this order: only an engage begun later takes it
 
     # ------------------------------------------------------------------ inputs (any thread)
     def offer(self, data: bytes, now: float | None = None) -> str:
@@ -149,11 +153,11 @@ class Arbiter:
         age = slot.clock.age(now, msg.t)
         if age > self.deadline_s:
             return "stale"  # composed long before it arrived (a frozen sender): never applied
-        if msg.engaged and not (slot.msg is not None and slot.msg.engaged):
-            slot.engaged_since = now
-        elif not msg.engaged:
-            slot.engaged_since = math.inf
         self._accepted += 1
+        if msg.engaged and not (slot.msg is not None and slot.msg.engaged):
+            slot.engaged_since, slot.engaged_order = now, self._accepted
+        elif not msg.engaged:
+            slot.engaged_since, slot.engaged_order = math.inf, 0
         slot.msg, slot.arrival, slot.sent_at, slot.order = msg, now, now - age, self._accepted
         return "accepted"
 
@@ -204,7 +208,7 @@ class Arbiter:
         if self._latch is not None:
             return "stopped", ZERO, self._latch.reason, None
         if not self._owner:
-            self._pick_owner()
+            self._pick_owner(now)
         self._note_ignored(now)
         if self._owner:
             slot = self._slots[self._owner]
@@ -220,7 +224,7 @@ class Arbiter:
             if slot.msg is not None and slot.msg.estop and not (self._latch and self._latch.teleop == slot.teleop
                                                                 and self._latch.reason.startswith("e-stop")):
                 self._latch = Latch(f"e-stop by teleop {slot.teleop}", slot.teleop, slot.order)
-                self._owner = ""
+                self._owner, self._free_after = "", self._accepted
                 return
 
     def _check_owner(self, now: float) -> None:
@@ -234,11 +238,11 @@ class Arbiter:
             self._latch = Latch(f"takeover stale (> {self.deadline_s:.2f} s) from {self._owner}", self._owner,
                                 self._accepted)
         elif not slot.msg.engaged:
-            self._owner = ""  # released: the policy drives again (if a person still watches)
+            self._owner, self._free_after = "", self._accepted  # released: the policy drives again
             return
         else:
             return
-        self._owner = ""
+        self._owner, self._free_after = "", self._accepted
 
     def _check_latch(self, now: float) -> None:
         latch = self._latch
@@ -248,7 +252,7 @@ class Arbiter:
         if slot is not None and slot.order > latch.after and self._fresh(slot, now) and not slot.msg.estop:
             self._latch = None  # the teleop it names is back and says it is not e-stopped
         elif latch.teleop not in self._alive:
-            takers = [s for s in self._engaged(now) if s.order > latch.after]
+            takers = [s for s in self._engaged(now) if s.engaged_order > latch.after]
             if takers:
                 self._latch = None  # that teleop is gone: a person engaging elsewhere takes control
                 self._owner = min(takers, key=lambda s: s.engaged_since).teleop
@@ -257,8 +261,8 @@ class Arbiter:
         return [s for s in self._slots.values() if s.teleop in self._alive and self._fresh(s, now)
                 and s.msg.engaged and not s.msg.estop]
 
-    def _pick_owner(self) -> None:
-        takers = self._engaged(self.clock())
+    def _pick_owner(self, now: float) -> None:
+        takers = [s for s in self._engaged(now) if s.engaged_order > self._free_after]
         if takers:
             self._owner = min(takers, key=lambda s: s.engaged_since).teleop
 

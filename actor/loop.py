@@ -63,6 +63,7 @@ class EpisodeLog:
     episode: str
     published: int = 0
     contiguous: bool = True  # no Step of it skipped (stopped periods)
+    gaps: int = 0  # runs of stopped periods followed by a published Step: the gaps the learner counts
     outcome: str = ""
 
 
@@ -97,6 +98,7 @@ class Actor:
         self._status_seq = 0
         self._pending: Draft | None = None
         self._prev_intervened = False
+        self._in_gap = False  # periods were skipped (stopped) since the last Step of this episode
         self._episode = ""
         self._index = 0
         self._threads: list[threading.Thread] = []
@@ -222,6 +224,7 @@ class Actor:
         self._episode = f"{self.cfg.robot}-{self.boot}-{len(self.stats.episodes):05d}"
         self._index = 0
         self._prev_intervened = False
+        self._in_gap = False
         self.stats.episodes.append(EpisodeLog(self._episode))
 
     def _end_period(self, period: Period) -> None:
@@ -231,6 +234,7 @@ class Actor:
         if period.mode == "stopped":
             self.stats.episodes[-1].contiguous = False
             self._prev_intervened = False
+            self._in_gap = True
             return
         intervened = period.mode == "human" and period.a_h is not None
         a_h = np.asarray(period.a_h, np.float32) if intervened else None
@@ -261,6 +265,8 @@ class Actor:
         self.sender.submit(data)
         self.stats.steps += 1
         self.stats.episodes[-1].published += 1
+        self.stats.episodes[-1].gaps += int(self._in_gap)
+        self._in_gap = False
         if self.recorder is not None:
             self.recorder.write(topics.step(self.cfg.robot), "Step", data)
 
@@ -350,6 +356,7 @@ class Actor:
             "engages": guard.get("engages", 0), "engage_latency_ms": guard.get("engage_latency_ms", []),
             "jitter_ms": list(self.stats.jitter_ms), "tick_ms": list(self.stats.tick_ms),
             "driver_commands": driver_log, "base_timeouts": getattr(self.driver, "timeouts", 0),
+            "base_applied": list(getattr(self.driver, "applied", []))[-5000:],
         }
 
     def _guard_stats(self) -> dict[str, Any]:

@@ -169,7 +169,7 @@ def test_teleop_gone_while_engaged_stops_and_the_policy_does_not_take_over() -> 
         arbiter.propose((0.5, 0.0))
         arbiter.update()
         assert arbiter.mode == "stopped"
-    arbiter.offer(other.msg(True, (0.2, 0.0)))  # a person engages: they take control
+    arbiter.offer(other.msg(True, (0.2, 0.0)))  # a person engages (anew): they take control
     arbiter.update()
     assert arbiter.mode == "human" and arbiter.owner == "pad-b" and robot.sent[-1] == pytest.approx((0.4, 0.0))
 
@@ -187,7 +187,12 @@ def test_the_first_teleop_to_engage_owns_the_robot_others_are_ignored_and_told()
         assert arbiter.owner == "pad-a" and robot.sent[-1] == (1.0, 0.0)
     snap = arbiter.snapshot()
     assert snap["owner"] == "pad-a" and "pad-b ignored" in snap["warning"]
-    arbiter.offer(pad.msg(False))  # the owner releases: the other, still engaged, takes over
+    arbiter.offer(pad.msg(False))  # the owner releases: the other, still engaged, must engage anew
+    arbiter.offer(other.msg(True, (-1.0, 1.0)))
+    arbiter.update()
+    assert arbiter.owner == "" and arbiter.mode == "agent"
+    arbiter.offer(other.msg(False))
+    arbiter.offer(other.msg(True, (-1.0, 1.0)))
     arbiter.update()
     assert arbiter.owner == "pad-b" and robot.sent[-1] == (-2.0, 1.0)
 

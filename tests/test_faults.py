@@ -143,7 +143,9 @@ def test_garbage_on_every_key_is_counted_and_nothing_is_lost(hub: str, tmp_path:
     assert learner_stats["bad_messages"] >= 20 * len(garbage)
     assert "malformed SimState" in (tmp_path / "teleop.log").read_text()
     expected, _ = expected_transitions(tmp_path / "actor.mcap", TASK)
-    assert learner_stats["transitions"] == expected and learner_stats["gaps"] == 0
+    # gaps only where the actor skipped periods (stopped: no motion without a fresh deadman stream)
+    assert learner_stats["transitions"] == expected
+    assert learner_stats["gaps"] == sum(e["gaps"] for e in actor_stats["episodes"])
     assert actor_stats["weights_version"] == learner_stats["weights_version"] or actor_stats["weights_accepted"] > 1
 
 

@@ -64,10 +64,13 @@ def test_weights_rise_transitions_arrive_in_order_takeovers_engage_and_release(h
     for s in steps:
         by_episode.setdefault(s.episode, []).append(s.index)
     for indices in by_episode.values():
-        assert indices == list(range(indices[0], indices[0] + len(indices)))  # in order, no gaps
+        assert indices == sorted(set(indices))  # in order, none twice
     stats = service.ingest.stats
-    assert stats.gaps == 0 and stats.duplicates == 0
-    assert stats.transitions == len(steps) - len(by_episode)
+    # the only gaps are the periods the robot spent stopped (e.g. the simulated human's stream starved on a busy
+    # box: no motion without a person), exactly as the actor counted them; no transition spans one
+    actor_gaps = sum(e.gaps for e in actor.stats.episodes)
+    assert stats.gaps == actor_gaps and stats.duplicates == 0
+    assert stats.transitions == len(steps) - len(by_episode) - actor_gaps
     assert service.updates >= stats.transitions  # at least one update per transition
     flags = [s.intervened for s in steps if not s.done]
     starts = [s.takeover_start for s in steps]

@@ -13,6 +13,7 @@ shortens the loop's period, which is how the fake robot runs faster than real ti
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import deque
@@ -28,6 +29,7 @@ from pvp4real.common.config import ActorConfig
 from pvp4real.common.protocol import SimState, encode
 
 COMMAND_LOG = 100_000
+log = logging.getLogger("pvp4real.actor")
 
 
 def _rows(value: Any, width: int) -> np.ndarray:
@@ -62,6 +64,7 @@ class FakeDriver(RobotDriver):
         self.sim = make_sim(self.cfg.task, embodiment=self.cfg.embodiment, seed=self.cfg.seed)
         self.limits = VelocityLimits(self.sim.profile.v_max, self.sim.profile.w_max)
         self.register = MotorRegister.create()
+        log.info("motor register at %s", self.register.path)  # benchmarks and tests watch it live
         if self.session is not None:
             key = topics.sim_state(self.cfg.robot)
             self._publisher = transport.declare_publisher(self.session, key, transport.SIM_STATE)
