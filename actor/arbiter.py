@@ -154,6 +154,8 @@ class Arbiter:
         if age > self.deadline_s:
             return "stale"  # composed long before it arrived (a frozen sender): never applied
         self._accepted += 1
+        if msg.teleop not in self._alive:
+            self.stats.takeovers["unannounced"] += 1  # kept (its token may be on its way), never obeyed
         if msg.engaged and not (slot.msg is not None and slot.msg.engaged):
             slot.engaged_since, slot.engaged_order = now, self._accepted
         elif not msg.engaged:

@@ -73,20 +73,9 @@ def person(args: argparse.Namespace) -> int:
 
     def read_commands() -> None:
         for line in sys.stdin:
-            words = line.split()
-            if not words:
-                continue
-            if words[0] == "engage":
-                state.update(engaged=True, a_h=(float(words[1]), float(words[2])))
-            elif words[0] == "release":
-                state.update(engaged=False)
-            elif words[0] == "freeze":
-                state.update(freeze=True)
-            elif words[0] == "freeze-engage":  # one engaged message, frozen before it is sent; released after
-                state.update(freeze=True, frozen_a_h=(float(words[1]), float(words[2])))
-            elif words[0] == "quit":
-                state.update(quit=True)
-            changed.set()
+            if line.split():
+                _command(state, line.split())
+                changed.set()
         state.update(quit=True)
         changed.set()
 
@@ -115,6 +104,19 @@ def person(args: argparse.Namespace) -> int:
         pub.undeclare()
         token.undeclare()
     return 0
+
+
+def _command(state: dict[str, Any], words: list[str]) -> None:
+    if words[0] == "engage":
+        state.update(engaged=True, a_h=(float(words[1]), float(words[2])))
+    elif words[0] == "release":
+        state.update(engaged=False)
+    elif words[0] == "freeze":
+        state.update(freeze=True)
+    elif words[0] == "freeze-engage":  # one engaged message, frozen before it is sent; released after
+        state.update(freeze=True, frozen_a_h=(float(words[1]), float(words[2])))
+    elif words[0] == "quit":
+        state.update(quit=True)
 
 
 def hostile_payloads(robot: str, kinds: list[str], bomb_cap: int, seed: int = 0) -> list[tuple[str, bytes]]:
@@ -178,7 +180,7 @@ def image_bombs(robot: str) -> list[bytes]:
 
 def hostile(args: argparse.Namespace) -> int:
     """Publishes every payload of `--kinds` round-robin, as fast as it can, until SIGTERM/SIGINT."""
-    from pvp4real.common import topics, transport
+    from pvp4real.common import transport
 
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -186,8 +188,6 @@ def hostile(args: argparse.Namespace) -> int:
     payloads = hostile_payloads(args.robot, args.kinds.split(","), args.bomb_cap)
     sent = 0
     with _session(args.connect) as session:
-        # a live second teleop among the flood: it holds a token, so it is a real contender for the robot
-        token = transport.declare_token(session, topics.teleop_alive(args.robot, "intruder-0"))
         pubs = {key: transport.declare_publisher(session, key, transport.TAKEOVER) for key, _ in payloads}
         print("ready", len(payloads), flush=True)
         while not stop.is_set():
@@ -196,7 +196,6 @@ def hostile(args: argparse.Namespace) -> int:
             sent += 1
         for pub in pubs.values():
             pub.undeclare()
-        token.undeclare()
     print("sent", sent, flush=True)
     return 0
 

@@ -15,7 +15,7 @@ from pvp4real.common.config import ActorConfig, LearnerConfig, TeleopConfig
 from pvp4real.learner.service import LearnerService
 from pvp4real.teleop.client import load_devices, run_client
 from pvp4real.teleop.device import make_device
-from tests.system_helpers import in_thread, recorded_steps, wait_for
+from tests.system_helpers import expected_transitions, in_thread, recorded_steps, wait_for
 
 TASK = "follow"
 TICKS = 300
@@ -39,7 +39,7 @@ def test_weights_rise_transitions_arrive_in_order_takeovers_engage_and_release(h
 
     # connect: the guard's own session joins there (the actor's session below is opened by the test)
     acfg = ActorConfig(task=TASK, speedup=10, max_steps=TICKS, wait_learner_s=30, spool_dir=str(tmp_path / "spool"),
-                       connect=[hub])
+                       connect=[hub], record=str(tmp_path / "actor.mcap"))
     actor_session = sessions(connect=[hub])
     driver = make_driver(acfg, actor_session)
     driver.connect()
@@ -70,7 +70,7 @@ def test_weights_rise_transitions_arrive_in_order_takeovers_engage_and_release(h
     # box: no motion without a person), exactly as the actor counted them; no transition spans one
     actor_gaps = sum(e.gaps for e in actor.stats.episodes)
     assert stats.gaps == actor_gaps and stats.duplicates == 0
-    assert stats.transitions == len(steps) - len(by_episode) - actor_gaps
+    assert stats.transitions == expected_transitions(tmp_path / "actor.mcap", TASK)[0]  # what the actor sent
     assert service.updates >= stats.transitions  # at least one update per transition
     flags = [s.intervened for s in steps if not s.done]
     starts = [s.takeover_start for s in steps]
