@@ -328,14 +328,13 @@ class Rig:
         return zero - last
 
     def _first_zero(self, since: float) -> float | None:
+        """The first zero command at or after `since` that ended motion (the command before it moved)."""
         moving = False
         for t, lin, ang in self.register.log(2000):
-            if t < since:
-                continue
-            if lin != 0.0 or ang != 0.0:
-                moving = True
-            elif moving:
+            zero = lin == 0.0 and ang == 0.0
+            if zero and moving and t >= since:
                 return t
+            moving = not zero
         return None
 
     def rss_mb(self) -> float:

@@ -75,8 +75,10 @@ def test_second_teleop_is_ignored_and_killing_the_engaged_one_stops_the_robot(tm
         assert zero - killed <= DEADLINE_S + MARGIN_S
         time.sleep(1.0)  # stopped, and control does not jump to the ignored stick
         assert all(lin == 0.0 and ang == 0.0 for t, lin, ang in rig.register.log(2000) if t >= zero)
-        other.stdin.write(b"release\nengage -0.8 0.5\n")  # person-1 engages anew: now it drives
-        other.stdin.flush()
+        for line in (b"release\n", b"engage -0.8 0.5\n"):  # person-1 engages anew: now it drives
+            other.stdin.write(line)
+            other.stdin.flush()
+            time.sleep(0.2)
         wait_for(lambda: rig.moving_as(-0.8 * 0.5, zero), 30, "person-1 to take over")  # coco reverses at 0.5
     finally:
         status.close()
