@@ -39,6 +39,8 @@ log = logging.getLogger("pvp4real.guard")
 POLL_S = 0.005  # the safety thread's period when nothing arrives: a stale takeover is seen within this
 READY_TIMEOUT_S = 60.0
 REPLY_TIMEOUT_S = 2.0
+PERIOD_REPLY_S = 0.1  # a tick waits this long for the guard's account of the period
+UNRESPONSIVE_S = 2.0  # a guard silent this long is lost: the actor stops the robot itself and exits
 SWITCH_INTERVAL_S = 0.0005
 
 
@@ -259,6 +261,8 @@ class GuardClient:
         self._replies: dict[int, Any] = {}
         self._reply_event = threading.Condition()
         self._send_lock = threading.Lock()
+        self._pending: set[int] = set()
+        self._unanswered_since = float("inf")
         self._reader = threading.Thread(target=self._read, name="guard-reader", daemon=True)
         self._reader.start()
 
@@ -293,18 +297,24 @@ class GuardClient:
                     log.error("status on mode change failed:\n%s", traceback.format_exc())
         elif kind == "reply":
             with self._reply_event:
-                self._replies[message[1]] = message[2:]
+                if message[1] in self._pending:  # a reply that came after its request gave up is dropped
+                    self._replies[message[1]] = message[2:]
                 self._reply_event.notify_all()
 
     def _request(self, kind: str, timeout: float = REPLY_TIMEOUT_S) -> tuple:
         rid = next(self._ids)
+        with self._reply_event:
+            self._pending.add(rid)
         self._put((kind, rid))
         with self._reply_event:
-            if not self._reply_event.wait_for(lambda: rid in self._replies or self.lost.is_set(), timeout):
-                raise GuardLostError(f"the guard (pid {self.pid}) did not answer within {timeout:.1f} s")
-            if rid not in self._replies:
-                raise GuardLostError(f"the guard (pid {self.pid}) is gone (exit code {self.process.exitcode})")
-            return self._replies.pop(rid)
+            try:
+                if not self._reply_event.wait_for(lambda: rid in self._replies or self.lost.is_set(), timeout):
+                    raise GuardLostError(f"the guard (pid {self.pid}) did not answer within {timeout:.1f} s")
+                if rid not in self._replies:
+                    raise GuardLostError(f"the guard (pid {self.pid}) is gone (exit code {self.process.exitcode})")
+                return self._replies.pop(rid)
+            finally:
+                self._pending.discard(rid)
 
     def _put(self, message: tuple) -> None:
         try:
@@ -317,8 +327,23 @@ class GuardClient:
     def propose(self, a_n: Any) -> None:
         self._put(("propose", float(a_n[0]), float(a_n[1])))
 
-    def end_period(self) -> Period:
-        fields, snapshot = self._request("end")
+    def end_period(self, timeout: float = PERIOD_REPLY_S) -> Period:
+        """What drove the robot in the period that ends now. A guard that does not answer within `timeout`
+        counts as stopped for that period (the loop keeps its rhythm: the fake world steps, its base times
+        out); one that has not answered for UNRESPONSIVE_S is lost (GuardLostError)."""
+        try:
+            fields, snapshot = self._request("end", timeout)
+        except GuardLostError:
+            if self.lost.is_set() or not self.process.is_alive():
+                raise
+            now = time.monotonic()
+            self._unanswered_since = min(self._unanswered_since, now)
+            if now - self._unanswered_since > UNRESPONSIVE_S:
+                self.lost.set()  # no more requests: close() only waits a moment, then kills it
+                raise GuardLostError(f"the guard (pid {self.pid}) has not answered for {UNRESPONSIVE_S:.0f} s") \
+                    from None
+            return Period("stopped", None, "the guard is not answering")
+        self._unanswered_since = float("inf")
         self.snapshot = snapshot
         return Period(*fields)
 
@@ -341,7 +366,7 @@ class GuardClient:
                 report = self._request("close", timeout)[0]
             except GuardLostError as exc:
                 log.warning("%s", exc)
-        self.process.join(timeout)
+        self.process.join(timeout if report else 1.0)
         if self.process.is_alive():
             self.process.kill()
             self.process.join(timeout)

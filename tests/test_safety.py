@@ -8,6 +8,7 @@ being quiet."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -138,7 +139,8 @@ def test_frozen_actor_gives_zero_and_a_frozen_guard_leaves_the_base_to_its_own_t
         os.kill(guard, signal.SIGSTOP)  # now the guard freezes: nobody writes the register any more
         guard_frozen = time.monotonic()
         code = rig.actor.wait(60)  # the actor notices (no answer), stops the robot itself, exits non-zero
-        os.kill(guard, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError):  # the actor killed its frozen guard on the way out
+            os.kill(guard, signal.SIGKILL)
     finally:
         stats = rig.close()
     assert code == 3 and "guard" in (tmp_path / "actor.log").read_text()
