@@ -8,7 +8,8 @@ and commands. Modes: `agent` (the policy's a_n), `human` (the owner's a_h) and `
 
 Rules, in order:
 1. a latched stop (e-stop, the owner lost while engaged) holds until the teleop it names sends a fresh
-   Takeover without e-stop or, once that teleop is gone, another live teleop engages;
+   Takeover without e-stop (engaged: it drives again) or, once that teleop is gone, another live teleop
+   engages anew;
 2. one person in control: the first live teleop to engage owns the robot until it releases or is lost
    (token vanished or Takeover stale: a latched stop); other teleops are ignored and told so (`warning`);
    once the robot is free again, only an engage begun after that takes it (a person who kept the deadman
@@ -252,7 +253,9 @@ class Arbiter:
             return
         slot = self._slots.get(latch.teleop)
         if slot is not None and slot.order > latch.after and self._fresh(slot, now) and not slot.msg.estop:
-            self._latch = None  # the teleop it names is back and says it is not e-stopped
+            self._latch = None  # the teleop it names is back and says it is not e-stopped ...
+            if slot.msg.engaged and slot.teleop in self._alive:
+                self._owner = slot.teleop  # ... and still holds its deadman: it drives again, as before
         elif latch.teleop not in self._alive:
             takers = [s for s in self._engaged(now) if s.engaged_order > latch.after]
             if takers:

@@ -42,6 +42,7 @@ REPLY_TIMEOUT_S = 2.0
 PERIOD_REPLY_S = 0.1  # a tick waits this long for the guard's account of the period
 UNRESPONSIVE_S = 2.0  # a guard silent this long is lost: the actor stops the robot itself and exits
 SWITCH_INTERVAL_S = 0.0005
+GUARD_NICE = -10  # the guard's scheduling weight over normal processes (about 9x), where allowed
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,7 +123,6 @@ class Guard:
         return {key[len(self._prefix):] for key in self.watch.alive() if key.startswith(self._prefix)}
 
     def _safety_loop(self) -> None:
-        _realtime(self.cfg.realtime_priority)
         alive: set[str] | None = None
         while not self._stop.is_set():
             self.arbiter.wake.wait(POLL_S)
@@ -178,18 +178,25 @@ class Guard:
             log.error("guard: closing the command side failed:\n%s", traceback.format_exc())
 
 
-def _realtime(priority: int) -> None:
-    if priority <= 0:
-        return
+def raise_priority(realtime_priority: int) -> str:
+    """Before any thread starts (they inherit it): SCHED_FIFO at `realtime_priority` if > 0, else nice GUARD_NICE
+    where allowed (root or CAP_SYS_NICE). The guard sleeps but for a few ms of work per input, so on a busy box
+    it gets the CPU first; returns what it got, for the log."""
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        if realtime_priority > 0:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime_priority))
+            return f"SCHED_FIFO {realtime_priority}"
+        os.setpriority(os.PRIO_PROCESS, 0, GUARD_NICE)
+        return f"nice {GUARD_NICE}"
     except (OSError, AttributeError) as exc:
-        log.warning("guard: no real-time priority (%s)", exc)
+        return f"normal scheduling ({exc})"
 
 
 def guard_main(cfg: GuardConfig, inbox: Connection, outbox: Connection) -> None:
     """The guard process: serves the actor's pipe until it closes or says close, then stops the robot."""
+    priority = raise_priority(cfg.realtime_priority)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s guard %(levelname)s %(message)s")
+    log.info("guard for %s: %s", cfg.robot, priority)
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # the safety thread gets the lock back quickly from callbacks
     from pvp4real.common.transport import open_session
 

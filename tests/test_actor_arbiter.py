@@ -120,6 +120,9 @@ def test_stale_takeover_stops_and_stays_stopped_until_that_teleop_is_fresh_again
         arbiter.propose((0.9, 0.9))
         arbiter.update()
         assert robot.sent[-1] == (0.0, 0.0) and arbiter.end_period().mode == "stopped"
+    arbiter.offer(pad.msg(True, (0.25, 0.0)))  # fresh again, deadman still held: the same person drives on
+    arbiter.update()
+    assert arbiter.mode == "human" and arbiter.owner == "pad-a" and robot.sent[-1] == (0.5, 0.0)
     arbiter.offer(pad.msg(False))
     arbiter.propose((0.5, 0.0))
     arbiter.update()
