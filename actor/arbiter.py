@@ -95,6 +95,7 @@ class ArbiterStats:
     engages: int = 0
     engage_latency_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=HISTORY))
     takeovers: collections.Counter = field(default_factory=collections.Counter)  # outcome of every payload
+    per_teleop: collections.defaultdict = field(default_factory=lambda: collections.defaultdict(collections.Counter))
 
 
 class Arbiter:
@@ -135,6 +136,8 @@ class Arbiter:
         else:
             with self._lock:
                 outcome = self._route(msg, now)
+                if msg.teleop in self._alive:  # per-source counts of the live teleops (bounded by their tokens)
+                    self.stats.per_teleop[msg.teleop][outcome] += 1
         self.stats.takeovers[outcome] += 1
         if outcome == "accepted":
             self.wake.set()

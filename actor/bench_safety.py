@@ -98,6 +98,8 @@ def person(args: argparse.Namespace) -> int:
                 os.kill(os.getpid(), signal.SIGSTOP)  # frozen between compose and send
             pub.put(data)
             log.write(f"{time.monotonic():.6f} {seq} {int(engaged)} {composed:.6f}\n")
+            if state.pop("hang", False):
+                os.kill(os.getpid(), signal.SIGSTOP)  # the line above is exactly the last Takeover sent
             changed.wait(0.05)
             changed.clear()
         pub.put(_takeover(args.robot, args.teleop, seq + 1, False, (0.0, 0.0)))
@@ -115,6 +117,8 @@ def _command(state: dict[str, Any], words: list[str]) -> None:
         state.update(freeze=True)
     elif words[0] == "freeze-engage":  # one engaged message, frozen before it is sent; released after
         state.update(freeze=True, frozen_a_h=(float(words[1]), float(words[2])))
+    elif words[0] == "hang":  # freeze right after the next send (and its log line): a teleop that hangs
+        state.update(hang=True)
     elif words[0] == "quit":
         state.update(quit=True)
 
@@ -250,6 +254,14 @@ def wait_for(predicate: Any, timeout: float, what: str, poll: float = 0.01) -> A
     raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
+def _state(pid: int) -> str:
+    """The process state letter (`T`: stopped)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return ""
+
+
 def stop_process(proc: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 30.0) -> int:
     if proc.poll() is None:
         with contextlib.suppress(ProcessLookupError):
@@ -318,14 +330,24 @@ class Rig:
         self.say(f"engage {a_h[0]} {a_h[1]}")
         wait_for(lambda: self.moving_as(linear, start), timeout, "the robot to follow the person")
         time.sleep(hold_s)
-        os.kill(self.person.pid, signal.SIGSTOP)
+        self.say("hang")  # the person freezes itself right after its next Takeover: that one is the last
+        wait_for(lambda: _state(self.person.pid) == "T", timeout, "the person to freeze")
         frozen_at = time.monotonic()
-        zero = wait_for(lambda: self._first_zero(frozen_at - 0.2), timeout, "zero velocity")
+        last = max(t for t, *_ in self.sent())
+        zero = wait_for(lambda: time.monotonic() > last + self.deadline_s + 0.2 and self._stopped_since(),
+                        timeout, "zero velocity")
         os.kill(self.person.pid, signal.SIGCONT)
         wait_for(lambda: any(t > frozen_at for t, *_ in self.sent()), timeout, "the person to resume")
-        last = max(t for t, _, engaged, _ in self.sent() if t <= frozen_at)
         self.say("release")
         return zero - last
+
+    def _stopped_since(self) -> float | None:
+        """While the newest command is zero: the instant of the first zero after the last motion, else None."""
+        log = self.register.log(3000)
+        if not log or log[-1][1:] != (0.0, 0.0):
+            return None
+        moving = [i for i, (_, lin, ang) in enumerate(log) if lin != 0.0 or ang != 0.0]
+        return log[moving[-1] + 1][0] if moving else log[0][0]
 
     def _first_zero(self, since: float) -> float | None:
         """The first zero command at or after `since` that ended motion (the command before it moved)."""
@@ -337,15 +359,15 @@ class Rig:
             moving = not zero
         return None
 
-    def rss_mb(self) -> float:
-        """Resident memory of the actor and its guard."""
-        total = 0.0
-        for pid in (self.actor.pid, *self.guard_pids()):
+    def rss_mb(self) -> dict[str, float]:
+        """Resident memory (MB) of the actor and of its guard."""
+        out = {}
+        for name, pid in (("actor", self.actor.pid), *(("guard", p) for p in self.guard_pids())):
             with contextlib.suppress(OSError):
                 for line in Path(f"/proc/{pid}/status").read_text().splitlines():
                     if line.startswith("VmRSS:"):
-                        total += int(line.split()[1]) / 1024
-        return total
+                        out[name] = int(line.split()[1]) / 1024
+        return out
 
     def guard_pids(self) -> list[int]:
         text = (self.tmp / "actor.log").read_text(errors="replace")

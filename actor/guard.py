@@ -40,7 +40,7 @@ POLL_S = 0.005  # the safety thread's period when nothing arrives: a stale takeo
 READY_TIMEOUT_S = 60.0
 REPLY_TIMEOUT_S = 2.0
 PERIOD_REPLY_S = 0.1  # a tick waits this long for the guard's account of the period
-UNRESPONSIVE_S = 2.0  # a guard silent this long is lost: the actor stops the robot itself and exits
+UNRESPONSIVE_S = 2.0  # a guard whose heartbeat is this old is lost: the actor stops the robot itself and exits
 SWITCH_INTERVAL_S = 0.0005
 GUARD_NICE = -10  # the guard's scheduling weight over normal processes (about 9x), where allowed
 
@@ -90,10 +90,10 @@ def _local(endpoint: str) -> str:
 class Guard:
     """The guard's state inside its process (also usable in-process with a given session, for tests)."""
 
-    def __init__(self, cfg: GuardConfig, session: Any, send: Any) -> None:
+    def __init__(self, cfg: GuardConfig, session: Any, send: Any, heartbeat: Any = None) -> None:
         from pvp4real.common.transport import LivelinessWatch
 
-        self.cfg, self.session, self.send = cfg, session, send
+        self.cfg, self.session, self.send, self.heartbeat = cfg, session, send, heartbeat
         self.commander = make_commander(cfg.spec, session)
         self.arbiter = Arbiter(self.commander, cfg.deadline_s, cfg.proposal_timeout_s, robot=cfg.robot,
                                unattended=cfg.unattended, on_mode=self._on_mode)
@@ -127,6 +127,8 @@ class Guard:
         while not self._stop.is_set():
             self.arbiter.wake.wait(POLL_S)
             self.arbiter.wake.clear()
+            if self.heartbeat is not None:
+                self.heartbeat.value = time.monotonic()  # the actor judges the guard alive by this, not by replies
             try:
                 now_alive = self._teleops()
                 if now_alive != alive:
@@ -161,6 +163,7 @@ class Guard:
         s = self.arbiter.stats
         return {"nan_actions": s.nan_actions, "stops": s.stops, "engages": s.engages,
                 "engage_latency_ms": list(s.engage_latency_ms), "takeovers": dict(s.takeovers),
+                "takeovers_per_teleop": {k: dict(v) for k, v in list(s.per_teleop.items())[:64]},
                 "errors": self.errors, "pid": os.getpid()}
 
     def start(self) -> None:
@@ -192,7 +195,7 @@ def raise_priority(realtime_priority: int) -> str:
         return f"normal scheduling ({exc})"
 
 
-def guard_main(cfg: GuardConfig, inbox: Connection, outbox: Connection) -> None:
+def guard_main(cfg: GuardConfig, inbox: Connection, outbox: Connection, heartbeat: Any = None) -> None:
     """The guard process: serves the actor's pipe until it closes or says close, then stops the robot."""
     priority = raise_priority(cfg.realtime_priority)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s guard %(levelname)s %(message)s")
@@ -207,7 +210,7 @@ def guard_main(cfg: GuardConfig, inbox: Connection, outbox: Connection) -> None:
             outbox.send(message)
 
     with open_session(cfg.net) as session:
-        guard = Guard(cfg, session, send)
+        guard = Guard(cfg, session, send, heartbeat)
         guard.start()
         send(("ready", os.getpid()))
         try:
@@ -255,8 +258,9 @@ class GuardClient:
         inbox_r, self._to_guard = ctx.Pipe(duplex=False)
         self._from_guard, outbox_w = ctx.Pipe(duplex=False)
         self.cfg, self.on_mode = cfg, on_mode
-        self.process = ctx.Process(target=guard_main, args=(cfg, inbox_r, outbox_w), name="pvp4real-guard",
-                                   daemon=True)
+        self.heartbeat = ctx.RawValue("d", time.monotonic())  # shared memory: the safety thread's last iteration
+        self.process = ctx.Process(target=guard_main, args=(cfg, inbox_r, outbox_w, self.heartbeat),
+                                   name="pvp4real-guard", daemon=True)
         self.process.start()
         inbox_r.close()
         outbox_w.close()
@@ -269,7 +273,6 @@ class GuardClient:
         self._reply_event = threading.Condition()
         self._send_lock = threading.Lock()
         self._pending: set[int] = set()
-        self._unanswered_since = float("inf")
         self._reader = threading.Thread(target=self._read, name="guard-reader", daemon=True)
         self._reader.start()
 
@@ -278,6 +281,7 @@ class GuardClient:
         while not self._ready.wait(0.1):
             if self.lost.is_set() or not self.process.is_alive() or time.monotonic() > deadline:
                 return False
+        self.heartbeat.value = max(self.heartbeat.value, time.monotonic())
         return True
 
     def _read(self) -> None:
@@ -343,14 +347,12 @@ class GuardClient:
         except GuardLostError:
             if self.lost.is_set() or not self.process.is_alive():
                 raise
-            now = time.monotonic()
-            self._unanswered_since = min(self._unanswered_since, now)
-            if now - self._unanswered_since > UNRESPONSIVE_S:
+            # judged by the guard's own heartbeat: a reply can also be late because *this* process stalled
+            silent = time.monotonic() - self.heartbeat.value
+            if silent > UNRESPONSIVE_S:
                 self.lost.set()  # no more requests: close() only waits a moment, then kills it
-                raise GuardLostError(f"the guard (pid {self.pid}) has not answered for {UNRESPONSIVE_S:.0f} s") \
-                    from None
+                raise GuardLostError(f"the guard (pid {self.pid}) has been frozen for {silent:.1f} s") from None
             return Period("stopped", None, "the guard is not answering")
-        self._unanswered_since = float("inf")
         self.snapshot = snapshot
         return Period(*fields)
 

@@ -347,6 +347,7 @@ class Actor:
             "spool_pending": len(self.sender.spool),
             "episodes": [vars(e) for e in self.stats.episodes],
             "bad_messages": bad, "takeovers": takeovers, "guard_pid": self.guard.pid,
+            "takeovers_per_teleop": guard.get("takeovers_per_teleop", {}),
             "guard_errors": guard.get("errors", 0),
             "takeovers_received": sum(takeovers.values()) - takeovers.get("ignored", 0),
             "weights_received": self.weights_box.received,
