@@ -7,9 +7,9 @@ the teleops' liveliness watch (`topics.teleop_alive(robot, "*")`), the freshness
 the policy's proposal each tick over a pipe and asks what drove the robot in the period that ended; the
 guard commands zero if those proposals go stale. Imports are light (numpy-free: zenoh, msgpack, stdlib).
 
-Threads in the guard: the Zenoh callback (size check, decode, one slot per teleop: `Arbiter.offer`), the
-safety thread (wakes at once on any input and every `POLL_S`: liveliness, deadlines, decision, command)
-and the main thread (the actor's pipe). If the actor's pipe closes (the actor died) the guard stops the
+Threads in the guard: the takeover receiver (drains a Zenoh ring channel: size check, decode, one slot
+per teleop: `Arbiter.offer`; no Python runs in Zenoh's own threads for Takeovers), the safety thread
+(wakes at once on any input and every `POLL_S`: liveliness, deadlines, decision, command) and the main thread (the actor's pipe). If the actor's pipe closes (the actor died) the guard stops the
 robot and exits; if the guard dies, the actor stops the robot and exits non-zero.
 
 Started with multiprocessing's *spawn* context: a forked child of a process holding a Zenoh session hangs.
@@ -29,6 +29,8 @@ import traceback
 from multiprocessing.connection import Connection
 from typing import Any
 
+import zenoh
+
 from pvp4real.actor.arbiter import Arbiter, Period
 from pvp4real.actor.commanders import CommandSpec, make_commander
 from pvp4real.actor.takeovers import TAKEOVER_MAX_BYTES
@@ -38,6 +40,7 @@ from pvp4real.common.config import NetConfig
 log = logging.getLogger("pvp4real.guard")
 POLL_S = 0.005  # the safety thread's period when nothing arrives: a stale takeover is seen within this
 READY_TIMEOUT_S = 60.0
+RING_SIZE = 4096  # Takeovers waiting to be decoded: a flood overflows it only above ~800k messages/s
 REPLY_TIMEOUT_S = 2.0
 PERIOD_REPLY_S = 0.1  # a tick waits this long for the guard's account of the period
 UNRESPONSIVE_S = 2.0  # a guard whose heartbeat is this old is lost: the actor stops the robot itself and exits
@@ -101,18 +104,35 @@ class Guard:
         self._stop = threading.Event()
         self._prefix = topics.teleop_alive(cfg.robot, "*")[:-1]
         self.watch = LivelinessWatch(session, topics.teleop_alive(cfg.robot, "*"))
-        self.sub = session.declare_subscriber(topics.takeover(cfg.robot), self._on_sample)
+        # A channel, not a Python callback: Zenoh's receive threads never wait for this interpreter's lock (a
+        # flood of callbacks starved other links' delivery); the ring is drained at once by our own thread.
+        self.sub = session.declare_subscriber(topics.takeover(cfg.robot), zenoh.handlers.RingChannel(RING_SIZE))
+        self._ring = self.sub.handler  # received from directly: undeclaring the subscriber then ends recv()
         self.thread = threading.Thread(target=self._safety_loop, name="guard-safety", daemon=True)
+        self.receiver = threading.Thread(target=self._receive_loop, name="guard-takeovers", daemon=True)
 
-    def _on_sample(self, sample: Any) -> None:  # Zenoh callback: bounded work only, never raises
-        try:
-            if len(sample.payload) > TAKEOVER_MAX_BYTES:
-                self.arbiter.stats.takeovers["oversized"] += 1
-                return
-            self.arbiter.offer(sample.payload.to_bytes())
-        except Exception:  # pragma: no cover - a bug here must not kill Zenoh's thread
-            self.errors += 1
-            log.error("takeover callback failed:\n%s", traceback.format_exc())
+    def _receive_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                sample = self._ring.recv()  # releases the interpreter lock while it waits
+            except Exception:  # the subscriber was undeclared (closing), or Zenoh failed: not while running
+                if self._stop.is_set():
+                    return
+                self.errors += 1
+                log.error("takeover channel failed:\n%s", traceback.format_exc())
+                time.sleep(POLL_S)
+                continue
+            try:
+                self._on_sample(sample)
+            except Exception:  # a bug here must not end the takeover path
+                self.errors += 1
+                log.error("takeover handling failed:\n%s", traceback.format_exc())
+
+    def _on_sample(self, sample: Any) -> None:
+        if len(sample.payload) > TAKEOVER_MAX_BYTES:
+            self.arbiter.stats.takeovers["oversized"] += 1
+            return
+        self.arbiter.offer(sample.payload.to_bytes())
 
     def _on_mode(self, mode: str, reason: str) -> None:
         if mode == "stopped":
@@ -168,12 +188,14 @@ class Guard:
 
     def start(self) -> None:
         self.thread.start()
+        self.receiver.start()
 
     def close(self) -> None:
         self._stop.set()
         self.thread.join(2.0)
         self._safe_stop()
         self.sub.undeclare()
+        self.receiver.join(2.0)
         self.watch.close()
         try:
             self.commander.close()
