@@ -360,13 +360,15 @@ class Rig:
         return None
 
     def rss_mb(self) -> dict[str, float]:
-        """Resident memory (MB) of the actor and of its guard."""
+        """Private resident memory (RssAnon, MB) of the actor and of its guard, and their shared memory
+        (RssShmem: Zenoh maps other processes' shared-memory pools to read their large messages)."""
         out = {}
         for name, pid in (("actor", self.actor.pid), *(("guard", p) for p in self.guard_pids())):
             with contextlib.suppress(OSError):
                 for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-                    if line.startswith("VmRSS:"):
-                        out[name] = int(line.split()[1]) / 1024
+                    if line.startswith(("RssAnon:", "RssShmem:")):
+                        key = name if line.startswith("RssAnon:") else f"{name}_shmem"
+                        out[key] = int(line.split()[1]) / 1024
         return out
 
     def guard_pids(self) -> list[int]:

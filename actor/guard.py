@@ -9,8 +9,10 @@ guard commands zero if those proposals go stale. Imports are light (numpy-free: 
 
 Threads in the guard: the takeover receiver (drains a Zenoh ring channel: size check, decode, one slot
 per teleop: `Arbiter.offer`; no Python runs in Zenoh's own threads for Takeovers), the safety thread
-(wakes at once on any input and every `POLL_S`: liveliness, deadlines, decision, command) and the main thread (the actor's pipe). If the actor's pipe closes (the actor died) the guard stops the
-robot and exits; if the guard dies, the actor stops the robot and exits non-zero.
+(wakes at once on any input and every `POLL_S`: liveliness, deadlines, decision, command) and the main
+thread (the actor's pipe). If the actor's pipe closes (the actor died) the guard stops the robot and
+exits; if the guard dies or freezes (its heartbeat in shared memory stops), the actor stops the robot and
+exits non-zero.
 
 Started with multiprocessing's *spawn* context: a forked child of a process holding a Zenoh session hangs.
 """
