@@ -244,7 +244,7 @@ def role(name: str, hub: str, log: Path, *extra: str, stdin: Any = subprocess.DE
     return spawn(["-m", "pvp4real.actor.bench_safety", name, "--connect", hub, *extra], log, stdin)
 
 
-def wait_for(predicate: Any, timeout: float, what: str, poll: float = 0.01) -> Any:
+def wait_for(predicate: Any, timeout: float, what: str, poll: float = 0.02) -> Any:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         value = predicate()
@@ -284,7 +284,9 @@ class Rig:
         from pvp4real.common.config import NetConfig
         from pvp4real.common.transport import open_session
 
-        self.session = open_session(NetConfig(listen=[self.hub]))  # the hub everyone connects to
+        # the hub everyone connects to: a router, as in a fleet (design §3), so that every Takeover has a path to
+        # the guard even while a peer-to-peer link is down (a frozen person's link times out under load)
+        self.session = open_session(NetConfig(mode="router", listen=[self.hub]))
         self.actor = spawn(["-m", "pvp4real.common.cli", "actor", "--driver", "fake", "--connect", self.hub,
                             "--takeover-deadline-s", str(deadline_s), "--stats-file", str(tmp / "actor.json"),
                             "--spool-dir", str(tmp / "spool"), *actor_args], tmp / "actor.log")
@@ -343,7 +345,7 @@ class Rig:
 
     def _stopped_since(self) -> float | None:
         """While the newest command is zero: the instant of the first zero after the last motion, else None."""
-        log = self.register.log(3000)
+        log = self.register.log(600)
         if not log or log[-1][1:] != (0.0, 0.0):
             return None
         moving = [i for i, (_, lin, ang) in enumerate(log) if lin != 0.0 or ang != 0.0]
@@ -375,7 +377,26 @@ class Rig:
         text = (self.tmp / "actor.log").read_text(errors="replace")
         return [int(line.split("guard pid ")[1].split()[0]) for line in text.splitlines() if "guard pid " in line]
 
+    def weights_version(self) -> int | None:
+        """The weights version in the actor's newest Status (a ring channel, read here: no Python callback runs
+        in this process's Zenoh threads, which also route for everyone as the hub)."""
+        if not hasattr(self, "_status"):
+            import zenoh
+
+            from pvp4real.common import topics
+
+            self._status = self.session.declare_subscriber(topics.status("robot0"), zenoh.handlers.RingChannel(8))
+            self._version: int | None = None
+        from pvp4real.common.protocol import DecodeError, Status, decode
+
+        while (sample := self._status.try_recv()) is not None:
+            with contextlib.suppress(DecodeError):
+                self._version = decode(sample.payload.to_bytes(), Status).weights_version
+        return self._version
+
     def close(self) -> dict[str, Any]:
+        if hasattr(self, "_status"):
+            self._status.undeclare()
         for proc in reversed(self.procs[2:]):
             stop_process(proc, signal.SIGTERM)
         with contextlib.suppress(BrokenPipeError, OSError):

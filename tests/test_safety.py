@@ -186,23 +186,21 @@ def test_acceptance_hostile_traffic_on_every_key_the_robot_still_stops_in_time(t
     zero at the fake base within deadline + 50 ms every time, the next good weights still installed, the actor's
     and guard's RSS growing < 100 MB."""
     rig = Rig(tmp_path)
-    status = StatusWatch(rig.session)
     weights_pub = transport.declare_publisher(rig.session, topics.weights("default"), transport.WEIGHTS)
     try:
         first, second = good_weights(1), good_weights(2)
-        wait_for(lambda: status.latest is not None, 60, "the actor's Status")
+        wait_for(lambda: rig.weights_version() is not None, 60, "the actor's Status")
         weights_pub.put(first)
-        status.wait(lambda s: s.weights_version == 1, 60, "the first weights in use")
+        wait_for(lambda: rig.weights_version() == 1, 60, "the first weights in use")
         latencies = [rig.trial()]  # warm: the whole path once before measuring memory
         rss_before = rig.rss_mb()
         load(rig, ["random", "bombs", "weights", "images", "flood"], 0, bomb_cap=1 << 20)
         latencies += [rig.trial() for _ in range(20)]
         rss_after = rig.rss_mb()
         weights_pub.put(second)
-        status.wait(lambda s: s.weights_version == 2, 120, "the next good weights in use despite the load")
+        wait_for(lambda: rig.weights_version() == 2, 120, "the next good weights in use despite the load")
     finally:
         weights_pub.undeclare()
-        status.close()
         stats = rig.close()
     assert len(latencies) == 21 and max(latencies) <= DEADLINE_S + MARGIN_S, latencies
     growth = {name: rss_after[name] - rss_before[name] for name in ("actor", "guard")}  # private memory
