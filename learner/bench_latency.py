@@ -63,7 +63,7 @@ class Teleop:
         from pvp4real.common import topics, transport
 
         self.pub = transport.declare_publisher(session, topics.takeover(robot), transport.TAKEOVER)
-        self.token = transport.declare_token(session, topics.robot_alive(robot, "teleop"))
+        self.token = transport.declare_token(session, topics.teleop_alive(robot, "bench-latency"))
         self.robot, self.period_s = robot, period_s
         self.engages = 0
         self.stop = threading.Event()
@@ -74,7 +74,7 @@ class Teleop:
 
         a_h = np.array([0.3, 0.1], np.float32) if engaged else np.zeros(2, np.float32)
         self.pub.put(encode(Takeover(robot=self.robot, t=time.monotonic(), seq=seq, engaged=engaged, a_h=a_h,
-                                     device="bench")))
+                                     device="bench", teleop="bench-latency")))
 
     def _run(self) -> None:
         seq, engaged, next_toggle = 0, False, time.monotonic() + self.period_s

@@ -23,3 +23,19 @@ def test_actor_modules_and_the_fake_driver_import_neither_sb3_nor_the_learner() 
     proc = subprocess.run([sys.executable, "-c", CHECK], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "LOADED []" in proc.stdout
+
+
+GUARD_CHECK = """
+import sys
+import pvp4real.actor.guard, pvp4real.actor.commanders, pvp4real.actor.motor
+heavy = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "cv2", "stable_baselines3", "numpy")
+               or m.startswith(("pvp4real.learner", "pvp4real.common.protocol", "pvp4real.actor.loop")))
+print("HEAVY", heavy)
+sys.exit(1 if heavy else 0)
+"""
+
+
+def test_the_guard_process_imports_nothing_heavy() -> None:
+    """The safety path's process: zenoh, msgpack and the standard library only (no torch, OpenCV, numpy, SB3)."""
+    proc = subprocess.run([sys.executable, "-c", GUARD_CHECK], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr

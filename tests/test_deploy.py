@@ -295,7 +295,7 @@ def run_actor(fleet: Path, router: str, robot_id: str, config_of: str) -> subpro
     return subprocess.run(
         [sys.executable, "-m", "pvp4real.common.cli", "actor", "--driver", "fake", "--robot", robot_id,
          "--mode", "client", "--connect", router, "--zenoh-config", str(fleet / config_of / "zenoh.json5"),
-         "--max-steps", "10", "--speedup", "5"],
+         "--max-steps", "10", "--speedup", "5", "--unattended"],  # no teleop in this test: the policy drives alone
         capture_output=True, text=True, timeout=120)
 
 

@@ -230,7 +230,8 @@ def test_actor_drives_a_ros2_robot_end_to_end(sessions, hub) -> None:
     publisher.start()
     try:
         run = subprocess.run([sys.executable, "-m", "pvp4real.common.cli", "actor", "--driver", "ros2", "--task",
-                              "follow", "--ros2.connect", hub, "--max-steps", "10", "--listen", "tcp/127.0.0.1:0"],
+                              "follow", "--ros2.connect", hub, "--max-steps", "10", "--listen", "tcp/127.0.0.1:0",
+                              "--unattended"],  # no teleop here: the policy drives alone
                              capture_output=True, text=True, timeout=120)
     finally:
         done.set()
