@@ -7,7 +7,8 @@ decompression bombs, a takeover flood from other teleops, as fast as it can) or 
 every core. Each trial: the person holds the takeover, the robot follows its a_h, then the person is
 frozen (SIGSTOP); measured is the last Takeover it sent → the first zero command in the fake robot's motor
 register (both on this host's monotonic clock). Target: max <= deadline + 50 ms in every row.
-Tick jitter of the actor's control loop under the same load comes from its stats file.
+Tick jitter of the actor's control loop under the same load comes from its stats file (nan: fewer than
+six ticks, the loop was starved, e.g. by decoding container bombs under the actor's interpreter lock).
 
 The roles run as `python -m pvp4real.actor.bench_safety person|hostile|busy ...` (tests use them too).
 """
@@ -442,17 +443,26 @@ def run_row(name: str, kinds: list[str], args: argparse.Namespace, tmp: Path) ->
             "stop_p99_ms": float(np.percentile(ms, 99)), "stop_max_ms": float(ms.max()),
             "jitter_p50_ms": float(np.percentile(jitter, 50)) if jitter else float("nan"),
             "jitter_p99_ms": float(np.percentile(jitter, 99)) if jitter else float("nan"),
-            "takeovers": stats.get("takeovers", {}), "actor_exit": stats.get("exit_code")}
+            "engage_p50_ms": _pct(stats.get("engage_latency_ms", []), 50),
+            "engage_p99_ms": _pct(stats.get("engage_latency_ms", []), 99),
+            "ticks": stats.get("ticks", 0), "takeovers": stats.get("takeovers", {}),
+            "actor_exit": stats.get("exit_code")}
+
+
+def _pct(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
 
 
 def table(rows: list[dict[str, Any]], deadline_s: float) -> str:
     target = (deadline_s + TARGET_MARGIN_S) * 1000
     lines = [f"stale takeover → zero at the fake base (target max <= {target:.0f} ms); tick jitter at 5 Hz",
-             f"{'load':<22} {'n':>3} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'ok':>4} {'jit p50':>8} {'jit p99':>8}"]
+             f"{'load':<22} {'n':>3} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'ok':>4} {'jit p50':>8} {'jit p99':>8} "
+             f"{'ticks':>6} {'engage p99':>10}"]
     for r in rows:
         ok = "yes" if r["stop_max_ms"] <= target else "NO"
         lines.append(f"{r['row']:<22} {r['trials']:>3} {r['stop_p50_ms']:>8.1f} {r['stop_p99_ms']:>8.1f} "
-                     f"{r['stop_max_ms']:>8.1f} {ok:>4} {r['jitter_p50_ms']:>8.2f} {r['jitter_p99_ms']:>8.2f}")
+                     f"{r['stop_max_ms']:>8.1f} {ok:>4} {r['jitter_p50_ms']:>8.2f} {r['jitter_p99_ms']:>8.2f} "
+                     f"{r.get('ticks', 0):>6} {r.get('engage_p99_ms', float('nan')):>10.2f}")
     return "\n".join(lines)
 
 
