@@ -469,7 +469,7 @@ def table(rows: list[dict[str, Any]], deadline_s: float) -> str:
 def cli(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="pvp4real bench safety", description=__doc__.splitlines()[0])
     parser.add_argument("--json", type=Path, help="write the rows here")
-    parser.add_argument("--trials", type=int, default=8, help="stale takeovers per row")
+    parser.add_argument("--trials", type=int, default=6, help="stale takeovers per row (default run: ~3 min)")
     parser.add_argument("--rows", default=",".join(ROWS), help="which rows (comma-separated names)")
     parser.add_argument("--deadline-s", type=float, default=0.3, help="the actor's takeover deadline")
     parser.add_argument("--busy", type=int, default=os.cpu_count() or 2, help="busy-loop processes (busy row)")
