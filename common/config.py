@@ -326,7 +326,7 @@ class ActorConfig(NetConfig):
     record: str = option("", "MCAP file recording what this process sends and receives (empty: none)")
     stats_file: str = option("", "write counters and timings as JSON here at exit (tests, benchmarks)")
     wait_learner_s: float = option(0.0, "before the first tick, wait up to this long for a learner (0: don't)")
-    realtime_priority: int = option(0, "SCHED_FIFO priority of the control and safety threads (0: normal; "
+    realtime_priority: int = option(0, "SCHED_FIFO priority of the control loop and the guard process (0: normal; "
                                        "Linux, needs CAP_SYS_NICE)")
     unattended: bool = option(False, "let the policy drive with no teleop alive (default: no motion without a "
                                      "person; logs a warning)")
