@@ -178,3 +178,29 @@ def test_a_stale_image_gives_the_blank_frame() -> None:
         assert not worker.latest()["rgb"].any() and worker.stale_reads == 1
     finally:
         worker.stop()
+
+
+def test_fake_base_obeys_the_motor_register_and_stops_by_its_own_timeout() -> None:
+    """The guard's command side writes the register; the simulated base stops once the command is 0.5 s old."""
+    from pvp4real.actor.commanders import make_commander
+
+    driver = make_driver(ActorConfig(task="follow"))
+    driver.connect()
+    commander = make_commander(driver.command_spec())
+    try:
+        driver.read()
+        assert driver.obeyed() == (0.0, 0.0) and driver.timeouts == 0  # nothing commanded yet
+        commander.send_velocity(*commander.velocity((0.5, -0.5)))
+        assert driver.obeyed() == pytest.approx((0.75, -0.6)) and driver.commands[-1][1:] == pytest.approx((0.75, -0.6))
+        time.sleep(driver.cfg.fake.command_timeout_s + 0.1)
+        assert driver.obeyed() == (0.0, 0.0) and driver.timeouts == 1  # too old: the base stopped by itself
+    finally:
+        commander.close()
+        driver.close()
+
+
+def test_the_guard_s_twist_is_the_cdr_module_s_twist() -> None:
+    from pvp4real.actor.commanders import twist_cdr
+    from pvp4real.actor.drivers import cdr
+
+    assert twist_cdr(0.4, -1.2) == cdr.encode_twist(cdr.Twist(linear=(0.4, 0.0, 0.0), angular=(0.0, 0.0, -1.2)))
