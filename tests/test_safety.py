@@ -202,7 +202,8 @@ def test_acceptance_hostile_traffic_on_every_key_the_robot_still_stops_in_time(t
     finally:
         weights_pub.undeclare()
         stats = rig.close()
-    print(f"stale → zero: max {max(latencies) * 1000:.1f} ms over {len(latencies)} trials; rss {rss_before} → {rss_after}")
+    print(f"stale → zero: max {max(latencies) * 1000:.1f} ms over {len(latencies)} trials; "
+          f"rss {rss_before} → {rss_after}")
     assert len(latencies) == 21 and max(latencies) <= DEADLINE_S + MARGIN_S, latencies
     growth = {name: rss_after[name] - rss_before[name] for name in ("actor", "guard")}  # private memory
     assert sum(growth.values()) < 100, (rss_before, rss_after)
