@@ -158,14 +158,13 @@ class Arbiter:
         if age > self.deadline_s:
             return "stale"  # composed long before it arrived (a frozen sender): never applied
         self._accepted += 1
-        if msg.teleop not in self._alive:
-            self.stats.takeovers["unannounced"] += 1  # kept (its token may be on its way), never obeyed
         if msg.engaged and not (slot.msg is not None and slot.msg.engaged):
             slot.engaged_since, slot.engaged_order = now, self._accepted
         elif not msg.engaged:
             slot.engaged_since, slot.engaged_order = math.inf, 0
         slot.msg, slot.arrival, slot.sent_at, slot.order = msg, now, now - age, self._accepted
-        return "accepted"
+        # from a teleop without a live token: kept (its token may be on its way), never obeyed until it shows
+        return "accepted" if msg.teleop in self._alive else "unannounced"
 
     def _new_slot(self, teleop: str) -> Slot | None:
         if len(self._slots) >= MAX_SLOTS:

@@ -134,7 +134,8 @@ class Guard:
         if len(sample.payload) > TAKEOVER_MAX_BYTES:
             self.arbiter.stats.takeovers["oversized"] += 1
             return
-        self.arbiter.offer(sample.payload.to_bytes())
+        if self.arbiter.offer(sample.payload.to_bytes()) == "accepted":
+            self.arbiter.update()  # a live teleop's Takeover acts now, in this thread: no hand-over on the way
 
     def _on_mode(self, mode: str, reason: str) -> None:
         if mode == "stopped":
