@@ -69,7 +69,7 @@ def person(args: argparse.Namespace) -> int:
     to `--log` as `sent_monotonic seq engaged composed_monotonic`."""
     from pvp4real.common import topics, transport
 
-    state: dict[str, Any] = {"engaged": False, "a_h": (0.0, 0.0), "freeze": False, "quit": False}
+    state: dict[str, Any] = {"engaged": False, "a_h": (0.0, 0.0), "quit": False}
     changed = threading.Event()
 
     def read_commands() -> None:
@@ -89,13 +89,13 @@ def person(args: argparse.Namespace) -> int:
         while not state["quit"]:
             seq += 1
             frozen_a_h = state.pop("frozen_a_h", None)
+            freeze = frozen_a_h is not None or state.pop("freeze", False)
             if frozen_a_h is not None:
                 state.update(engaged=False)
             engaged = frozen_a_h is not None or bool(state["engaged"])
             data = _takeover(args.robot, args.teleop, seq, engaged, frozen_a_h or state["a_h"])
             composed = time.monotonic()
-            if state["freeze"]:
-                state["freeze"] = False
+            if freeze:
                 os.kill(os.getpid(), signal.SIGSTOP)  # frozen between compose and send
             pub.put(data)
             log.write(f"{time.monotonic():.6f} {seq} {int(engaged)} {composed:.6f}\n")
@@ -117,7 +117,7 @@ def _command(state: dict[str, Any], words: list[str]) -> None:
     elif words[0] == "freeze":
         state.update(freeze=True)
     elif words[0] == "freeze-engage":  # one engaged message, frozen before it is sent; released after
-        state.update(freeze=True, frozen_a_h=(float(words[1]), float(words[2])))
+        state.update(frozen_a_h=(float(words[1]), float(words[2])))  # one key: the loop takes it at once
     elif words[0] == "hang":  # freeze right after the next send (and its log line): a teleop that hangs
         state.update(hang=True)
     elif words[0] == "quit":
