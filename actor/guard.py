@@ -42,7 +42,7 @@ from pvp4real.common.config import NetConfig
 log = logging.getLogger("pvp4real.guard")
 POLL_S = 0.005  # the safety thread's period when nothing arrives: a stale takeover is seen within this
 READY_TIMEOUT_S = 60.0
-RING_SIZE = 4096  # Takeovers waiting to be decoded: a flood overflows it only above ~800k messages/s
+RING_SIZE = 256  # Takeovers waiting to be decoded; small: each may pin a 64 KB receive batch (guard RSS)
 REPLY_TIMEOUT_S = 2.0
 PERIOD_REPLY_S = 0.1  # a tick waits this long for the guard's account of the period
 UNRESPONSIVE_S = 2.0  # a guard whose heartbeat is this old is lost: the actor stops the robot itself and exits
