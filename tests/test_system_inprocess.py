@@ -15,7 +15,7 @@ from pvp4real.common.config import ActorConfig, LearnerConfig, TeleopConfig
 from pvp4real.learner.service import LearnerService
 from pvp4real.teleop.client import load_devices, run_client
 from pvp4real.teleop.device import make_device
-from tests.system_helpers import in_thread, recorded_steps, wait_for
+from tests.system_helpers import expected_transitions, in_thread, recorded_steps, wait_for
 
 TASK = "follow"
 TICKS = 300
@@ -37,7 +37,9 @@ def test_weights_rise_transitions_arrive_in_order_takeovers_engage_and_release(h
     teleop_stop = threading.Event()
     teleop = in_thread(run_client, tcfg, teleop_session, make_device(tcfg, teleop_session), teleop_stop)
 
-    acfg = ActorConfig(task=TASK, speedup=10, max_steps=TICKS, wait_learner_s=30, spool_dir=str(tmp_path / "spool"))
+    # connect: the guard's own session joins there (the actor's session below is opened by the test)
+    acfg = ActorConfig(task=TASK, speedup=10, max_steps=TICKS, wait_learner_s=30, spool_dir=str(tmp_path / "spool"),
+                       connect=[hub], record=str(tmp_path / "actor.mcap"))
     actor_session = sessions(connect=[hub])
     driver = make_driver(acfg, actor_session)
     driver.connect()
@@ -62,13 +64,20 @@ def test_weights_rise_transitions_arrive_in_order_takeovers_engage_and_release(h
     for s in steps:
         by_episode.setdefault(s.episode, []).append(s.index)
     for indices in by_episode.values():
-        assert indices == list(range(indices[0], indices[0] + len(indices)))  # in order, no gaps
+        assert indices == sorted(set(indices))  # in order, none twice
     stats = service.ingest.stats
-    assert stats.gaps == 0 and stats.duplicates == 0
-    assert stats.transitions == len(steps) - len(by_episode)
+    # the only gaps are the periods the robot spent stopped (e.g. the simulated human's stream starved on a busy
+    # box: no motion without a person), exactly as the actor counted them; no transition spans one
+    actor_gaps = sum(e.gaps for e in actor.stats.episodes)
+    assert stats.gaps == actor_gaps and stats.duplicates == 0
+    assert stats.transitions == expected_transitions(tmp_path / "actor.mcap", TASK)[0]  # what the actor sent
     assert service.updates >= stats.transitions  # at least one update per transition
     flags = [s.intervened for s in steps if not s.done]
     starts = [s.takeover_start for s in steps]
     released_after_engage = any(a and not b for a, b in itertools.pairwise(flags))
-    assert actor.arbiter.stats.engages >= 1 and any(starts) and released_after_engage
+    assert actor.report()["engages"] >= 1 and any(starts) and released_after_engage
     assert all(s.a_h is not None for s in steps if s.intervened)
+    # every intervened Step names the teleop and the Takeover (its seq) that gave its a_h
+    teleops = {s.teleop for s in steps if s.intervened}
+    assert len(teleops) == 1 and "" not in teleops and all(s.takeover_seq >= 0 for s in steps if s.intervened)
+    assert all(s.teleop == "" and s.takeover_seq == -1 for s in steps if not s.intervened)
