@@ -79,16 +79,23 @@ def test_forged_index_flood_and_per_robot_caps(hub: str, tmp_path: Path) -> None
             assert stats["transitions"] == 79  # indices 0..79 of e0, one after the other
             assert stats["seq_resets"] == {"r0": 1}  # the real Step numbered 41 after the forged one
 
-            # a flood: 10 unique big Steps, each sent 45 times; the record grows by the unique ones only
-            before = sum(p.stat().st_size for p in record_files(run_dir))
+            # a flood: 10 unique big Steps, each sent 45 times; the record grows by the unique ones only, i.e. as
+            # much as the same 10 Steps sent once by another robot (each recorded with its Foxglove views)
+            def record_bytes() -> int:
+                return sum(p.stat().st_size for p in record_files(run_dir))
+
+            r3 = Robot(session, "r3")
+            before = record_bytes()
+            r3.deliver([make_step("r3", i + 1, "h0", i, big=True) for i in range(10)], 10)
+            once = record_bytes() - before
+            before = record_bytes()
             big = [make_step("r1", i + 1, "f0", i, big=True) for i in range(10)]
-            one = len(encode(big[0]))
             for step in big:
                 for _ in range(45):
                     r1.put(step)
             r1.deliver(big, 10)
-            grown = sum(p.stat().st_size for p in record_files(run_dir)) - before
-            assert grown < 10 * one * 3 + (64 << 10), f"record grew {grown} bytes for 10 Steps of {one}"
+            grown = record_bytes() - before
+            assert grown < 1.2 * once + (64 << 10), f"record grew {grown} bytes for 10 Steps recorded once in {once}"
             r1_steps = [s for s in recorded_steps(run_dir) if s.robot == "r1"]
             assert sorted(s.index for s in r1_steps) == list(range(10))  # each exactly once
 
@@ -97,8 +104,8 @@ def test_forged_index_flood_and_per_robot_caps(hub: str, tmp_path: Path) -> None
             r2.deliver([make_step("r2", i + 1, f"g{i}", 0) for i in range(1024)], 1024)
             r0.deliver([make_step("r0", 91 + i, "e1", 10 + i) for i in range(10)], 100)
             stats = wait_for(lambda: (s := read_json(run_dir / "stats.json")).get("watermarks", {}).get("r0") == 100
-                             and s.get("steps", 0) >= 81 + 10 + 1024 + 20 and s, 30, "stats")
+                             and s.get("steps", 0) >= 81 + 10 + 10 + 1024 + 20 and s, 30, "stats")
             assert stats["gaps"] == 0 and stats["evicted_open"] >= 1024 - 64
-            assert stats["transitions"] == 79 + 9 + 19  # e0, f0 (r1), e1: r2's one-Step episodes make none
+            assert stats["transitions"] == 79 + 9 + 9 + 19  # e0, f0 (r1), h0 (r3), e1: r2's one-Step episodes make none
         finally:
             assert interrupt(learner, 120) == 0

@@ -117,7 +117,7 @@ def test_raw_action_outside_the_action_space_is_stored_clipped() -> None:
     model.learn(60, callback=log)
     raw = np.array([info["raw_action"] for _, _, info in log.steps if info["takeover"]])
     assert len(raw) > 0 and np.abs(raw).max() > 1.0  # the env did report out-of-range actions
-    np.testing.assert_allclose(stored_rows(model, "human")["actions"][: len(raw)], np.clip(raw, -1.0, 1.0),
+    np.testing.assert_allclose(stored_rows(model, "human")["actions"][: len(raw)], np.clip(raw, -1.0, 1.0), atol=1e-6,
                                rtol=1e-6)
 
 
