@@ -378,10 +378,10 @@ def test_the_actor_process_streams_through_the_fleet_router(fleet: Path, router:
 
     learner = connect(fleet / "learner" / "zenoh.json5")
     seen = collect(learner, "pvp4real/robot/*/step")
-    learner.declare_subscriber("pvp4real/robot/*/status", lambda s: seen.put((str(s.key_expr), b"")))
-    declare_token(learner, "pvp4real/policy/default/alive/learner")  # what the actor's --wait-learner-s waits for
-    # it starts once the learner's token shows and its Steps match (it then waits out the 30 s for weights)
-    run = run_actor(fleet, router, "robot1", "robot1", "--wait-learner-s", "30")
+    status_sub = learner.declare_subscriber("pvp4real/robot/*/status", lambda s: seen.put((str(s.key_expr), b"")))
+    token = declare_token(learner, "pvp4real/policy/default/alive/learner")  # what --wait-learner-s waits for
+    # it starts once the learner's token shows and its Steps match (then waits out the 10 s for weights: none come)
+    run = run_actor(fleet, router, "robot1", "robot1", "--wait-learner-s", "10")
     assert run.returncode == 0, run.stderr[-2000:]
     keys = keys_until(seen, lambda k: k.count("pvp4real/robot/robot1/step") >= 10, 5.0)
     assert keys.count("pvp4real/robot/robot1/step") == 10 and "pvp4real/robot/robot1/status" in keys
@@ -389,6 +389,8 @@ def test_the_actor_process_streams_through_the_fleet_router(fleet: Path, router:
     run = run_actor(fleet, router, "robot2", "robot1")
     assert run.returncode == 0, run.stderr[-2000:]
     assert keys_until(seen, lambda k: bool(k), NO_MESSAGE_S) == []
+    status_sub.undeclare()
+    token.undeclare()
 
 
 # ------------------------------------------------------------------ least privilege (issue 12)
