@@ -46,7 +46,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def make_steps(task: str, robot: str, episode: str, n: int, seed: int = 0) -> list[bytes]:
+def make_steps(task: str, robot: str, episode: str, n: int, seed: int = 0, first_seq: int = 0) -> list[bytes]:
     """`n` Steps of one episode from the fake world (real frames), encoded, with takeovers every other 10."""
     sim = make_sim(task, seed=seed)
     frame = sim.reset(seed=seed)
@@ -55,7 +55,7 @@ def make_steps(task: str, robot: str, episode: str, n: int, seed: int = 0) -> li
     for i in range(n):
         a_n = rng.uniform(-1, 1, 2).astype(np.float32)
         engaged = (i // 10) % 2 == 1
-        step = Step(robot=robot, t=0.2 * i, seq=i, episode=episode, index=i, a_n=a_n,
+        step = Step(robot=robot, t=0.2 * i, seq=first_seq + i, episode=episode, index=i, a_n=a_n,
                     a_h=np.array([0.8, 0.0], np.float32) if engaged else None, intervened=engaged,
                     takeover_start=engaged and i % 10 == 0, weights_version=0,
                     rgb=frame.get("rgb"), depth=frame.get("depth"), box=frame.get("box"))
@@ -133,6 +133,23 @@ def _wait_progress(count: Callable[[], int], target: int, idle_s: float) -> None
             last, since = now, time.monotonic()
 
 
+def _resend_uncovered(pub: Any, service: Any, sent: list[bytes], idle_s: float, rounds: int = 5) -> int:
+    """Like an actor (acknowledged delivery, issue 11): re-sends what the learner's watermark does not cover yet,
+    so a sample Zenoh lost on an overloaded box (a link closed after `wait_before_close`) is counted, not lost.
+    `sent[i]` has seq i; returns how many Steps were sent again."""
+    resent = 0
+    for _ in range(rounds):
+        mark = service.marks.get("robot0")
+        first = 0 if mark is None else mark + 1
+        if first >= len(sent):
+            break
+        for data in sent[first:]:
+            pub.put(data)
+        resent += len(sent) - first
+        _wait_progress(lambda: (service.marks.get("robot0") or 0) + 1, len(sent), idle_s)
+    return resent
+
+
 def _wait(predicate: Callable[[], bool], timeout: float, what: str) -> None:
     deadline = time.monotonic() + timeout
     while not predicate():
@@ -150,7 +167,7 @@ def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, ti
     cfg = LearnerConfig(task=task, listen=[hub], batch_size=batch_size, device="cpu", run_dir=str(run_dir),
                         view=case != "off", view_port=0, checkpoint_every_steps=10**6)
     warm = make_steps(task, "robot0", "robot0-warm-0", WARMUP + FILL)
-    burst = make_steps(task, "robot0", "robot0-b-1", steps)
+    burst = make_steps(task, "robot0", "robot0-b-1", steps, first_seq=WARMUP + FILL)
     with transport.open_session(cfg) as learner_session, \
             transport.open_session(NetConfig(connect=[hub])) as robot_session:
         service = LearnerService(cfg, learner_session, run_dir)
@@ -177,6 +194,7 @@ def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, ti
             pub.put(data)
         _wait_progress(lambda: service.ingest.stats.steps, WARMUP + FILL + steps, idle_s)
         elapsed = time.monotonic() - started
+        resent = _resend_uncovered(pub, service, [*warm, *burst], idle_s)
         view_cpu = _view_cpu(service.view) - cpu_before
         view = service.view.tracks["robot0"] if service.view is not None else None
         dropped = service.view.dropped_steps() if service.view is not None else 0
@@ -191,6 +209,7 @@ def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, ti
         pub.undeclare()
     s = service.ingest.stats
     return {"case": case, "task": task, "steps": steps, "transitions_per_s": round((steps - 1) / elapsed, 1),
+            "resent": resent,
             "steps_ingested": s.steps - WARMUP - FILL, "gaps": s.gaps, "missing_steps": s.missing_steps,
             "bad": service.bad, "view_shown": view.shown if view else 0, "view_skipped": view.skipped if view else 0,
             "view_dropped": dropped, "logged_while_stalled": logged if client is not None else 0,
