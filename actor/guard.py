@@ -69,12 +69,14 @@ def guard_net(cfg: Any, extra_connect: list[str] | None = None) -> NetConfig:
     peers cannot listen on one port), and listens on the actor's listen host, port chosen by the OS."""
     if cfg.mode == "client":
         return NetConfig(mode="client", connect=list(cfg.connect), zenoh_config=cfg.zenoh_config,
-                         lease_ms=cfg.lease_ms, multicast_scouting=cfg.multicast_scouting)
+                         lease_ms=cfg.lease_ms, multicast_scouting=cfg.multicast_scouting,
+                         insecure=getattr(cfg, "insecure", False))
     own = [_local(e) for e in cfg.listen if not e.endswith(":0")]
     connect = list(dict.fromkeys([*cfg.connect, *own, *(extra_connect or [])]))
     host = _host(cfg.listen[0]) if cfg.listen else "127.0.0.1"
     return NetConfig(mode="peer", connect=connect, listen=[f"tcp/{host}:0"], zenoh_config=cfg.zenoh_config,
-                     lease_ms=cfg.lease_ms, multicast_scouting=cfg.multicast_scouting)
+                     lease_ms=cfg.lease_ms, multicast_scouting=cfg.multicast_scouting,
+                     insecure=getattr(cfg, "insecure", False))  # the actor's own choice, refused or warned alike
 
 
 def _host(endpoint: str) -> str:
