@@ -116,9 +116,11 @@ def actor_summary(report: Mapping[str, Any]) -> str:
 
 
 def learner_line(report: Mapping[str, Any], updates_per_s: float | None, device: str) -> str:
-    """Per robot transitions and takeover rate (when the report has `robots`), updates/s, buffers, weights."""
+    """Per robot transitions, takeover rate and weights lag (when the report has `robots`), updates/s, buffers,
+    weights."""
     robots = report.get("robots") or {}
     per_robot = ", ".join(f"{rid} {r.get('transitions', 0)} transitions, takeover {pct(r.get('takeover_rate', 0.0))}"
+                          + (f", weights lag {r['weights_lag_steps']} steps" if "weights_lag_steps" in r else "")
                           for rid, r in sorted(robots.items()))
     buffers = report.get("buffers") or {}
     parts = [per_robot or f"{report.get('transitions', 0)} transitions, takeover "

@@ -17,6 +17,11 @@ max(wall-clock seconds at start, the last epoch used + 1), written into the run 
 anything is published and kept in every checkpoint set. Bound: 2^24 publications per epoch (at 5 Hz, 38
 days; past it the epoch goes up by one), and the version fits an int64 until the year 2^39 s.
 
+`report()` (what `stats.json` holds) also has, per robot heard from, `robots`: {id: {steps, transitions,
+takeover_rate, takeover_rate_last_500, weights_version, weights_lag_steps, weights_lag_versions}}
+(`learner/robot_stats.py` defines the weights lag in Steps), and `buffers`: {human, novice, frames,
+bytes_per_step} (rows of D_h and D_n, frames stored, replay bytes per stored step).
+
 `--resume` loads the run folder's current checkpoint set and replays its MCAP records into fresh buffers
 (and the watermarks). The run folder is created only once the model exists (a learner that fails at start
 leaves none).
@@ -48,6 +53,7 @@ from pvp4real.learner import checkpoint
 from pvp4real.learner.delivery import RobotInbox, Watermarks
 from pvp4real.learner.ingest import Ingest, Transition, frame_of
 from pvp4real.learner.labels import TakeoverLedger, as_novice  # issue 12
+from pvp4real.learner.robot_stats import RobotStats  # issue 14: per-robot figures of report()
 
 log = logging.getLogger("pvp4real.learner")
 STATS = "stats.json"
@@ -104,6 +110,7 @@ class LearnerService:
         self.published_version = -1
         self.resumed_from: dict[str, Any] | None = None
         self.takeovers: list[bool] = []
+        self.robot_stats = RobotStats()  # per robot: transitions, takeover rate, weights lag (issue 14)
         self.durable_log: collections.deque[tuple[str, int, float, float]] = collections.deque(maxlen=DURABLE_LOG)
         self._last_publish = time.monotonic()
         self._last_checkpoint_at = 0
@@ -170,7 +177,7 @@ class LearnerService:
             if transition is not None:
                 _feed(model, transition)
                 self.fed += 1
-            self._note_step(step)
+            self._note_step(step, transition is not None)
         self.marks.take_changed()
         self._last_checkpoint_at = self.fed
         log.info("resume: replayed %d recorded Steps into %d transitions", count, self.fed)
@@ -291,7 +298,7 @@ class LearnerService:
         self.durable_log.append((robot, step.seq, arrived, time.monotonic()))
         self._marks_due()  # before ingest: the robot hears of it without waiting for the frame work
         transition = self.ingest.add(step)
-        self._note_step(step)
+        self._note_step(step, transition is not None)
         if transition is not None:
             self.ready.append(transition)
             with self.work:
@@ -315,7 +322,8 @@ class LearnerService:
         self.session.put(topics.durable(self.cfg.policy, robot), data, congestion_control=DURABLE.congestion,
                          priority=DURABLE.priority)
 
-    def _note_step(self, step: Step) -> None:
+    def _note_step(self, step: Step, transition: bool) -> None:
+        self.robot_stats.step(step.robot, step.weights_version, step.intervened, step.done, transition)
         if not step.done:
             self.takeovers.append(bool(step.intervened))
             del self.takeovers[:-20_000]
@@ -404,6 +412,7 @@ class LearnerService:
         self.weights_pub.put(data)
         self._latest_weights = data
         self.published_version = version
+        self.robot_stats.published(version)
 
     def _answer_queries(self) -> None:
         while True:
@@ -458,6 +467,7 @@ class LearnerService:
                 "takeover_history": _windowed(self.takeovers, 100), "resumed_from": self.resumed_from,
                 "recorded": self.recorder.count, "labels": self.labels.report(),
                 "human_rows": self.model.replay_buffer.human.size(),
+                "robots": self.robot_stats.report(), "buffers": _buffers(self.model.replay_buffer),
                 "durable_log": {"robot": [e[0] for e in log_], "seq": [e[1] for e in log_],
                                 "arrived": [e[2] for e in log_], "durable": [e[3] for e in log_]}}
 
@@ -486,6 +496,14 @@ def _read_epoch(run_dir: Path) -> int:
 
 def _windowed(flags: list[bool], window: int) -> list[float]:
     return [float(np.mean(flags[i:i + window])) for i in range(0, len(flags) - window + 1, window)]
+
+
+def _buffers(rb: Any) -> dict[str, Any]:
+    """Rows in D_h and D_n, frames stored (0 without images) and replay bytes per stored step."""
+    size = rb.size()
+    return {"human": rb.human.size(), "novice": rb.novice.size(),
+            "frames": rb.frames.frames_in_use if rb.frames is not None else 0,
+            "bytes_per_step": round(rb.storage_bytes() / size, 1) if size else 0.0}
 
 
 def _feed(model: Any, t: Transition) -> None:
