@@ -4,6 +4,12 @@ processes on this machine, talking over Zenoh on loopback exactly as on a real d
 It trains for `--steps` actor ticks (the fake robot runs `--speedup` times faster than real time),
 then evaluates the final policy on every sub-task, prints the table and writes the run folder:
 config, checkpoint, MCAP record, `results.json`, `curves.png` (takeover rate and success) and logs.
+
+`--robots N` (a fleet, issue 14): N fake robots `r0 .. r{N-1}` (world seeds seed, seed+1, ...), each with
+its own simulated-human teleop process, share the one learner; `--steps` is their total (each robot
+makes steps/N). Per-robot logs and stats are `actor-<id>.log`, `teleop-<id>.log`, `actor-stats-<id>.json`;
+`results.json` adds per-robot transitions, takeover rates and weights lag (from the learner's report).
+With one robot (the default) names are as before: `robot0`, `actor.log`, `actor-stats.json`.
 """
 
 from __future__ import annotations
@@ -18,11 +24,13 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 from pvp4real.common.config import ConfigError, UserError, option, parse_or_exit, to_toml
 
 PROGRESS_EVERY_S = 5.0
+MAX_ROBOTS = 16  # processes on one machine: 2 per robot
+TELEOP_UP_S = 60.0  # a robot's teleop must show its liveliness token within this before its actor starts
 
 
 @dataclasses.dataclass
@@ -30,7 +38,8 @@ class DemoConfig:
     """pvp4real demo: learner + actor (fake robot) + teleop (simulated human) as three processes, then eval."""
 
     task: Literal["nav", "follow"] = option("follow", "task to learn")
-    steps: int = option(2000, "actor ticks of training (the paper: about 2,000)")
+    steps: int = option(2000, "actor ticks of training, all robots together (the paper: about 2,000)")
+    robots: int = option(1, "fake robots, each with its own simulated human, sharing the learner (steps/N each)")
     speedup: float = option(4.0, "fake robot's clock: this many times faster than real time")
     embodiment: Literal["coco", "go2"] = option("coco", "fake robot's embodiment profile")
     batch_size: int = option(0, "minibatch N (0: the paper's 1024 for follow, 64 for nav on a CPU)")
@@ -46,6 +55,10 @@ class DemoConfig:
 
         if self.steps < 10:
             raise ConfigError(f"steps: at least 10, got {self.steps}")
+        if not 1 <= self.robots <= MAX_ROBOTS:
+            raise ConfigError(f"robots: must be in [1, {MAX_ROBOTS}], got {self.robots}")
+        if self.steps < 10 * self.robots:
+            raise ConfigError(f"steps: at least 10 per robot ({10 * self.robots} for {self.robots}), got {self.steps}")
         check_device(self.device)
 
 
@@ -73,20 +86,43 @@ def _batch(cfg: DemoConfig) -> int:
     return 1024 if cfg.task == "follow" else 64  # design §10: the CNN update at N=1024 needs a GPU
 
 
+class Robot(NamedTuple):
+    """One fake robot of the demo: its id, Steps, world seed, and the suffix of its files and processes."""
+
+    id: str
+    steps: int
+    seed: int
+    suffix: str
+
+    def stats_file(self, run_dir: Path) -> Path:
+        return run_dir / f"actor-stats{self.suffix}.json"
+
+
+def fleet(cfg: DemoConfig) -> list[Robot]:
+    """`robot0` alone, or r0 .. r{N-1} sharing `steps` (the first ones take the remainder), seeds seed + i."""
+    if cfg.robots == 1:
+        return [Robot("robot0", cfg.steps, cfg.seed, "")]
+    share, extra = divmod(cfg.steps, cfg.robots)
+    return [Robot(f"r{i}", share + (i < extra), cfg.seed + i, f"-r{i}") for i in range(cfg.robots)]
+
+
 def commands(cfg: DemoConfig, run_dir: Path, port: int) -> dict[str, list[str]]:
-    """The three processes' command lines (the real entry points, through the `pvp4real` dispatcher)."""
+    """Every process's command line (the real entry points, through the `pvp4real` dispatcher): the learner,
+    then per robot its teleop (`teleop<suffix>`) and its actor (`actor<suffix>`)."""
     hub = f"tcp/127.0.0.1:{port}"
     base = [sys.executable, "-m", "pvp4real.common.cli"]
-    return {
-        "learner": [*base, "learner", "--task", cfg.task, "--listen", hub, "--run-dir", str(run_dir),
-                    "--batch-size", str(_batch(cfg)), "--utd-max", str(cfg.utd), "--variant", cfg.variant,
-                    "--seed", str(cfg.seed), "--device", cfg.device],
-        "teleop": [*base, "teleop", "--device", "simulated", "--connect", hub],
-        "actor": [*base, "actor", "--driver", "fake", "--task", cfg.task, "--embodiment", cfg.embodiment,
-                  "--connect", hub, "--speedup", str(cfg.speedup), "--max-steps", str(cfg.steps),
-                  "--seed", str(cfg.seed), "--wait-learner-s", "30",
-                  "--stats-file", str(run_dir / "actor-stats.json"), "--spool-dir", str(run_dir / "spool")],
-    }
+    argv = {"learner": [*base, "learner", "--task", cfg.task, "--listen", hub, "--run-dir", str(run_dir),
+                        "--batch-size", str(_batch(cfg)), "--utd-max", str(cfg.utd), "--variant", cfg.variant,
+                        "--seed", str(cfg.seed), "--device", cfg.device]}
+    for robot in fleet(cfg):
+        argv[f"teleop{robot.suffix}"] = [*base, "teleop", "--device", "simulated", "--robot", robot.id,
+                                         "--connect", hub]
+        argv[f"actor{robot.suffix}"] = [
+            *base, "actor", "--driver", "fake", "--robot", robot.id, "--task", cfg.task, "--embodiment",
+            cfg.embodiment, "--connect", hub, "--speedup", str(cfg.speedup), "--max-steps", str(robot.steps),
+            "--seed", str(robot.seed), "--wait-learner-s", "30", "--stats-file", str(robot.stats_file(run_dir)),
+            "--spool-dir", str(run_dir / f"spool{robot.suffix}")]
+    return argv
 
 
 class Processes:
@@ -130,13 +166,26 @@ def _read_json(path: Path) -> dict[str, Any]:
         return {}
 
 
-def _progress(cfg: DemoConfig, run_dir: Path, status: Any, started: float) -> str:
+def _progress(cfg: DemoConfig, run_dir: Path, views: dict[str, Any], started: float) -> str:
     learner = _read_json(run_dir / "stats.json")
-    s = status.latest
-    robot = (f"robot: {s.steps:5d}/{cfg.steps} steps, {s.mode:7s}, takeover {s.takeover_rate:4.0%}, "
-             f"weights v{s.weights_version}" if s else "robot: not yet")
-    return (f"[{time.monotonic() - started:6.1f} s] {robot} | learner: {learner.get('transitions', 0)} transitions, "
+    robots = fleet(cfg)
+    if len(robots) == 1:
+        s = views[robots[0].id].latest
+        shown = (f"robot: {s.steps:5d}/{cfg.steps} steps, {s.mode:7s}, takeover {s.takeover_rate:4.0%}, "
+                 f"weights v{s.weights_version}" if s else "robot: not yet")
+    else:
+        shown = "robots: " + ", ".join(_robot_progress(r, views[r.id].latest, learner.get("robots") or {})
+                                       for r in robots)
+    return (f"[{time.monotonic() - started:6.1f} s] {shown} | learner: {learner.get('transitions', 0)} transitions, "
             f"{learner.get('updates', 0)} updates, {learner.get('gaps', 0)} gaps")
+
+
+def _robot_progress(robot: Robot, status: Any, learned: dict[str, Any]) -> str:
+    if status is None:
+        return f"{robot.id} not yet"
+    lag = learned.get(robot.id, {}).get("weights_lag_steps")
+    return (f"{robot.id} {status.steps}/{robot.steps} {status.mode} takeover {status.takeover_rate:.0%}"
+            + ("" if lag is None else f" lag {lag}"))
 
 
 class StatusView:
@@ -158,16 +207,48 @@ class StatusView:
         self._sub.undeclare()
 
 
-def _wait_delivered(run_dir: Path, timeout: float) -> None:
-    """Until the learner has every Step the actor sent (in flight or spooled at its exit), or `timeout`."""
-    sent = _read_json(run_dir / "actor-stats.json").get("steps", 0)
+def _wait_delivered(run_dir: Path, robots: list[Robot], timeout: float) -> None:
+    """Until the learner has every Step the actors sent (in flight or spooled at their exit), or `timeout`."""
+    sent = sum(_read_json(r.stats_file(run_dir)).get("steps", 0) for r in robots)
     deadline = time.monotonic() + timeout
     while _read_json(run_dir / "stats.json").get("steps", 0) < sent and time.monotonic() < deadline:
         time.sleep(0.2)
 
 
+def _wait_teleop(session: Any, robot: Robot, run_dir: Path) -> None:
+    """Until the robot's teleop holds its liveliness token (an actor may refuse to move without one)."""
+    from pvp4real.common import topics
+    from pvp4real.common.transport import LivelinessWatch
+
+    keys = [topics.teleop_alive(robot.id, topics.ANY)]
+    with contextlib.suppress(ValueError):  # the older per-robot token, while teleops still declare it
+        keys.append(topics.robot_alive(robot.id, "teleop"))
+    watches = [LivelinessWatch(session, key) for key in keys]
+    try:
+        deadline = time.monotonic() + TELEOP_UP_S
+        while not any(w.alive() for w in watches):
+            if time.monotonic() >= deadline:
+                log = run_dir / f"teleop{robot.suffix}.log"
+                raise DemoError(f"the teleop of {robot.id} did not come up: {_last_line(log)} (see {log})")
+            time.sleep(0.05)
+    finally:
+        for w in watches:
+            w.close()
+
+
+def _start_robots(cfg: DemoConfig, run_dir: Path, argv: dict[str, list[str]], procs: Processes,
+                  session: Any) -> dict[str, subprocess.Popen]:
+    """Each robot's teleop, then (once the teleop is up) its actor."""
+    actors = {}
+    for robot in fleet(cfg):
+        procs.start(f"teleop{robot.suffix}", argv[f"teleop{robot.suffix}"])
+        _wait_teleop(session, robot, run_dir)
+        actors[robot.id] = procs.start(f"actor{robot.suffix}", argv[f"actor{robot.suffix}"])
+    return actors
+
+
 def train(cfg: DemoConfig, run_dir: Path) -> dict[str, Any]:
-    """Runs the three processes until the actor has made its steps and the learner its updates."""
+    """Runs the processes until every actor has made its steps and the learner its updates."""
     from pvp4real.common import topics
     from pvp4real.common.config import NetConfig
     from pvp4real.common.transport import LivelinessWatch, open_session
@@ -176,6 +257,7 @@ def train(cfg: DemoConfig, run_dir: Path) -> dict[str, Any]:
     argv = commands(cfg, run_dir, port)
     (run_dir / "commands.json").write_text(json.dumps(argv, indent=1))  # how each process was started
     started = time.monotonic()
+    robots = fleet(cfg)
     with Processes(run_dir) as procs, open_session(NetConfig(connect=[f"tcp/127.0.0.1:{port}"])) as session:
         procs.start("learner", argv["learner"])
         watch = LivelinessWatch(session, topics.learner_alive("default"))
@@ -183,22 +265,32 @@ def train(cfg: DemoConfig, run_dir: Path) -> dict[str, Any]:
             raise DemoError(f"the learner did not come up: {_last_line(run_dir / 'learner.log')} "
                             f"(see {run_dir / 'learner.log'})")
         watch.close()
-        procs.start("teleop", argv["teleop"])
-        actor = procs.start("actor", argv["actor"])
-        status = StatusView(session)
+        views = {r.id: StatusView(session, r.id) for r in robots}
+        actors = _start_robots(cfg, run_dir, argv, procs, session)
+        driving = time.monotonic()
         next_print = 0.0
-        while actor.poll() is None:
+        while any(a.poll() is None for a in actors.values()):
             if time.monotonic() >= next_print:
-                print(_progress(cfg, run_dir, status, started), flush=True)
+                print(_progress(cfg, run_dir, views, started), flush=True)
                 next_print = time.monotonic() + PROGRESS_EVERY_S
             time.sleep(0.2)
-        status.close()
-        print(f"actor done (exit {actor.returncode}); the learner finishes its updates ...", flush=True)
-        _wait_delivered(run_dir, 60.0)
-        procs.stop("teleop", 10.0)
+        drive_s = time.monotonic() - driving
+        for view in views.values():
+            view.close()
+        exits = {rid: a.returncode for rid, a in actors.items()}
+        print(f"actors done (exit {_exit(exits)}); the learner finishes its updates ...", flush=True)
+        _wait_delivered(run_dir, robots, 60.0)
+        for robot in robots:
+            procs.stop(f"teleop{robot.suffix}", 10.0)
         code = procs.stop("learner", 1800.0)
-        print(_progress(cfg, run_dir, status, started), flush=True)
-    return {"train_wall_s": time.monotonic() - started, "actor_exit": actor.returncode, "learner_exit": code}
+        print(_progress(cfg, run_dir, views, started), flush=True)
+    return {"train_wall_s": time.monotonic() - started, "drive_wall_s": drive_s, "actor_exit": _exit(exits),
+            "actor_exits": exits, "learner_exit": code}
+
+
+def _exit(codes: dict[str, int | None]) -> int | None:
+    """0 when every actor exited 0, else the first other code."""
+    return next((c for c in codes.values() if c != 0), 0)
 
 
 def run(cfg: DemoConfig) -> dict[str, Any]:
@@ -210,7 +302,9 @@ def run(cfg: DemoConfig) -> dict[str, Any]:
     run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg.task)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "demo.toml").write_text(to_toml(cfg))
-    print(f"pvp4real demo: task {cfg.task}, {cfg.steps} steps at x{cfg.speedup}, run folder {run_dir}", flush=True)
+    fleet_text = f" ({cfg.robots} robots, {cfg.steps // cfg.robots} steps each)" if cfg.robots > 1 else ""
+    print(f"pvp4real demo: task {cfg.task}, {cfg.steps} steps{fleet_text} at x{cfg.speedup}, run folder {run_dir}",
+          flush=True)
     timing = train(cfg, run_dir)
     curves = curves_from_records(record_files(run_dir))
     plot(curves, run_dir / "curves.png", f"PVP4Real demo: {cfg.task}, simulated human")
@@ -230,19 +324,37 @@ def _results(cfg: DemoConfig, run_dir: Path, timing: dict, curves: Any, table: d
     from pvp4real.common.sim.evaluate import paper_column
 
     learner = _read_json(run_dir / "stats.json")
-    actor = _read_json(run_dir / "actor-stats.json")
+    robots = per_robot(cfg, run_dir, learner)
     return {
         "task": cfg.task, "embodiment": cfg.embodiment, "policy": str(run_dir / "policy.weights"), "steps": cfg.steps,
-        "speedup": cfg.speedup, "batch_size": _batch(cfg), "variant": cfg.variant,
+        "n_robots": cfg.robots, "speedup": cfg.speedup, "batch_size": _batch(cfg), "variant": cfg.variant,
         "wall_s": round(wall_s, 1), **{k: round(v, 1) if isinstance(v, float) else v for k, v in timing.items()},
         "training": {"transitions": learner.get("transitions"), "updates": learner.get("updates"),
                      "gaps": learner.get("gaps"), "duplicates": learner.get("duplicates"),
                      "episodes": len(curves.episode_success),
                      "takeover_rate_overall": round(curves.takeover_rate(len(curves.takeover)), 3),
                      "takeover_rate_last_500": round(curves.takeover_rate(500), 3),
-                     "weights_version_at_robot": actor.get("weights_version")},
-        "eval": table, "paper_pvp4real": paper_column(cfg.task, cfg.embodiment),
+                     "weights_version_at_robot": min((r["weights_version_at_robot"] for r in robots.values()),
+                                                     default=None),
+                     "buffers": learner.get("buffers")},
+        "robots": robots, "eval": table, "paper_pvp4real": paper_column(cfg.task, cfg.embodiment),
     }
+
+
+def per_robot(cfg: DemoConfig, run_dir: Path, learner: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Per robot: its ticks and Steps sent (ticks + terminal Steps, its actor's stats), and what the learner's
+    report says of it."""
+    out = {}
+    for robot in fleet(cfg):
+        actor = _read_json(robot.stats_file(run_dir))
+        heard = (learner.get("robots") or {}).get(robot.id, {})
+        out[robot.id] = {"ticks": actor.get("ticks"), "steps": actor.get("steps"), "seed": robot.seed,
+                         "transitions": heard.get("transitions", 0),
+                         "takeover_rate": heard.get("takeover_rate"),
+                         "takeover_rate_last_500": heard.get("takeover_rate_last_500"),
+                         "weights_lag_steps": heard.get("weights_lag_steps"),
+                         "weights_version_at_robot": actor.get("weights_version")}
+    return out
 
 
 def format_table(results: dict) -> str:
@@ -252,10 +364,19 @@ def format_table(results: dict) -> str:
     evaluation = {"task": results["task"], "embodiment": results.get("embodiment", "coco"),
                   "policy": results.get("policy", "policy.weights"), "subtasks": results["eval_detail"]}
     t = results["training"]
+    robots = results.get("robots") or {}
+    rows = "".join(_robot_row(rid, r) for rid, r in robots.items()) if len(robots) > 1 else ""
     return (eval_table(evaluation) + "\n"
             f"takeover rate, last 500 steps: {t['takeover_rate_last_500']:.1%} (overall "
             f"{t['takeover_rate_overall']:.1%}); {t['transitions']} transitions, {t['updates']} updates; "
-            f"wall {results['wall_s']:.0f} s")
+            f"wall {results['wall_s']:.0f} s" + rows)
+
+
+def _robot_row(rid: str, r: dict[str, Any]) -> str:
+    rate = r.get("takeover_rate")
+    return (f"\n  {rid}: {r.get('steps')} steps, {r.get('transitions')} transitions, takeover "
+            + ("n/a" if rate is None else f"{rate:.1%} (last 500 {r.get('takeover_rate_last_500') or 0:.1%})")
+            + f", weights lag {r.get('weights_lag_steps')} steps")
 
 
 def cli(argv: list[str]) -> int:

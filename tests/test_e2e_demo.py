@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pvp4real.common.protocol import Step, decode
 from pvp4real.common.recording import read_records
 from pvp4real.learner.policy_file import load_policy
 
@@ -46,3 +47,34 @@ def test_short_demo_writes_a_complete_run_folder(tmp_path: Path) -> None:
         assert demo_header in proc.stdout.splitlines()  # one table format for eval and demo
         assert proc.returncode == 0, proc.stderr[-3000:]
         assert set(json.loads(table.read_text())["subtasks"]) == set(results["eval"])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_two_robot_demo_feeds_one_learner_from_both_robots(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pvp4real.common.cli", "demo", "--task", "follow", "--robots", "2", "--steps", "60",
+         "--speedup", "5", "--batch-size", "16", "--eval-trials", "1", "--run-dir", str(run_dir)],
+        capture_output=True, text=True, timeout=280)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "robots: r0" in proc.stdout and "sub-task" in proc.stdout  # per-robot progress, then the table
+    results = json.loads((run_dir / "results.json").read_text())
+    robots = results["robots"]
+    assert set(robots) == {"r0", "r1"} and results["n_robots"] == 2
+    assert [robots[r]["seed"] for r in ("r0", "r1")] == [0, 1]  # different worlds
+    for rid in ("r0", "r1"):
+        assert robots[rid]["ticks"] == 30  # steps/N each
+        assert 0 < robots[rid]["transitions"] <= 30 and 0.0 <= robots[rid]["takeover_rate"] <= 1.0
+        assert robots[rid]["weights_lag_steps"] >= 0 and robots[rid]["weights_version_at_robot"] >= 1
+    learner = json.loads((run_dir / "stats.json").read_text())
+    buffers = learner["buffers"]  # every transition of both robots is in the learner's buffers
+    assert buffers["human"] + buffers["novice"] == learner["fed"] == robots["r0"]["transitions"] + \
+        robots["r1"]["transitions"] == results["training"]["transitions"]
+    recorded = [decode(r.data, Step) for r in read_records([run_dir / "record-0.mcap"], schema="Step")]
+    assert {s.robot for s in recorded} == {"r0", "r1"} and len(recorded) == learner["steps"]
+    assert learner["steps"] == robots["r0"]["steps"] + robots["r1"]["steps"]
+    commands = json.loads((run_dir / "commands.json").read_text())
+    for rid in ("r0", "r1"):  # each robot has its own simulated human
+        assert commands[f"teleop-{rid}"][-4:-2] == ["--robot", rid] and "simulated" in commands[f"teleop-{rid}"]
+        assert (run_dir / f"actor-stats-{rid}.json").is_file() and (run_dir / f"teleop-{rid}.log").is_file()
