@@ -29,8 +29,9 @@ def test_three_processes_by_hand_show_progress_and_leave_curves_and_results(tmp_
                  "the teleop to see the robot's Status")
         wait_for(lambda: re.search(r"step \d+ \(\d+\.\d/s\) .*weights v\d+.*learner alive \| teleop alive",
                                    logs["actor"].read_text()), WAIT_S, "the actor's progress line")
-        wait_for(lambda: re.search(r"\d+ transitions, takeover \d+% \| \d+ updates \(\d+\.\d/s\) .*weights v\d+ "
-                                   r"\| device cpu", logs["learner"].read_text()), WAIT_S, "the learner's line")
+        wait_for(lambda: re.search(r"r0 \d+ transitions, takeover \d+%, weights lag \d+ steps \| \d+ updates "
+                                   r"\(\d+\.\d/s\) .*weights v\d+ \| device cpu", logs["learner"].read_text()),
+                 WAIT_S, "the learner's line (per robot: transitions, takeover rate, weights lag)")
     finally:
         codes = [interrupt(p, 120.0) for p in procs]
     assert codes == [0, 0, 0], {n: p.read_text()[-2000:] for n, p in logs.items()}
