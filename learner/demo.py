@@ -269,9 +269,11 @@ def train(cfg: DemoConfig, run_dir: Path) -> dict[str, Any]:
         actors = _start_robots(cfg, run_dir, argv, procs, session)
         driving = time.monotonic()
         next_print = 0.0
+        lags: dict[str, list[int]] = {r.id: [] for r in robots}
         while any(a.poll() is None for a in actors.values()):
             if time.monotonic() >= next_print:
                 print(_progress(cfg, run_dir, views, started), flush=True)
+                _sample_lags(run_dir, lags)
                 next_print = time.monotonic() + PROGRESS_EVERY_S
             time.sleep(0.2)
         drive_s = time.monotonic() - driving
@@ -285,7 +287,15 @@ def train(cfg: DemoConfig, run_dir: Path) -> dict[str, Any]:
         code = procs.stop("learner", 1800.0)
         print(_progress(cfg, run_dir, views, started), flush=True)
     return {"train_wall_s": time.monotonic() - started, "drive_wall_s": drive_s, "actor_exit": _exit(exits),
-            "actor_exits": exits, "learner_exit": code}
+            "actor_exits": exits, "learner_exit": code, "lag_samples": lags}
+
+
+def _sample_lags(run_dir: Path, lags: dict[str, list[int]]) -> None:
+    """Each robot's weights lag (Steps) as the learner's stats.json says now (one sample per progress line)."""
+    heard = _read_json(run_dir / "stats.json").get("robots") or {}
+    for rid, samples in lags.items():
+        if rid in heard:
+            samples.append(int(heard[rid].get("weights_lag_steps", 0)))
 
 
 def _exit(codes: dict[str, int | None]) -> int | None:
@@ -324,7 +334,8 @@ def _results(cfg: DemoConfig, run_dir: Path, timing: dict, curves: Any, table: d
     from pvp4real.common.sim.evaluate import paper_column
 
     learner = _read_json(run_dir / "stats.json")
-    robots = per_robot(cfg, run_dir, learner)
+    timing = dict(timing)
+    robots = per_robot(cfg, run_dir, learner, timing.pop("lag_samples", {}))
     return {
         "task": cfg.task, "embodiment": cfg.embodiment, "policy": str(run_dir / "policy.weights"), "steps": cfg.steps,
         "n_robots": cfg.robots, "speedup": cfg.speedup, "batch_size": _batch(cfg), "variant": cfg.variant,
@@ -341,7 +352,8 @@ def _results(cfg: DemoConfig, run_dir: Path, timing: dict, curves: Any, table: d
     }
 
 
-def per_robot(cfg: DemoConfig, run_dir: Path, learner: dict[str, Any]) -> dict[str, dict[str, Any]]:
+def per_robot(cfg: DemoConfig, run_dir: Path, learner: dict[str, Any],
+              lags: dict[str, list[int]]) -> dict[str, dict[str, Any]]:
     """Per robot: its ticks and Steps sent (ticks + terminal Steps, its actor's stats), and what the learner's
     report says of it."""
     out = {}
@@ -353,8 +365,16 @@ def per_robot(cfg: DemoConfig, run_dir: Path, learner: dict[str, Any]) -> dict[s
                          "takeover_rate": heard.get("takeover_rate"),
                          "takeover_rate_last_500": heard.get("takeover_rate_last_500"),
                          "weights_lag_steps": heard.get("weights_lag_steps"),
+                         "weights_lag_steps_while_driving": _mean_max(lags.get(robot.id, [])),
                          "weights_version_at_robot": actor.get("weights_version")}
     return out
+
+
+def _mean_max(samples: list[int]) -> dict[str, Any]:
+    """Mean and max of the lag samples taken while the robots drove (one per progress line)."""
+    if not samples:
+        return {"mean": None, "max": None, "samples": 0}
+    return {"mean": round(sum(samples) / len(samples), 2), "max": max(samples), "samples": len(samples)}
 
 
 def format_table(results: dict) -> str:
