@@ -78,3 +78,25 @@ def test_a_two_robot_demo_feeds_one_learner_from_both_robots(tmp_path: Path) -> 
     for rid in ("r0", "r1"):  # each robot has its own simulated human
         assert commands[f"teleop-{rid}"][-4:-2] == ["--robot", rid] and "simulated" in commands[f"teleop-{rid}"]
         assert (run_dir / f"actor-stats-{rid}.json").is_file() and (run_dir / f"teleop-{rid}.log").is_file()
+
+
+def test_a_fleet_shares_the_steps_each_robot_with_its_own_world_and_simulated_human(tmp_path: Path) -> None:
+    from pvp4real.common.config import ConfigError
+    from pvp4real.learner.demo import DemoConfig, commands, fleet
+
+    cfg = DemoConfig(steps=2002, robots=4, seed=7)
+    robots = fleet(cfg)
+    assert [r.id for r in robots] == ["r0", "r1", "r2", "r3"] and [r.seed for r in robots] == [7, 8, 9, 10]
+    assert [r.steps for r in robots] == [501, 501, 500, 500] and sum(r.steps for r in robots) == cfg.steps
+    argv = commands(cfg, tmp_path, 7447)
+    assert set(argv) == {"learner", *(f"{kind}-r{i}" for kind in ("teleop", "actor") for i in range(4))}
+    actor = argv["actor-r2"]
+    assert actor[actor.index("--robot") + 1] == "r2" and actor[actor.index("--max-steps") + 1] == "500"
+    assert actor[actor.index("--seed") + 1] == "9" and actor[actor.index("--spool-dir") + 1].endswith("spool-r2")
+    teleop = argv["teleop-r2"]
+    assert teleop[teleop.index("--robot") + 1] == "r2" and teleop[teleop.index("--device") + 1] == "simulated"
+    assert [r.id for r in fleet(DemoConfig(steps=100))] == ["robot0"]  # one robot: named as before
+    for bad, said in ((DemoConfig(robots=0), "robots: must be in"), (DemoConfig(robots=17), "robots: must be in"),
+                      (DemoConfig(robots=4, steps=30), "steps: at least 10 per robot")):
+        with pytest.raises(ConfigError, match=said):
+            bad.validate()
