@@ -110,6 +110,18 @@ def check_id(name: str, value: str) -> None:
                           "or '@', e.g. coco1")
 
 
+def is_loopback(host: str) -> bool:
+    """True for localhost and loopback addresses (127.0.0.0/8, ::1)."""
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def _field_types(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
@@ -441,6 +453,18 @@ class Go2Config:
 
 
 @dataclasses.dataclass
+class FakeConfig:
+    """The fake robot (`[fake]`): what its base does by itself."""
+
+    command_timeout_s: float = option(0.5, "the base stops by itself after this long without a command (0: never, "
+                                           "keeps the last one)")
+
+    def validate(self) -> None:
+        if self.command_timeout_s < 0:
+            raise ConfigError(f"fake.command_timeout_s: must be >= 0, got {self.command_timeout_s}")
+
+
+@dataclasses.dataclass
 class ActorConfig(NetConfig):
     """pvp4real actor: drives the robot at 5 Hz with the newest policy and streams every step."""
 
@@ -462,8 +486,11 @@ class ActorConfig(NetConfig):
     record: str = option("", "MCAP file recording what this process sends and receives (empty: none)")
     stats_file: str = option("", "write counters and timings as JSON here at exit (tests, benchmarks)")
     wait_learner_s: float = option(0.0, "before the first tick, wait up to this long for a learner (0: don't)")
-    realtime_priority: int = option(0, "SCHED_FIFO priority of the control and safety threads (0: normal; "
+    realtime_priority: int = option(0, "SCHED_FIFO priority of the control loop and the guard process (0: normal; "
                                        "Linux, needs CAP_SYS_NICE)")
+    unattended: bool = option(False, "let the policy drive with no teleop alive (default: no motion without a "
+                                     "person; logs a warning)")
+    fake: FakeConfig = option(FakeConfig(), "fake robot's base: its own command timeout")
     camera: CameraConfig = option(CameraConfig(), "camera of real-robot drivers")
     ros2: Ros2Config = option(Ros2Config(), "ros2 driver: topics, namespace, type hashes")
     go2: Go2Config = option(Go2Config(), "go2 driver: network interface and limits")
@@ -536,7 +563,8 @@ class LearnerConfig(NetConfig):
     gamma: float = option(0.99, "discount of the reward-free TD target")
     tau: float = option(0.05, "Polyak coefficient of the target networks")
     proxy_value: float = option(1.0, "B: proxy value of human (+B) and intervened novice (-B) actions")
-    bc_weight: float = option(1.0, "lambda_BC: weight of behaviour cloning on intervened samples")
+    bc_weight: float = option(2.0, "lambda_BC on the BC error averaged over action dimensions "
+                              "(2 = the paper's 1 on the sum over 2-D actions: docs/benchmarks.md)")
     utd_max: float = option(1.0, "train while updates < utd_max x transitions (training never paces ingest)")
     publish_every_updates: int = option(0, "also publish changed weights after this many updates (0: time only)")
     publish_every_s: float = option(0.2, "publish changed weights at most this often (seconds)")
@@ -545,9 +573,17 @@ class LearnerConfig(NetConfig):
     run_dir: str = option("", "run folder (empty: runs/<time>-<task>)")
     resume: bool = option(False, "rebuild from the run folder's last checkpoint and MCAP record")
     seed: int = option(0, "seed of networks and sampling")
+    view: bool = option(False, "serve a live Foxglove view of every robot over WebSocket (off: benchmarks)")
+    view_host: str = option("127.0.0.1", "address the live view listens on (non-loopback needs --insecure)")
+    view_port: int = option(8765, "TCP port of the live view (Foxglove's default 8765; 0: any free port)")
 
     def validate(self) -> None:
         super().validate()
+        if self.view and not self.insecure and not is_loopback(self.view_host):
+            raise ConfigError(f"view_host: {self.view_host} is not loopback; the live view has no TLS or "
+                              "authentication, so exposing it needs --insecure")
+        if not 0 <= self.view_port <= 65535:
+            raise ConfigError(f"view_port: must be in [0, 65535], got {self.view_port}")
         if self.batch_size < 2:
             raise ConfigError(f"batch_size: must be >= 2, got {self.batch_size}")
         if self.utd_max <= 0:
@@ -662,6 +698,8 @@ class TeleopConfig(NetConfig):
     """pvp4real teleop: turns an input device (or the simulated human) into Takeover messages."""
 
     robot: str = option("robot0", "robot id to take over")
+    teleop_id: str = option("", "this teleop's identity in Takeovers and its liveliness token (empty: "
+                                "<hostname>-<pid>-<4 hex>)")
     device: Literal["gamepad", "joystick", "keyboard", "simulated"] = option(
         "keyboard", "input device (simulated: the paper's simulated human, for the fake robot)")
     rate_hz: float = option(20.0, "Takeover messages per second (>= 20 while running)")
@@ -678,6 +716,9 @@ class TeleopConfig(NetConfig):
         super().validate()
         if self.rate_hz < 20:
             raise ConfigError(f"rate_hz: the actor's deadline needs >= 20 Hz, got {self.rate_hz}")
+        if self.teleop_id and (len(self.teleop_id) > 64 or any(c in self.teleop_id for c in "/*$?#@ ")):
+            raise ConfigError(f"teleop_id: at most 64 characters, without '/', '*', '$', '?', '#', '@' or spaces, "
+                              f"got {self.teleop_id!r}")
         if self.sigma_steer <= 0 or self.sigma_throttle <= 0:
             raise ConfigError("sigma_steer/sigma_throttle: must be > 0")
         check_id("robot", self.robot)

@@ -130,6 +130,7 @@ class LearnerService:
         (run_dir / "learner.toml").write_text(to_toml(cfg))
         self.labels = TakeoverLedger()  # issue 12 (h4): the Takeovers that back human labels
         self._declare()
+        self.view = _live_view(cfg, session, run_dir, lambda: self.published_version)
 
     # ------------------------------------------------------------------ setup
     def _load_or_create(self) -> tuple[int, Any]:
@@ -236,6 +237,8 @@ class LearnerService:
         self.write_stats()
 
     def close(self) -> None:
+        if self.view is not None:
+            self.view.close()  # writes view.png into the run folder
         for entity in (self.queryable, self.durable_queryable, self.weights_pub, self.token, self.takeover_sub):
             entity.undeclare()
         self.recorder.close()
@@ -504,6 +507,15 @@ def _buffers(rb: Any) -> dict[str, Any]:
     return {"human": rb.human.size(), "novice": rb.novice.size(),
             "frames": rb.frames.frames_in_use if rb.frames is not None else 0,
             "bytes_per_step": round(rb.storage_bytes() / size, 1) if size else 0.0}
+
+
+def _live_view(cfg: LearnerConfig, session: Any, run_dir: Path, version: Any) -> Any:
+    """The Foxglove live view (issue 16) when `--view`: its own subscribers, never in the ingest path."""
+    if not cfg.view:
+        return None
+    from pvp4real.learner.live_view import LiveView
+
+    return LiveView(session, cfg, weights_version=version, run_dir=run_dir)
 
 
 def _feed(model: Any, t: Transition) -> None:
