@@ -230,8 +230,9 @@ def _wait_delivered(run_dir: Path, robots: list[Robot], timeout: float) -> None:
         time.sleep(0.2)
 
 
-def _wait_teleop(session: Any, robot: Robot, run_dir: Path) -> None:
-    """Until the robot's teleop holds its liveliness token (an actor may refuse to move without one)."""
+def _wait_teleop(session: Any, robot: Robot, run_dir: Path, learner: subprocess.Popen) -> None:
+    """Until the robot's teleop holds its liveliness token (an actor may refuse to move without one); the
+    learner (the hub the token goes through) must stay up meanwhile."""
     from pvp4real.common import topics
     from pvp4real.common.transport import LivelinessWatch
 
@@ -242,6 +243,9 @@ def _wait_teleop(session: Any, robot: Robot, run_dir: Path) -> None:
     try:
         deadline = time.monotonic() + TELEOP_UP_S
         while not any(w.alive() for w in watches):
+            if learner.poll() is not None:
+                raise DemoError(f"the learner exited ({learner.returncode}): {_last_line(run_dir / 'learner.log')} "
+                                f"(see {run_dir / 'learner.log'})")
             if time.monotonic() >= deadline:
                 log = run_dir / f"teleop{robot.suffix}.log"
                 raise DemoError(f"the teleop of {robot.id} did not come up: {_last_line(log)} (see {log})")
@@ -257,7 +261,7 @@ def _start_robots(cfg: DemoConfig, run_dir: Path, argv: dict[str, list[str]], pr
     actors = {}
     for robot in fleet(cfg):
         procs.start(f"teleop{robot.suffix}", argv[f"teleop{robot.suffix}"])
-        _wait_teleop(session, robot, run_dir)
+        _wait_teleop(session, robot, run_dir, procs.procs["learner"])
         actors[robot.id] = procs.start(f"actor{robot.suffix}", argv[f"actor{robot.suffix}"])
     return actors
 
