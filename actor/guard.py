@@ -239,7 +239,7 @@ def guard_main(cfg: GuardConfig, inbox: Connection, outbox: Connection, heartbea
     with open_session(cfg.net) as session:
         guard = Guard(cfg, session, send, heartbeat)
         guard.start()
-        send(("ready", os.getpid()))
+        send(("ready", os.getpid(), str(session.info.zid())))  # the zid: the actor's reach watch ignores it
         try:
             _serve(guard, inbox, send)
         finally:
@@ -292,6 +292,7 @@ class GuardClient:
         inbox_r.close()
         outbox_w.close()
         self.pid = self.process.pid
+        self.zid = ""  # the guard session's Zenoh id, once it is ready
         self.lost = threading.Event()
         self.snapshot: dict[str, Any] = {"mode": "stopped", "reason": "starting", "owner": "", "warning": ""}
         self._ready = threading.Event()
@@ -325,6 +326,7 @@ class GuardClient:
     def _dispatch(self, message: tuple) -> None:
         kind = message[0]
         if kind == "ready":
+            self.zid = str(message[2]) if len(message) > 2 else ""
             self._ready.set()
         elif kind == "mode":
             self.snapshot = {**self.snapshot, "mode": message[1], "reason": message[2], "owner": message[3]}

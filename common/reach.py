@@ -20,9 +20,11 @@ CHECK_S = 1.0
 REPEAT_S = 10.0
 
 
-def connected(session: Any) -> int:
-    """How many Zenoh peers and routers this session is connected to now."""
-    return len(list(session.info.peers_zid())) + len(list(session.info.routers_zid()))
+def connected(session: Any, ignore: frozenset[str] = frozenset()) -> int:
+    """How many Zenoh peers and routers this session is connected to now, less the `ignore`d ids (the actor's
+    own guard process is a peer of it, but no sign that the laptop is there)."""
+    zids = [*session.info.peers_zid(), *session.info.routers_zid()]
+    return sum(str(z) not in ignore for z in zids)
 
 
 class ReachWatch:
@@ -33,8 +35,14 @@ class ReachWatch:
         self.session, self.cfg, self.log = session, cfg, log
         self.repeat_s, self.first_s = repeat_s, first_s
         self.warnings = 0
+        self._ignore: frozenset[str] = frozenset()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="reach-watch", daemon=True)
+
+    def ignore(self, zid: str) -> None:
+        """Not counted as reaching anyone: a peer of this process's own (the actor's guard)."""
+        if zid:
+            self._ignore = self._ignore | {zid}
 
     def start(self) -> ReachWatch:
         if self.cfg.connect:
@@ -46,7 +54,7 @@ class ReachWatch:
         while not self._stop.wait(wait):
             wait, now = CHECK_S, time.monotonic()
             try:
-                n = connected(self.session)
+                n = connected(self.session, self._ignore)
             except Exception:  # a closing session: the process is ending
                 return
             if n == 0 and now - last_warning >= self.repeat_s:
