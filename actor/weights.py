@@ -8,7 +8,10 @@ version from start to end. A rejected message leaves the previous weights in use
 Versions only go up: a message whose version is lower than the one in use (replayed, or from a learner
 that restarted without its epoch) is refused and counted (`stats.refused`); the same version again is a
 duplicate (a query reply racing the live stream), ignored. Every refusal or rejection is counted in
-`weights_refused` and described by `warning()` for a while, for the Status a person sees.
+`weights_refused` and described by `warning()` for a while, for the Status a person sees. Valid weights
+that do not fit this actor — a learner of the other `--task` (read from the spec's observation shape) or
+another architecture than the one in use — are a *mismatch* (`spec_mismatch`), said in those words, logged
+once per learner start, and held in `warning()` until weights are accepted.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import torch
 
 from pvp4real.actor.inbox import history
 from pvp4real.common import policy_net
-from pvp4real.common.obs import observation_shape
+from pvp4real.common.obs import TASKS, observation_shape
 from pvp4real.common.protocol import Weights
 
 
@@ -35,21 +38,61 @@ def initial_spec(task: str) -> dict[str, Any]:
     return policy_net.mlp_spec(int(np.prod(observation_shape("follow"))))
 
 
-def verified_module(msg: Weights, task: str, locked_hash: str | None,
+TASK_INPUT = {"nav": "RGB-D", "follow": "box floats"}  # a task's observation, in a person's words
+
+
+class SpecMismatchError(ValueError):
+    """Valid weights whose architecture does not fit this actor: the message says which side to change."""
+
+
+def _input_words(task: str) -> str:
+    shape = observation_shape(task)
+    return f"{'x'.join(map(str, shape))} {TASK_INPUT[task]}"
+
+
+def _first_difference(spec: dict[str, Any], locked: dict[str, Any]) -> str:
+    for key in [*locked, *(k for k in spec if k not in locked)]:
+        if spec.get(key) != locked.get(key):
+            return f"{key} {str(spec.get(key))[:40]} (in use: {str(locked.get(key))[:40]})"
+    return "the same fields, another hash"
+
+
+def spec_mismatch(spec: dict[str, Any], task: str, policy: str, locked: dict[str, Any] | None = None) -> str | None:
+    """Why a valid `spec` cannot drive a `task` actor (whose architecture in use is `locked`), or None.
+
+    The learner's task is read from the spec's observation shape: each task has its own (common.obs)."""
+    shape = list(spec["obs_shape"])
+    if shape != list(observation_shape(task)):
+        theirs = next((t for t in TASKS if list(observation_shape(t)) == shape), None)
+        if theirs is not None:
+            return (f"task mismatch: the learner's policy {policy!r} takes {theirs} observations "
+                    f"({_input_words(theirs)}), this actor runs task {task} ({_input_words(task)}): "
+                    f"start both with the same --task")
+        return (f"architecture mismatch: the learner's policy {policy!r} takes observations of shape "
+                f"{'x'.join(map(str, shape))}, this actor's task {task} gives {_input_words(task)}")
+    if spec["act_dim"] != 2:
+        return (f"architecture mismatch: the learner's policy {policy!r} outputs {spec['act_dim']} actions, "
+                f"this actor drives 2 (throttle, steer)")
+    if locked is not None and policy_net.spec_hash(spec) != policy_net.spec_hash(locked):
+        return (f"architecture mismatch: the learner's policy {policy!r} differs from the one in use in "
+                f"{_first_difference(spec, locked)}: restart the actor to take a new architecture")
+    return None
+
+
+def verified_module(msg: Weights, task: str, locked: dict[str, Any] | None,
                     spare: torch.nn.Module | None = None) -> torch.nn.Module:
-    """The policy module of `msg`, or ValueError saying why the message is refused (torch errors included).
+    """The policy module of `msg`, or ValueError saying why the message is refused (torch errors included);
+    SpecMismatchError when the spec is valid but does not fit this actor's task or the architecture in use.
 
     `spare`: a module of the locked architecture not in use, filled instead of building (and randomly
     initialising) a new one, which keeps the weights thread's hold on the GIL short."""
     if policy_net.spec_hash(msg.spec) != msg.spec_hash:
         raise ValueError(f"spec_hash {msg.spec_hash!r} does not match the spec it came with")
-    if locked_hash is not None and msg.spec_hash != locked_hash:
-        raise ValueError(f"architecture {msg.spec_hash} differs from the one in use ({locked_hash})")
     spec = policy_net.validate_spec(msg.spec)
-    if list(spec["obs_shape"]) != list(observation_shape(task)) or spec["act_dim"] != 2:
-        raise ValueError(f"spec is for observations {spec['obs_shape']} / {spec['act_dim']} actions, "
-                         f"this robot has {list(observation_shape(task))} / 2")
-    module = spare if spare is not None and msg.spec_hash == locked_hash else policy_net.build_policy(spec)
+    mismatch = spec_mismatch(spec, task, msg.policy, locked)
+    if mismatch is not None:
+        raise SpecMismatchError(mismatch)
+    module = spare if spare is not None and locked is not None else policy_net.build_policy(spec)  # same spec
     policy_net.load_params(module, msg.params)
     return module
 
@@ -68,6 +111,8 @@ class WeightsStats:
     last_refusal_t: float = -1e9  # its time.monotonic()
     latencies_ms: collections.deque = field(default_factory=history)  # publisher's stamp → swapped in (same host only)
     versions: collections.deque = field(default_factory=history)  # every version swapped in, in order
+    mismatch: str = ""  # the last task/architecture mismatch, in `warning()` until weights are accepted
+    mismatches: int = 0  # Weights refused for a mismatch (also in `rejected`)
 
 
 class PolicyHolder:
@@ -79,6 +124,8 @@ class PolicyHolder:
         self._module = policy_net.build_policy(initial_spec(task))
         self.version = -1
         self.locked_hash: str | None = None
+        self.locked_spec: dict[str, Any] | None = None  # the architecture in use once weights arrived
+        self._mismatch_logged: tuple[int, str] | None = None  # (learner epoch, reason) last logged
         self._spare: torch.nn.Module | None = None
         self.lock = threading.Lock()
         self.stats = WeightsStats()
@@ -96,7 +143,10 @@ class PolicyHolder:
         return self.stats.refused + self.stats.rejected
 
     def warning(self, now: float | None = None) -> str:
-        """The last refusal (for Status.warning) if it is under WARNING_HOLD_S old, else ""."""
+        """A mismatch until weights are accepted, else the last refusal if it is under WARNING_HOLD_S old, else ""
+        (for Status.warning)."""
+        if self.stats.mismatch:
+            return self.stats.mismatch
         now = time.monotonic() if now is None else now
         return self.stats.last_refusal if now - self.stats.last_refusal_t < WARNING_HOLD_S else ""
 
@@ -116,13 +166,17 @@ class PolicyHolder:
                                     f"v{self.version} in use")
             return False
         try:
-            module = verified_module(msg, self.task, self.locked_hash, self._spare)
+            module = verified_module(msg, self.task, self.locked_spec, self._spare)
+        except SpecMismatchError as exc:
+            self._mismatched(msg, str(exc))
+            return False
         except Exception as exc:  # ValueError from the checks, anything torch raises: a refusal, never a crash
             self._refuse("rejected", f"weights v{msg.version} rejected: {exc}")
             return False
         with self.lock:
             previous = self._module
             self._module, self.version, self.locked_hash = module, msg.version, msg.spec_hash
+        self.locked_spec, self.stats.mismatch = policy_net.validate_spec(msg.spec), ""
         # double buffer: the module just retired (no tick uses it once the lock is released) takes the next weights
         self._spare = previous if self.stats.accepted > 0 else None
         self.stats.accepted += 1
@@ -130,6 +184,18 @@ class PolicyHolder:
         if live:
             self.stats.latencies_ms.append((time.monotonic() - msg.t) * 1000.0)
         return True
+
+    def _mismatched(self, msg: Weights, reason: str) -> None:
+        """Counted as rejected and held in `warning()`; logged (`last_reason`) once per learner start and reason:
+        a learner publishes every few tenths of a second, a log line each time would bury everything else."""
+        self._refuse("rejected", reason)
+        self.stats.mismatch, self.stats.mismatches = reason[:200], self.stats.mismatches + 1
+        key = (msg.version >> 24, reason)  # the version's epoch: one per learner start (learner.service)
+        if key == self._mismatch_logged:
+            self.stats.last_reason = ""
+        else:
+            self._mismatch_logged = key
+            self.stats.last_reason = f"weights v{msg.version} refused: {reason}"
 
     def _refuse(self, counter: str, reason: str) -> None:
         setattr(self.stats, counter, getattr(self.stats, counter) + 1)

@@ -81,6 +81,26 @@ def _stack(task: str, ep: _Episode) -> np.ndarray | None:
     return np.concatenate(frames[-N_FRAMES:], axis=-1)
 
 
+STEP_CONTENT = {"nav": "RGB-D", "follow": "a box"}  # what a Step of each task carries, in a person's words
+
+
+def sent_task(step: Step) -> str | None:
+    """The task a Step's content is for: "nav" (rgb/depth, no box), "follow" (a box, no image), else None."""
+    has_image, has_box = step.rgb is not None or step.depth is not None, step.box is not None
+    if has_image != has_box:
+        return "nav" if has_image else "follow"
+    return None
+
+
+def task_mismatch(task: str, step: Step) -> str | None:
+    """Why a Step cannot train a `task` learner because it carries the other task's content, or None."""
+    theirs = sent_task(step)
+    if theirs is None or theirs == task:
+        return None
+    return (f"task mismatch: robot {step.robot} sends {theirs} Steps ({STEP_CONTENT[theirs]}), this learner "
+            f"trains {task} ({STEP_CONTENT[task]}): start both with the same --task")
+
+
 def frame_of(task: str, step: Step) -> dict[str, np.ndarray]:
     if task == "nav":
         if step.rgb is None or step.depth is None:

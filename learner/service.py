@@ -46,7 +46,7 @@ from pvp4real.common.protocol import DecodeError, Message, Step, Weights, decode
 from pvp4real.common.recording import Recorder, read_records, record_step_for_foxglove
 from pvp4real.learner import checkpoint
 from pvp4real.learner.delivery import RobotInbox, Watermarks
-from pvp4real.learner.ingest import Ingest, Transition, frame_of
+from pvp4real.learner.ingest import Ingest, Transition, frame_of, task_mismatch
 from pvp4real.learner.labels import TakeoverLedger, as_novice  # issue 12
 
 log = logging.getLogger("pvp4real.learner")
@@ -96,6 +96,7 @@ class LearnerService:
         self.work = threading.Condition()
         self.queries: queue.Queue[tuple[str, Any]] = queue.Queue(MAX_QUERIES)
         self.bad = 0
+        self.task_mismatch: dict[str, int] = {}  # robot -> Steps dropped for carrying the other task's content
         self.errors = 0  # unexpected exceptions caught in a loop (logged with their traceback)
         self.queries_dropped = 0
         self.updates = 0
@@ -263,14 +264,33 @@ class LearnerService:
         if not self.inbox.qsize() or time.monotonic() - self._marks_sent_at >= MARK_EVERY_S:
             self._publish_marks(self._repeat_due())
 
-    def _take(self, robot: str, key: str, data: bytes, arrived: float) -> None:
+    def _decoded(self, robot: str, key: str, data: bytes) -> Step | None:
+        """The Step, or None (dropped, logged, counted): malformed, or of the other task.
+
+        A Step of the other task is neither recorded nor acknowledged: it stays in its actor's spool (bounded,
+        oldest novice Steps dropped first), so once both run the same --task nothing recorded is wrong and
+        what the spool still holds can be delivered to a learner of its task. Acknowledging it unrecorded
+        would have the actor delete Steps that no learner stored."""
         try:
             step = decode(data, Step)
             if robot != step.robot:
                 raise DecodeError(f"robot: {step.robot!r} published on {key}")
-            frame_of(self.cfg.task, step)
+            mismatch = task_mismatch(self.cfg.task, step)
+            if mismatch is None:
+                frame_of(self.cfg.task, step)
         except (DecodeError, ValueError) as exc:
             self._bad_message(key, exc)
+            return None
+        if mismatch is not None:
+            self.task_mismatch[robot] = self.task_mismatch.get(robot, 0) + 1
+            if self.task_mismatch[robot] == 1:  # once per robot, then counted quietly (report: task_mismatch)
+                log.warning("dropped Steps of robot %s (counted in task_mismatch): %s", robot, mismatch)
+            return None
+        return step
+
+    def _take(self, robot: str, key: str, data: bytes, arrived: float) -> None:
+        step = self._decoded(robot, key, data)
+        if step is None:
             return
         verdict = self.marks.classify(robot, step.seq, self.ingest.known(step))
         if verdict in ("duplicate", "ahead"):  # dropped before anything is recorded
@@ -452,7 +472,8 @@ class LearnerService:
         return {"steps": s.steps, "transitions": s.transitions, "fed": self.fed, "duplicates": s.duplicates,
                 "gaps": s.gaps, "missing_steps": s.missing_steps, "refused_jumps": s.refused_jumps,
                 "evicted_open": s.evicted_open, "episodes": s.episodes, "finished": s.finished,
-                "bad_messages": self.bad, "errors": self.errors, "updates": self.updates,
+                "bad_messages": self.bad, "task_mismatch": dict(self.task_mismatch), "errors": self.errors,
+                "updates": self.updates,
                 "weights_version": self.published_version, "epoch": self.epoch,
                 "queued": self.inbox.qsize(), "ready": len(self.ready), "queue_dropped": dict(self.inbox.dropped),
                 "watermarks": self.marks.snapshot(), "ahead": dict(self.marks.ahead),
