@@ -59,7 +59,7 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None, live: bool = Fal
             reach.close()
             return 2
         actor = Actor(cfg, session, driver)
-        reach.ignore(actor.guard.zid)
+        reach.ignore(lambda: actor.guard.zid)
         progress = ActorProgress(session, cfg, actor, log).start() if live else None
         try:
             log.info("actor %s: driver %s, task %s, policy %s, %.1f Hz x%.0f", cfg.robot, cfg.driver, cfg.task,

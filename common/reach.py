@@ -35,14 +35,14 @@ class ReachWatch:
         self.session, self.cfg, self.log = session, cfg, log
         self.repeat_s, self.first_s = repeat_s, first_s
         self.warnings = 0
-        self._ignore: frozenset[str] = frozenset()
+        self._ignore: list[Any] = []  # callables giving a zid ("" while unknown)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="reach-watch", daemon=True)
 
-    def ignore(self, zid: str) -> None:
-        """Not counted as reaching anyone: a peer of this process's own (the actor's guard)."""
-        if zid:
-            self._ignore = self._ignore | {zid}
+    def ignore(self, zid: Any) -> None:
+        """Not counted as reaching anyone: a peer of this process's own (the actor's guard), given as a callable
+        returning its Zenoh id, read at each check (the guard says its id once it is up)."""
+        self._ignore.append(zid)
 
     def start(self) -> ReachWatch:
         if self.cfg.connect:
@@ -54,7 +54,7 @@ class ReachWatch:
         while not self._stop.wait(wait):
             wait, now = CHECK_S, time.monotonic()
             try:
-                n = connected(self.session, self._ignore)
+                n = connected(self.session, frozenset(str(z()) for z in self._ignore))
             except Exception:  # a closing session: the process is ending
                 return
             if n == 0 and now - last_warning >= self.repeat_s:
