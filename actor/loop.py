@@ -17,6 +17,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import logging
+import math
 import os
 import threading
 import time
@@ -42,6 +43,7 @@ from pvp4real.common.recording import Recorder
 log = logging.getLogger("pvp4real.actor")
 STATUS_PERIOD_S = 0.5
 QUERY_TIMEOUT_S = 2.0
+REQUERY_S = 1.0  # after a bad Weights payload, query the learner at most this often
 PROPOSAL_PERIODS = 1.5  # the guard commands zero once the newest proposal is older than this many periods ...
 PROPOSAL_MIN_S = 0.25  # ... and than this (a sped-up fake robot's 20 ms period would flap on a loaded box)
 SPIN_S = 0.002
@@ -103,6 +105,7 @@ class Actor:
         self._index = 0
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
+        self._requery = False  # a bad Weights payload arrived: ask the learner's queryable (weights thread)
         self._open_link = transport.security_warning(cfg)  # "" unless --insecure exposed it
         self._declare()
 
@@ -309,12 +312,17 @@ class Actor:
 
     # ------------------------------------------------------------------ weights thread
     def _weights_loop(self) -> None:
-        learner_was_alive = False
+        learner_was_alive, last_query = False, -math.inf
         while not self._stop.is_set():
             try:
                 alive = bool(self.learner_watch.alive())
-                if alive and not learner_was_alive:
-                    self._query_weights()  # a learner (re)appeared: ask for its newest weights
+                # a learner (re)appeared: ask for its newest weights; so too after a bad Weights payload (at most
+                # every REQUERY_S): garbage or a flood on the key may have overwritten good weights in the one-slot
+                # mailbox, while a query's replies come from the learner's queryable, past any flood
+                again = self._requery and time.monotonic() - last_query >= REQUERY_S
+                if (alive and not learner_was_alive) or again:
+                    self._requery, last_query = False, time.monotonic()
+                    self._query_weights()
                 learner_was_alive = alive
                 data = self.weights_box.take(0.1)
                 if data is not None:
@@ -339,11 +347,14 @@ class Actor:
         except DecodeError as exc:
             self.bad.add("weights", exc)
             self.policy.note_bad(str(exc))
+            self._requery = live
             self.policy.stats.last_reason = ""  # logged (rate-limited) by `bad` already
             return
         if self.policy.offer(msg, live):
             log.debug("weights v%d in use", msg.version)  # the progress line shows the version
-        elif self.policy.stats.last_reason:
+            return
+        self._requery = self._requery or live
+        if self.policy.stats.last_reason:
             log.warning("%s", self.policy.stats.last_reason)
             self.policy.stats.last_reason = ""
 

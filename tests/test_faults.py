@@ -109,7 +109,9 @@ def test_learner_killed_and_restarted_actor_drives_on_spool_drains_exactly_once(
     recorded = Counter((s.episode, s.index) for s in recorded_steps(run_dir))
     assert set(recorded) == set(sent_keys)  # ... from every Step the actor sent
     resent = read_json(tmp_path / "actor.json")["resent"]
-    assert resent > 0 and stats["duplicates"] <= resent  # re-sent after the kill; the ones it had were dropped
+    # what was not durable at the kill is re-sent (none if the kill found everything acknowledged);
+    # the copies the learner already had are dropped
+    assert stats["duplicates"] <= resent
 
 
 def test_garbage_on_every_key_is_counted_and_nothing_is_lost(hub: str, tmp_path: Path) -> None:

@@ -112,7 +112,8 @@ def test_a_takeover_composed_before_a_freeze_is_not_applied_after_it(tmp_path: P
         after = [c for c in rig.register.log(3000) if c[0] > resumed]
         assert after and not any(abs(lin - V_MAX) < 1e-6 and abs(ang + W_MAX) < 1e-6 for _, lin, ang in after)
         sent = [row for row in rig.sent() if row[0] > resumed]
-        assert sent[0][2] == 1 and sent[0][0] - sent[0][3] >= 0.5  # it did go out, 0.5 s after it was composed
+        # it did go out, 0.5 s after it was composed (the person's own resend thread may send first on resume)
+        assert any(row[2] == 1 and row[0] - row[3] >= 0.5 for row in sent), sent[:5]
     finally:
         stats = rig.close()
     assert stats["takeovers"].get("stale", 0) >= 1
@@ -187,8 +188,12 @@ def test_acceptance_hostile_traffic_on_every_key_the_robot_still_stops_in_time(t
     and guard's RSS growing < 100 MB."""
     rig = Rig(tmp_path)
     weights_pub = transport.declare_publisher(rig.session, topics.weights("default"), transport.WEIGHTS)
+    newest: list[bytes] = []  # served like the learner's queryable: a flood can overwrite a put, never a reply
+    served = rig.session.declare_queryable(topics.weights("default"),
+                                           lambda query: newest and query.reply(topics.weights("default"), newest[-1]))
     try:
         first, second = good_weights(1), good_weights(2)
+        newest.append(first)
         wait_for(lambda: rig.weights_version() is not None, 60, "the actor's Status")
         weights_pub.put(first)
         wait_for(lambda: rig.weights_version() == 1, 60, "the first weights in use")
@@ -197,9 +202,11 @@ def test_acceptance_hostile_traffic_on_every_key_the_robot_still_stops_in_time(t
         load(rig, ["random", "bombs", "weights", "images", "flood"], 0, bomb_cap=1 << 20)
         latencies += [rig.trial() for _ in range(20)]
         rss_after = rig.rss_mb()
+        newest.append(second)
         weights_pub.put(second)
         wait_for(lambda: rig.weights_version() == 2, 120, "the next good weights in use despite the load")
     finally:
+        served.undeclare()
         weights_pub.undeclare()
         stats = rig.close()
     print(f"stale → zero: max {max(latencies) * 1000:.1f} ms over {len(latencies)} trials; "
