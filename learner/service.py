@@ -129,7 +129,7 @@ class LearnerService:
         self._start_epoch(stored_epoch)
         self.recorder = Recorder(run_dir / f"record-{len(record_files(run_dir))}.mcap")
         (run_dir / "learner.toml").write_text(to_toml(cfg))
-        self.labels = TakeoverLedger()  # issue 12 (h4): the Takeovers that back human labels
+        self.labels = TakeoverLedger()  # the Takeovers that back human labels (issue 12)
         self._declare()
         self.view = _live_view(cfg, session, run_dir, lambda: self.published_version)
 
@@ -192,7 +192,7 @@ class LearnerService:
         self.durable_queryable = s.declare_queryable(topics.durable(cfg.policy, topics.ANY),
                                                      lambda q: self._on_query("durable", q))
         self.token = transport.declare_token(s, topics.learner_alive(cfg.policy))
-        self.takeover_sub = self.labels.subscribe(s)  # issue 12 (h4)
+        self.takeover_sub = self.labels.subscribe(s)  # every robot's takeover key: labels come from the human
 
     def _on_step(self, sample: Any) -> None:  # Zenoh callback: into the robot's bounded queue, nothing else
         key = str(sample.key_expr)
@@ -312,7 +312,7 @@ class LearnerService:
             return
         if verdict == "reset":
             log.warning("robot %s numbers its Steps from %d again (its spool was lost?)", robot, step.seq)
-        if not self.labels.verify(step):  # issue 12 (h4): a human label no Takeover here backs -> novice step
+        if not self.labels.verify(step):  # a human label no Takeover received here backs: a novice step
             step = as_novice(step)
             data = encode(step)  # recorded as stored, so --resume replays the novice step
         self.recorder.write(key, "Step", data)
