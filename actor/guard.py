@@ -24,6 +24,7 @@ import dataclasses
 import itertools
 import logging
 import os
+import signal
 import sys
 import threading
 import time
@@ -224,6 +225,9 @@ def raise_priority(realtime_priority: int) -> str:
 
 def guard_main(cfg: GuardConfig, inbox: Connection, outbox: Connection, heartbeat: Any = None) -> None:
     """The guard process: serves the actor's pipe until it closes or says close, then stops the robot."""
+    # Ctrl-C in a terminal reaches the whole process group: the actor handles it and tells the guard to close
+    # (its pipe closing stops the robot too), so the guard never quits first and looks like a lost guard
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     priority = raise_priority(cfg.realtime_priority)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s guard %(levelname)s %(message)s")
     log.info("guard for %s: %s", cfg.robot, priority)
