@@ -7,7 +7,6 @@ Zenoh: put the sample into a channel and let a thread of yours do the work.
 
 from __future__ import annotations
 
-import ipaddress
 import json
 import logging
 import re
@@ -20,6 +19,7 @@ from typing import Any
 import zenoh
 
 from pvp4real.common.config import ConfigError, NetConfig
+from pvp4real.common.config import is_loopback as is_loopback_host
 
 log = logging.getLogger("pvp4real.transport")
 DEFAULT_LISTEN = ["tcp/127.0.0.1:0"]
@@ -87,13 +87,7 @@ def is_loopback(endpoint: str) -> bool:
         return True
     address = re.split(r"[?#]", rest, maxsplit=1)[0]
     host = address.rsplit(":", 1)[0] if ":" in address else address
-    host = host.strip("[]").lower()
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
+    return is_loopback_host(host.strip("[]").lower())
 
 
 def _json(conf: zenoh.Config, key: str) -> Any:
