@@ -22,7 +22,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from pvp4real.common.files import write_atomic, write_bytes_atomic, write_json_atomic
+from pvp4real.common.files import fsync_path, write_atomic, write_bytes_atomic, write_json_atomic
 from pvp4real.common.protocol import Weights, decode, encode
 
 __all__ = ["current_set", "load_meta", "load_policy_weights", "save", "write_atomic", "write_bytes_atomic",
@@ -34,14 +34,6 @@ POLICY = "policy.weights"
 SETS = "checkpoints"
 CURRENT = "current"
 KEEP = 2
-
-
-def _fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _write_file(path: Path, write: Any) -> None:
@@ -70,9 +62,9 @@ def save(run_dir: Path, model: Any, weights: Weights, meta: dict[str, Any]) -> P
     _write_file(tmp / MODEL, model.save)
     _write_file(tmp / POLICY, lambda f: f.write(encode(weights)))
     _write_file(tmp / META, lambda f: f.write(json.dumps({**meta, "set": number}, indent=1).encode()))
-    _fsync_path(tmp)
+    fsync_path(tmp)
     os.replace(tmp, final)
-    _fsync_path(sets)
+    fsync_path(sets)
     _point(run_dir / CURRENT, f"{SETS}/{final.name}")
     for name in (MODEL, POLICY, META):  # the run folder's names, through the pointer (made once)
         link = run_dir / name
@@ -89,7 +81,7 @@ def _point(link: Path, target: str) -> None:
         tmp.unlink()
     os.symlink(target, tmp)
     os.replace(tmp, link)
-    _fsync_path(link.parent)
+    fsync_path(link.parent)
 
 
 def _prune(sets: Path, keep_from: int) -> None:
