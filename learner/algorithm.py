@@ -26,9 +26,9 @@ from stable_baselines3.common.utils import configure_logger, polyak_update
 from stable_baselines3.common.vec_env import VecTransposeImage
 
 from pvp4real.common.policy_net import build_policy
-from pvp4real.learner import losses
+from pvp4real.learner import losses, networks
 from pvp4real.learner.buffers import HumanNoviceBuffers, Obs
-from pvp4real.learner.networks import default_policy_kwargs, policy_spec, twin_q
+from pvp4real.learner.networks import default_policy_kwargs, policy_spec
 
 
 class PVP4Real(TD3):
@@ -92,39 +92,71 @@ class PVP4Real(TD3):
         critic_parts, actor_parts = [], []
         for _ in range(gradient_steps):
             self._n_updates += 1
-            batch = self.replay_buffer.sample(batch_size or self.batch_size, env=self._vec_normalize_env)
-            critic_parts.append(self._critic_step(batch))
-            if self._n_updates % self.policy_delay == 0:
-                actor_parts.append(self._actor_step(batch))
+            sampled = self.replay_buffer.sample(batch_size or self.batch_size, env=self._vec_normalize_env)
+            batch = self._prepared(sampled)
+            actor_due = self._n_updates % self.policy_delay == 0
+            shared = self._shared_features(batch, actor_due)
+            critic_parts.append(self._critic_step(batch, shared))
+            if actor_due:
+                actor_parts.append(self._actor_step(batch, shared))
                 self._polyak_update()
         self._log_train(critic_parts, actor_parts, gradient_steps / (time.perf_counter() - start))
 
-    def _critic_step(self, batch: losses.TransitionBatch) -> th.Tensor:
+    def _prepared(self, batch: losses.TransitionBatch) -> losses.TransitionBatch:
+        """Observations preprocessed once for every network of the update (`networks.prepare`)."""
+        space, normalize = self.observation_space, self.policy.normalize_images
+        return batch._replace(observations=networks.prepare(batch.observations, space, normalize),
+                              next_observations=networks.prepare(batch.next_observations, space, normalize))
+
+    def _shared_features(self, batch: losses.TransitionBatch, actor_due: bool) -> th.Tensor | None:
+        """With one extractor shared by actor and critic (SB3's `share_features_extractor`): the features of s,
+        computed once for the critic step (detached: as in SB3, the critic does not train it) and the actor
+        step. The critic step leaves the extractor unchanged, so these are the values SB3 computes twice."""
+        if self.critic.features_extractor is not self.actor.features_extractor:
+            return None
+        with th.set_grad_enabled(actor_due):
+            return networks.features(self.actor, batch.observations)
+
+    def _critic_step(self, batch: losses.TransitionBatch, shared: th.Tensor | None) -> th.Tensor:
         with th.no_grad():
-            target = losses.td_target(batch, self.actor_target, self.critic_target, self.gamma,
-                                      self.target_policy_noise, self.target_noise_clip)
+            policy, critic = networks.target_nets(self.actor_target, self.critic_target)
+            target = losses.td_target(batch, policy, critic, self.gamma, self.target_policy_noise,
+                                      self.target_noise_clip)
         rows = batch.intervened_rows
-        q_applied, q_novice = twin_q(self.critic, batch.observations, batch.actions, rows, batch.novice_actions[rows])
+        q_applied, q_novice = networks.twin_q(self.critic, batch.observations, batch.actions, rows,
+                                              batch.novice_actions[rows], None if shared is None else shared.detach())
         loss, parts = losses.critic_loss(batch, q_applied, q_novice, target, self.proxy_value)
         self.critic.optimizer.zero_grad()
         loss.backward()
         self.critic.optimizer.step()
         return th.stack(parts)
 
-    def _actor_step(self, batch: losses.TransitionBatch) -> th.Tensor:
-        actions = self.actor(batch.observations)
-        # The critic's weights get no gradient from the policy loss (SB3 computes and then discards
-        # it): freezing them saves about a third of the backward pass through Q1.
-        self.critic.requires_grad_(False)
+    def _actor_step(self, batch: losses.TransitionBatch, shared: th.Tensor | None) -> th.Tensor:
+        actions = networks.act(self.actor, batch.observations, shared)
+        # Q1's weights get no gradient from the policy loss (SB3 computes and then discards it): freezing
+        # them saves a third of the backward pass through Q1. Only the Q heads: a features extractor shared
+        # with the actor must still learn from this loss.
+        heads = self.critic.q_networks[0]
+        heads.requires_grad_(False)
         try:
-            q1 = None if self.variant == "bc" else self.critic.q1_forward(batch.observations, actions)
+            q1 = None if self.variant == "bc" else self._q1(batch.observations, actions, shared)
             loss, parts = losses.actor_loss(batch, actions, q1, self.bc_weight, self.variant)
             self.actor.optimizer.zero_grad()
             loss.backward()
         finally:
-            self.critic.requires_grad_(True)
+            heads.requires_grad_(True)
         self.actor.optimizer.step()
         return th.stack(parts)
+
+    def _q1(self, obs: losses.Observations, actions: th.Tensor, shared: th.Tensor | None) -> th.Tensor:
+        """Q1(s, π(s)) as SB3's `q1_forward`. The features of s do not depend on the action, so they need no
+        gradient (the critic's own are computed without; shared ones are detached, as SB3 does)."""
+        if shared is None:
+            with th.no_grad():
+                feats = networks.features(self.critic, obs)
+        else:
+            feats = shared.detach()
+        return self.critic.q_networks[0](th.cat([feats, actions], dim=1))
 
     def _polyak_update(self) -> None:
         polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)

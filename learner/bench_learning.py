@@ -119,7 +119,8 @@ def run_online(method: str, seed: int, args: argparse.Namespace) -> RunResult:
     if method == "td3":
         model: BaseAlgorithm = reward_td3(env, seed=seed, batch_size=args.batch_size, device=args.device)
     else:
-        model = PVP4Real(policy, env, variant=method, seed=seed, batch_size=args.batch_size, device=args.device)
+        model = PVP4Real(policy, env, variant=method, seed=seed, batch_size=args.batch_size, device=args.device,
+                         **algorithm_kwargs(args))
     recorder = Recorder(f"{method} seed {seed}", args.task, args.embodiment, args.eval_every, args.curve_trials,
                         args.steps, human=method != "td3")
     start = time.perf_counter()
@@ -130,6 +131,18 @@ def run_online(method: str, seed: int, args: argparse.Namespace) -> RunResult:
     curve = [*recorder.curve, (args.steps, float(np.mean(list(final.values()))))]
     env.close()
     return RunResult(method, seed, final, rows, recorder.takeovers, curve, recorder.ends, wall)
+
+
+def algorithm_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """The variant's settings that differ from PVP4Real's defaults (utd, tau, policy delay, shared CNN)."""
+    kwargs: dict[str, Any] = {"gradient_steps": args.utd}
+    if args.tau is not None:
+        kwargs["tau"] = args.tau
+    if args.policy_delay is not None:
+        kwargs["policy_delay"] = args.policy_delay
+    if args.share_features is not None:
+        kwargs["policy_kwargs"] = {"share_features_extractor": args.share_features}
+    return kwargs
 
 
 def run_offline_bc(seed: int, args: argparse.Namespace) -> RunResult:
@@ -268,6 +281,12 @@ def parse(argv: list[str]) -> argparse.Namespace:
     # 5,000 epochs (train MSE 0.13 of a 0.16 action variance, success 0 everywhere): an unfair baseline.
     parser.add_argument("--bc-batch-size", type=int, default=256, help="offline BC minibatch size")
     parser.add_argument("--bc-lr", type=float, default=1e-3, help="offline BC learning rate")
+    parser.add_argument("--utd", type=int, default=1, help="updates per env step (SB3's gradient_steps)")
+    parser.add_argument("--tau", type=float, default=None, help="Polyak coefficient (default: PVP4Real's)")
+    parser.add_argument("--policy-delay", type=int, default=None, help="critic updates per actor update (default: "
+                        "PVP4Real's)")
+    parser.add_argument("--share-features", action=argparse.BooleanOptionalAction, default=None,
+                        help="one CNN for actor and critic (SB3's share_features_extractor; default: PVP4Real's)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these nets on CPU)")
     parser.add_argument("--json", type=Path, default=None, help="write the figures to this file")

@@ -14,10 +14,13 @@ from typing import Any
 import gymnasium as gym
 import torch as th
 from stable_baselines3.common.policies import ContinuousCritic
-from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first, preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
+from stable_baselines3.td3.policies import Actor
 
 from pvp4real.common import policy_net
+
+Observations = th.Tensor | dict[str, th.Tensor]
 
 
 class PaperCNN(BaseFeaturesExtractor):
@@ -35,7 +38,8 @@ class PaperCNN(BaseFeaturesExtractor):
         self.cnn, self.linear = policy_net.cnn_layers(c, h, w, channels, kernels, strides, features_dim)
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
-        return self.linear(self.cnn(observations))
+        # channels-last: ~3x faster convolutions on a CPU; a no-op on batches already `prepare`d
+        return self.linear(self.cnn(observations.contiguous(memory_format=th.channels_last)))
 
 
 def default_policy_kwargs(observation_space: gym.Space, net_arch: Sequence[int] = policy_net.HIDDEN,
@@ -63,17 +67,70 @@ def policy_spec(actor: th.nn.Module, observation_space: gym.Space, act_dim: int)
     raise NotImplementedError(f"export of a policy with a {type(extractor).__name__} extractor")
 
 
-def twin_q(critic: ContinuousCritic, obs: th.Tensor, actions: th.Tensor, extra_rows: th.Tensor,
-           extra_actions: th.Tensor) -> tuple[list[th.Tensor], list[th.Tensor]]:
-    """Each critic's Q(s, a) on the batch and Q(s[rows], a') on some rows, with one feature pass.
+def prepare(obs: Observations, space: gym.Space, normalize_images: bool = True) -> Observations:
+    """A sampled batch as every network of one update takes it: SB3's preprocessing (uint8 images to float
+    in [0, 1], the same values) done once, with images in channels-last memory (still NCHW logically).
+
+    SB3's `extract_features` preprocesses on every network call, and `x.float() / 255` is two passes over
+    the batch: at N = 256 on RGB-D, about 0.23 s of a 0.53 s update went into that. Channels-last makes
+    the CPU convolutions about 3x faster (measured, docs/benchmarks.md).
+    """
+    if isinstance(space, gym.spaces.Dict):
+        return {k: prepare(v, space[k], normalize_images) for k, v in obs.items()}
+    if normalize_images and is_image_space(space) and obs.dim() == 4:
+        out = th.empty(obs.shape, dtype=th.float32, device=obs.device, memory_format=th.channels_last)
+        return out.copy_(obs).div_(255.0)  # one conversion pass, then in place: what preprocess_obs computes
+    return preprocess_obs(obs, space, normalize_images=normalize_images)
+
+
+def features(net: ContinuousCritic | Actor, obs: Observations) -> th.Tensor:
+    """The features of a prepared batch (`prepare`): the extractor alone, without SB3's second preprocessing."""
+    return net.features_extractor(obs)
+
+
+def act(actor: Actor, obs: Observations, feats: th.Tensor | None = None) -> th.Tensor:
+    """π(s) on a prepared batch (or on its features, when already computed)."""
+    return actor.mu(features(actor, obs) if feats is None else feats)
+
+
+def q_values(critic: ContinuousCritic, feats: th.Tensor, actions: th.Tensor) -> list[th.Tensor]:
+    """Each twin critic's Q from features and actions."""
+    inputs = th.cat([feats, actions], dim=1)
+    return [q_net(inputs) for q_net in critic.q_networks]
+
+
+def critic_features(critic: ContinuousCritic, obs: Observations) -> th.Tensor:
+    """The critic's features; with a shared extractor they take no gradient from the critic (as in SB3)."""
+    with th.set_grad_enabled(th.is_grad_enabled() and not critic.share_features_extractor):
+        return features(critic, obs)
+
+
+def target_nets(actor_target: Actor, critic_target: ContinuousCritic) -> tuple[Any, Any]:
+    """(π̂, Q̂) on a prepared s', for `losses.td_target`. When the two share one extractor (SB3's
+    `share_features_extractor`), the features of s' are computed once for both instead of twice."""
+    if critic_target.features_extractor is not actor_target.features_extractor:
+        return (lambda obs: act(actor_target, obs),
+                lambda obs, actions: q_values(critic_target, features(critic_target, obs), actions))
+    memo: dict[str, Any] = {}
+
+    def feats(obs: Observations) -> th.Tensor:
+        if memo.get("obs") is not obs:
+            memo["obs"], memo["features"] = obs, features(actor_target, obs)
+        return memo["features"]
+
+    return (lambda obs: act(actor_target, obs, feats(obs)),
+            lambda obs, actions: q_values(critic_target, feats(obs), actions))
+
+
+def twin_q(critic: ContinuousCritic, obs: Observations, actions: th.Tensor, extra_rows: th.Tensor,
+           extra_actions: th.Tensor, feats: th.Tensor | None = None) -> tuple[list[th.Tensor], list[th.Tensor]]:
+    """Each critic's Q(s, a) on a prepared batch and Q(s[rows], a') on some rows, with one feature pass.
 
     The proxy-value term needs Q(s, a_n) only where the human intervened; reusing the features of
-    those rows makes it cost two small MLP passes instead of a second CNN pass.
+    those rows makes it cost two small MLP passes instead of a second CNN pass. `feats`: the features
+    already computed (a shared extractor's, detached), else the critic computes its own.
     """
-    with th.set_grad_enabled(th.is_grad_enabled() and not critic.share_features_extractor):
-        features = critic.extract_features(obs, critic.features_extractor)
-    n = features.shape[0]
-    inputs = th.cat([th.cat([features, actions], dim=1),
-                     th.cat([features[extra_rows], extra_actions], dim=1)], dim=0)
-    outputs = [q_net(inputs) for q_net in critic.q_networks]
+    feats = critic_features(critic, obs) if feats is None else feats
+    n = feats.shape[0]
+    outputs = q_values(critic, th.cat([feats, feats[extra_rows]], dim=0), th.cat([actions, extra_actions], dim=0))
     return [q[:n] for q in outputs], [q[n:] for q in outputs]

@@ -10,7 +10,7 @@ import torch as th
 from gymnasium import spaces
 
 from pvp4real.learner import PVP4Real
-from pvp4real.learner.networks import twin_q
+from pvp4real.learner.networks import prepare, twin_q
 from tests.pvp_toy_env import TakeoverLog, ToyFollowEnv, ToyImageEnv
 
 ACT = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
@@ -130,7 +130,7 @@ def test_twin_q_shares_features_and_matches_the_critic_on_the_chosen_rows() -> N
     obs = th.randint(0, 256, (6, 20, 24, 24), dtype=th.uint8)
     a, a_n = th.rand(6, 2) * 2 - 1, th.rand(6, 2) * 2 - 1
     rows = th.tensor([1, 4])
-    q_all, q_rows = twin_q(model.critic, obs, a, rows, a_n[rows])
+    q_all, q_rows = twin_q(model.critic, prepare(obs, model.observation_space), a, rows, a_n[rows])
     for got, want in zip(q_all, model.critic(obs, a), strict=True):
         th.testing.assert_close(got, want)
     for got, want in zip(q_rows, model.critic(obs[rows], a_n[rows]), strict=True):
@@ -194,3 +194,53 @@ def test_offline_bc_fits_the_expert_actions() -> None:
     with th.no_grad():
         err = (model.actor(th.as_tensor(obs)) - th.as_tensor(actions)).abs().mean().item()
     assert err < 0.05 and spec["kind"] == "mlp"
+
+
+def reference_update(model: PVP4Real, batch: object) -> None:
+    """One update written with SB3's own network calls (each preprocesses uint8 images itself), the paper's
+    losses and SB3's order: what `PVP4Real.train` must compute with its one-pass preprocessing and reuse."""
+    from stable_baselines3.common.utils import polyak_update
+
+    from pvp4real.learner import losses
+
+    with th.no_grad():
+        target = losses.td_target(batch, model.actor_target, model.critic_target, model.gamma,
+                                  model.target_policy_noise, model.target_noise_clip)
+    rows = batch.intervened_rows
+    q_applied = list(model.critic(batch.observations, batch.actions))
+    q_novice = list(model.critic(batch.observations[rows], batch.novice_actions[rows]))
+    loss, _ = losses.critic_loss(batch, q_applied, q_novice, target, model.proxy_value)
+    model.critic.optimizer.zero_grad()
+    loss.backward()
+    model.critic.optimizer.step()
+    actions = model.actor(batch.observations)
+    loss, _ = losses.actor_loss(batch, actions, model.critic.q1_forward(batch.observations, actions), model.bc_weight)
+    model.actor.optimizer.zero_grad()
+    loss.backward()
+    model.actor.optimizer.step()
+    polyak_update(model.critic.parameters(), model.critic_target.parameters(), model.tau)
+    polyak_update(model.actor.parameters(), model.actor_target.parameters(), model.tau)
+
+
+@pytest.mark.parametrize("share", [False, True])
+def test_one_pass_preprocessing_and_feature_reuse_compute_sb3s_update(share: bool) -> None:
+    """Same batch, same noise: the fast update (prepared channels-last batch, features of s and s' once when the
+    extractor is shared) leaves every parameter where SB3's calls leave it."""
+    import copy
+
+    env = ToyImageEnv(episode_steps=15)
+    kwargs = {"features_extractor_kwargs": {"kernels": [3, 3, 3, 3], "strides": [2, 1, 1, 1]},
+              "share_features_extractor": share}
+    model = PVP4Real("CnnPolicy", env, batch_size=8, seed=0, device="cpu", policy_kwargs=kwargs)
+    model.learn(20)
+    assert (model.critic.features_extractor is model.actor.features_extractor) == share
+    twin = copy.deepcopy(model)
+    np.random.seed(7)
+    th.manual_seed(7)
+    model.train(1)
+    np.random.seed(7)
+    th.manual_seed(7)
+    reference_update(twin, twin.replay_buffer.sample(twin.batch_size))
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        for got, want in zip(params_of(getattr(model, name)), params_of(getattr(twin, name)), strict=True):
+            th.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
