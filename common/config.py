@@ -558,7 +558,10 @@ class LearnerConfig(NetConfig):
     task: Literal["nav", "follow"] = option("follow", "task the robots run (fixes the observation space)")
     variant: Literal["pvp4real", "pvp", "bc"] = option("pvp4real", "learning method")
     device: str = option("auto", f"torch device: {DEVICE_HELP} (auto: cuda when there is a GPU)")
-    batch_size: int = option(1024, "minibatch size N (half from each buffer)")
+    batch_size: int = option(0, "minibatch size N, half from each buffer (0: by device: the paper's 1024; 64 for "
+                             "nav on a CPU)")
+    cnn: Literal["auto", "separate", "shared"] = option("auto", "nav's CNN: separate for actor and critic (the "
+                                                        "paper's), shared (SB3's), auto: shared on a CPU")
     learning_rate: float = option(1e-4, "Adam learning rate of policy and critic")
     gamma: float = option(0.99, "discount of the reward-free TD target")
     tau: float = option(0.05, "Polyak coefficient of the target networks")
@@ -584,8 +587,8 @@ class LearnerConfig(NetConfig):
                               "authentication, so exposing it needs --insecure")
         if not 0 <= self.view_port <= 65535:
             raise ConfigError(f"view_port: must be in [0, 65535], got {self.view_port}")
-        if self.batch_size < 2:
-            raise ConfigError(f"batch_size: must be >= 2, got {self.batch_size}")
+        if self.batch_size != 0 and self.batch_size < 2:
+            raise ConfigError(f"batch_size: must be >= 2 (or 0: by device), got {self.batch_size}")
         if self.utd_max <= 0:
             raise ConfigError(f"utd_max: must be > 0, got {self.utd_max}")
         if self.publish_every_s <= 0:

@@ -23,11 +23,13 @@ import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 
+from pvp4real.common.config import UserError, resolve_device
 from pvp4real.common.policy_net import build_policy, load_params
 from pvp4real.common.sim.evaluate import SUBTASKS, evaluate
 from pvp4real.learner.algorithm import PVP4Real
 from pvp4real.learner.baselines import collect_expert, make_env, offline_bc, reward_td3
 from pvp4real.learner.networks import policy_spec
+from pvp4real.learner.settings import choose
 
 ONLINE = ("pvp4real", "pvp", "bc")
 METHODS = (*ONLINE, "bc_offline", "td3")
@@ -113,6 +115,25 @@ class Recorder(BaseCallback):
         return True
 
 
+class ContinuousTraining:
+    """`--utd continuous`: what the learner service does beside a robot at `rate_hz`: after each env step it
+    trains until one control period (wall clock) has passed since the previous step, at most `utd_max`
+    updates. The updates a step gets depend on this machine's speed: that is the point of the variant."""
+
+    def __init__(self, model: PVP4Real, rate_hz: float = 5.0, utd_max: int = 16) -> None:
+        self.model, self.period, self.utd_max = model, 1.0 / rate_hz, utd_max
+        self.train_one = model.train
+        self.steps = self.updates = 0
+        self.last = time.perf_counter()
+
+    def __call__(self, gradient_steps: int = 1, batch_size: int | None = None) -> None:
+        deadline, done = self.last + self.period, 0
+        while done < self.utd_max and (done == 0 or time.perf_counter() < deadline):
+            self.train_one(1, batch_size)
+            done += 1
+        self.steps, self.updates, self.last = self.steps + 1, self.updates + done, time.perf_counter()
+
+
 def run_online(method: str, seed: int, args: argparse.Namespace) -> RunResult:
     env = make_env(args.task, args.embodiment, human=method != "td3")
     policy = "CnnPolicy" if args.task == "nav" else "MlpPolicy"
@@ -123,9 +144,15 @@ def run_online(method: str, seed: int, args: argparse.Namespace) -> RunResult:
                          **algorithm_kwargs(args))
     recorder = Recorder(f"{method} seed {seed}", args.task, args.embodiment, args.eval_every, args.curve_trials,
                         args.steps, human=method != "td3")
+    continuous = ContinuousTraining(model) if args.utd == "continuous" and method != "td3" else None
+    if continuous is not None:
+        model.train = continuous  # type: ignore[method-assign]
     start = time.perf_counter()
     model.learn(args.steps, callback=recorder)
     wall = time.perf_counter() - start
+    if continuous is not None:
+        print(f"  [{method} seed {seed}] continuous: {continuous.updates} updates over {continuous.steps} steps "
+              f"(utd {continuous.updates / max(1, continuous.steps):.2f})", flush=True)
     rows = evaluate_model(model, args.task, args.embodiment, args.trials)
     final = {name: row["success_rate"] for name, row in rows.items()}
     curve = [*recorder.curve, (args.steps, float(np.mean(list(final.values()))))]
@@ -135,13 +162,12 @@ def run_online(method: str, seed: int, args: argparse.Namespace) -> RunResult:
 
 def algorithm_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     """The variant's settings that differ from PVP4Real's defaults (utd, tau, policy delay, shared CNN)."""
-    kwargs: dict[str, Any] = {"gradient_steps": args.utd}
+    kwargs: dict[str, Any] = {"gradient_steps": 1 if args.utd == "continuous" else int(args.utd)}
     if args.tau is not None:
         kwargs["tau"] = args.tau
     if args.policy_delay is not None:
         kwargs["policy_delay"] = args.policy_delay
-    if args.share_features is not None:
-        kwargs["policy_kwargs"] = {"share_features_extractor": args.share_features}
+    kwargs["policy_kwargs"] = {"share_features_extractor": args.share_features}
     return kwargs
 
 
@@ -275,54 +301,104 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--trials", type=int, default=20, help="evaluation trials per sub-task (final policies)")
     parser.add_argument("--eval-every", type=int, default=500, help="steps between curve evaluations (0: none)")
     parser.add_argument("--curve-trials", type=int, default=5, help="trials per sub-task of a curve evaluation")
-    parser.add_argument("--batch-size", type=int, default=1024, help="N (paper: 1024)")
+    parser.add_argument("--batch-size", type=int, default=0, help="N (0: by device, as the learner: the paper's 1024; "
+                        "64 for nav on a CPU)")
     parser.add_argument("--bc-epochs", type=int, default=5000, help="offline BC epochs over the expert data")
     # At PVP4Real's lr 1e-4 and N = 1024 (2 steps an epoch) the BC fit was still far from converged after
     # 5,000 epochs (train MSE 0.13 of a 0.16 action variance, success 0 everywhere): an unfair baseline.
     parser.add_argument("--bc-batch-size", type=int, default=256, help="offline BC minibatch size")
     parser.add_argument("--bc-lr", type=float, default=1e-3, help="offline BC learning rate")
-    parser.add_argument("--utd", type=int, default=1, help="updates per env step (SB3's gradient_steps)")
+    parser.add_argument("--utd", default="1", help="updates per env step (SB3's gradient_steps), or 'continuous': "
+                        "as many as fit in each 200 ms control period on this machine (at most 16)")
     parser.add_argument("--tau", type=float, default=None, help="Polyak coefficient (default: PVP4Real's)")
     parser.add_argument("--policy-delay", type=int, default=None, help="critic updates per actor update (default: "
                         "PVP4Real's)")
     parser.add_argument("--share-features", action=argparse.BooleanOptionalAction, default=None,
-                        help="one CNN for actor and critic (SB3's share_features_extractor; default: PVP4Real's)")
+                        help="one CNN for actor and critic (SB3's share_features_extractor; default: by device, as "
+                        "the learner: shared for nav on a CPU)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these nets on CPU)")
     parser.add_argument("--json", type=Path, default=None, help="write the figures to this file")
     parser.add_argument("--png", type=Path, default=None, help="curves PNG (default: next to --json, or ./)")
+    parser.add_argument("--resume", action="store_true", help="skip the runs --json FILE already holds (written after "
+                        "every run) and add the rest")
     args = parser.parse_args(argv)
+    if args.utd != "continuous" and not (args.utd.isdigit() and int(args.utd) >= 1):
+        parser.error(f"--utd: a whole number >= 1 or 'continuous', got {args.utd!r}")
+    if args.resume and args.json is None:
+        parser.error("--resume needs --json FILE (the partial results to resume from)")
     args.methods = [m for m in args.methods.split(",") if m]
     unknown = [m for m in args.methods if m not in METHODS]
     if unknown:
         parser.error(f"unknown method {unknown[0]!r}: choose from {METHODS}")
+    cnn = "auto" if args.share_features is None else ("shared" if args.share_features else "separate")
+    settings = choose(args.task, resolve_device(args.device), args.batch_size, cnn)
+    args.batch_size, args.share_features = settings.batch_size, settings.share_features
+    args.settings = settings.describe()
     if args.png is None:
         args.png = (args.json.with_suffix(".png") if args.json else Path("bench_learning.png"))
     return args
+
+
+# Settings that make runs comparable: a resumed file must have been written with the same ones.
+RUN_KEYS = ("task", "embodiment", "steps", "batch_size", "trials", "eval_every", "curve_trials", "bc_epochs",
+            "bc_batch_size", "bc_lr", "utd", "tau", "policy_delay", "share_features")
+
+
+def _config(args: argparse.Namespace) -> dict[str, Any]:
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+
+
+def finished_runs(args: argparse.Namespace) -> list[RunResult]:
+    """With `--resume`: the runs `--json FILE` already holds (same settings), which this invocation skips."""
+    if not args.resume or args.json is None or not args.json.exists():
+        return []
+    data = json.loads(args.json.read_text())
+    before = data.get("config", {})
+    differ = [k for k in RUN_KEYS if before.get(k) != _config(args).get(k)]
+    if differ:
+        raise UserError(f"--resume: {args.json} was written with other settings ({', '.join(differ)}); "
+                        "use another --json file or the same settings")
+    planned = {(m, seed) for seed in range(args.seeds) for m in args.methods}
+    return [RunResult(**r) for r in data.get("runs", []) if (r["method"], r["seed"]) in planned]
+
+
+def write_json(args: argparse.Namespace, results: list[RunResult], summary: dict[str, Any] | None = None,
+               checks: list[tuple[str, bool]] | None = None) -> None:
+    """The figures so far (after every run, `partial`: true), then the whole table; atomic (tmp + rename)."""
+    if args.json is None:
+        return
+    payload = {"config": _config(args), "partial": summary is None, "summary": summary or {},
+               "checks": [{"check": c, "pass": ok} for c, ok in checks or []], "runs": [asdict(r) for r in results]}
+    tmp = args.json.with_name(args.json.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=1))
+    tmp.replace(args.json)
 
 
 def cli(argv: list[str]) -> int:
     args = parse(argv)
     if args.threads:
         th.set_num_threads(args.threads)
-    if args.task == "nav" and args.batch_size > 64 and not th.cuda.is_available():
-        print(f"note: nav on CPU at N = {args.batch_size} takes seconds per update (design §10); "
-              "consider --batch-size 32 and say so")
-    results = []
-    for seed in range(args.seeds):
-        for method in args.methods:
-            print(f"{LABELS[method]}, seed {seed}:", flush=True)
-            result = run_offline_bc(seed, args) if method == "bc_offline" else run_online(method, seed, args)
-            print(f"  -> success {result.final}", flush=True)
-            results.append(result)
+    results = finished_runs(args)
+    done = {(r.method, r.seed) for r in results}
+    todo = [(m, seed) for seed in range(args.seeds) for m in args.methods if (m, seed) not in done]
+    if done:
+        print(f"--resume: {len(done)} runs already in {args.json}, {len(todo)} to go", flush=True)
+    print(f"training: {args.settings}", flush=True)
+    started = time.perf_counter()
+    for i, (method, seed) in enumerate(todo):
+        print(f"[run {len(done) + i + 1}/{len(done) + len(todo)}] {LABELS[method]}, seed {seed} "
+              f"({time.perf_counter() - started:.0f} s so far)", flush=True)
+        result = run_offline_bc(seed, args) if method == "bc_offline" else run_online(method, seed, args)
+        print(f"  -> success {result.final} in {result.wall_s:.0f} s", flush=True)
+        results.append(result)
+        write_json(args, results)  # partial results: a stopped benchmark resumes from here (--resume)
+    order = {(m, seed): i for i, (m, seed) in enumerate((m, s) for s in range(args.seeds) for m in args.methods)}
+    results.sort(key=lambda r: order[(r.method, r.seed)])
     summary = summarize(results, args.task)
     checks = print_report(summary, args)
     plot(results, args.png, f"{args.task} / {args.embodiment}, simulated human, {args.seeds} seeds, "
                             f"N = {args.batch_size}")
     print(f"\ncurves: {args.png}")
-    if args.json:
-        config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
-        payload = {"config": config, "summary": summary, "checks": [{"check": c, "pass": ok} for c, ok in checks],
-                   "runs": [asdict(r) for r in results]}
-        args.json.write_text(json.dumps(payload, indent=1))
+    write_json(args, results, summary, checks)
     return 0

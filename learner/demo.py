@@ -42,7 +42,7 @@ class DemoConfig:
     robots: int = option(1, "fake robots, each with its own simulated human, sharing the learner (steps/N each)")
     speedup: float = option(4.0, "fake robot's clock: this many times faster than real time")
     embodiment: Literal["coco", "go2"] = option("coco", "fake robot's embodiment profile")
-    batch_size: int = option(0, "minibatch N (0: the paper's 1024 for follow, 64 for nav on a CPU)")
+    batch_size: int = option(0, "minibatch N (0: the learner picks by device: the paper's 1024; 64 for nav on a CPU)")
     utd: float = option(1.0, "learner updates per received transition")
     variant: Literal["pvp4real", "pvp", "bc"] = option("pvp4real", "learning method")
     eval_trials: int = option(20, "evaluation trials per sub-task")
@@ -80,12 +80,6 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _batch(cfg: DemoConfig) -> int:
-    if cfg.batch_size:
-        return cfg.batch_size
-    return 1024 if cfg.task == "follow" else 64  # design §10: the CNN update at N=1024 needs a GPU
 
 
 def view_port(cfg: DemoConfig) -> int:
@@ -126,7 +120,7 @@ def commands(cfg: DemoConfig, run_dir: Path, port: int, view: int = 0) -> dict[s
     hub = f"tcp/127.0.0.1:{port}"
     base = [sys.executable, "-m", "pvp4real.common.cli"]
     argv = {"learner": [*base, "learner", "--task", cfg.task, "--listen", hub, "--run-dir", str(run_dir),
-                        "--batch-size", str(_batch(cfg)), "--utd-max", str(cfg.utd), "--variant", cfg.variant,
+                        "--batch-size", str(cfg.batch_size), "--utd-max", str(cfg.utd), "--variant", cfg.variant,
                         "--seed", str(cfg.seed), "--device", cfg.device,
                         *(["--view", "--view-port", str(view)] if view else [])]}
     for robot in fleet(cfg):
@@ -360,7 +354,8 @@ def _results(cfg: DemoConfig, run_dir: Path, timing: dict, curves: Any, table: d
     robots = per_robot(cfg, run_dir, learner, timing.pop("lag_samples", {}))
     return {
         "task": cfg.task, "embodiment": cfg.embodiment, "policy": str(run_dir / "policy.weights"), "steps": cfg.steps,
-        "n_robots": cfg.robots, "speedup": cfg.speedup, "batch_size": _batch(cfg), "variant": cfg.variant,
+        "n_robots": cfg.robots, "speedup": cfg.speedup, "batch_size": learner.get("batch_size"),
+        "share_features": learner.get("share_features"), "variant": cfg.variant,
         "wall_s": round(wall_s, 1), **{k: round(v, 1) if isinstance(v, float) else v for k, v in timing.items()},
         "training": {"transitions": learner.get("transitions"), "updates": learner.get("updates"),
                      "gaps": learner.get("gaps"), "duplicates": learner.get("duplicates"),

@@ -79,14 +79,23 @@ def record_files(run_dir: Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
+def training_settings(cfg: LearnerConfig) -> Any:
+    """N and the CNN layout for this device (`learner.settings`: auto picks the CPU's for nav on a CPU)."""
+    from pvp4real.learner.settings import choose
+
+    return choose(cfg.task, resolve_device(cfg.device), cfg.batch_size, cfg.cnn)
+
+
 def make_model(cfg: LearnerConfig) -> Any:
     from pvp4real.common.obs import action_space, observation_space
     from pvp4real.learner import PVP4Real
 
+    settings = training_settings(cfg)
     return PVP4Real.from_spaces(
         observation_space(cfg.task), action_space(), variant=cfg.variant, learning_rate=cfg.learning_rate,
-        buffer_size=cfg.buffer_size, batch_size=cfg.batch_size, tau=cfg.tau, gamma=cfg.gamma,
-        proxy_value=cfg.proxy_value, bc_weight=cfg.bc_weight, seed=cfg.seed, device=cfg.device)
+        buffer_size=cfg.buffer_size, batch_size=settings.batch_size, tau=cfg.tau, gamma=cfg.gamma,
+        proxy_value=cfg.proxy_value, bc_weight=cfg.bc_weight, seed=cfg.seed, device=cfg.device,
+        policy_kwargs={"share_features_extractor": settings.share_features})
 
 
 class LearnerService:
@@ -474,6 +483,13 @@ class LearnerService:
             checkpoint.save(self.run_dir, self.model, weights, meta)
         self._last_checkpoint_at = meta["transitions"]
 
+    def settings_text(self) -> str:
+        """What the model trains with (a resumed model keeps the N and CNN layout it was made with)."""
+        share = self.model.policy.share_features_extractor
+        return (f"device {self.model.device}, N = {self.model.batch_size}, "
+                + ("one CNN shared by actor and critic" if share else "separate networks")
+                + ("" if self.resumed_from else f" ({training_settings(self.cfg).why})"))
+
     def report(self) -> dict[str, Any]:
         s = self.ingest.stats
         recent = self.takeovers[-500:]
@@ -482,7 +498,8 @@ class LearnerService:
                 "gaps": s.gaps, "missing_steps": s.missing_steps, "refused_jumps": s.refused_jumps,
                 "evicted_open": s.evicted_open, "episodes": s.episodes, "finished": s.finished,
                 "bad_messages": self.bad, "task_mismatch": dict(self.task_mismatch), "errors": self.errors,
-                "updates": self.updates,
+                "updates": self.updates, "batch_size": self.model.batch_size,
+                "share_features": bool(self.model.policy.share_features_extractor),
                 "weights_version": self.published_version, "epoch": self.epoch,
                 "queued": self.inbox.qsize(), "ready": len(self.ready), "queue_dropped": dict(self.inbox.dropped),
                 "watermarks": self.marks.snapshot(), "ahead": dict(self.marks.ahead),
@@ -563,8 +580,8 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None, live: bool = F
             if created:  # a learner that fails at start leaves no run folder behind
                 shutil.rmtree(run_dir, ignore_errors=True)
             raise
-        log.info("learner: task %s, run folder %s, batch %d, utd_max %.1f, weights epoch %d, device %s", cfg.task,
-                 run_dir, cfg.batch_size, cfg.utd_max, service.epoch, resolve_device(cfg.device))
+        log.info("learner: task %s, run folder %s, utd_max %.1f, weights epoch %d; training: %s", cfg.task,
+                 run_dir, cfg.utd_max, service.epoch, service.settings_text())
         progress = LearnerProgress(service, cfg, run_dir, log).start() if live else None
         try:
             service.run(stop)

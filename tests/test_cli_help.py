@@ -44,7 +44,7 @@ def test_no_command_is_usage_on_stderr_and_exit_2(capsys: pytest.CaptureFixture[
                    "--task {nav,follow}", "--rate-hz FLOAT", "--connect ENDPOINT[,ENDPOINT]", "repeatable",
                    "(default: robot0)", "--print-config"]),
         ("learner", ["learner options:", "network (Zenoh):", "--variant {pvp4real,pvp,bc}",
-                     "auto, cpu, cuda", "--batch-size INT", "(default: 1024)"]),
+                     "auto, cpu, cuda", "--batch-size INT", "(default: 0)", "--cnn {auto,separate,shared}"]),
         ("teleop", ["teleop options:", "[gamepad]", "[joystick]", "[keyboard]",
                     "--device {gamepad,joystick,keyboard,simulated}", "(default: keyboard)"]),
         ("eval", ["--embodiment {coco,go2}", "(default: coco)", "(default: 20)", "policy.weights"]),

@@ -1,0 +1,52 @@
+"""Training settings chosen by device when the user leaves them at auto (issue 13).
+
+On a GPU, and for the follow task's MLP anywhere, the paper's settings: N = 1024, actor and critic each
+with their own CNN. Nav's RGB-D CNN on a CPU is another matter: one update at the paper's settings takes
+about 2 s on a 2-core laptop, so 2,000 of them would take over an hour. There the learner takes a smaller
+batch and one CNN shared by actor and critic (SB3's `share_features_extractor`: the critic trains its
+head, the actor's loss trains the CNN), the setting measured to learn nav in 2,000 steps within a
+benchmark's time (docs/benchmarks.md, "Nav on a CPU"). Whatever is chosen is logged with the reason.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+PAPER_BATCH = 1024
+CPU_NAV_BATCH = 64
+CPU_NAV_SHARED = True
+CNN_CHOICES = ("auto", "separate", "shared")
+
+
+@dataclass(frozen=True)
+class TrainingSettings:
+    """What a learner trains with: the device, N, whether actor and critic share one CNN, and why."""
+
+    device: str
+    batch_size: int
+    share_features: bool
+    why: str
+
+    def describe(self) -> str:
+        cnn = "one CNN shared by actor and critic" if self.share_features else "separate networks"
+        return f"device {self.device}, N = {self.batch_size}, {cnn} ({self.why})"
+
+
+def choose(task: str, device: str, batch_size: int = 0, cnn: str = "auto") -> TrainingSettings:
+    """The settings for `task` on `device` ("cpu", "cuda", ...: resolved, not "auto"); `batch_size` 0 and
+    `cnn` "auto" are chosen here, anything else is kept as given."""
+    if cnn not in CNN_CHOICES:
+        raise ValueError(f"cnn: one of {CNN_CHOICES}, got {cnn!r}")
+    cpu_nav = task == "nav" and device == "cpu"
+    if cpu_nav:
+        why = (f"nav on a CPU: N = {CPU_NAV_BATCH} and a shared CNN learn nav in 2,000 steps in minutes, the "
+               f"paper's N = {PAPER_BATCH} with separate CNNs would take hours; docs/benchmarks.md")
+    else:
+        why = "the paper's settings" if task == "nav" else "the paper's settings (MLP: fast on any device)"
+    auto_batch = CPU_NAV_BATCH if cpu_nav else PAPER_BATCH
+    auto_shared = CPU_NAV_SHARED if cpu_nav else False
+    chosen_batch = batch_size or auto_batch
+    shared = auto_shared if cnn == "auto" else cnn == "shared"
+    if (batch_size and batch_size != auto_batch) or (cnn != "auto" and shared != auto_shared):
+        why = "as asked"
+    return TrainingSettings(device, chosen_batch, shared, why)

@@ -1,0 +1,66 @@
+"""Training settings by device (learner.settings) and the learning benchmark's partial results and resume."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from pvp4real.common.config import LearnerConfig, UserError
+from pvp4real.learner import bench_learning
+from pvp4real.learner.service import make_model
+from pvp4real.learner.settings import CPU_NAV_BATCH, PAPER_BATCH, choose
+
+
+def test_nav_on_a_cpu_gets_the_cpu_settings_and_says_why() -> None:
+    s = choose("nav", "cpu")
+    assert (s.batch_size, s.share_features) == (CPU_NAV_BATCH, True)
+    assert "CPU" in s.why and "docs/benchmarks.md" in s.describe()
+
+
+@pytest.mark.parametrize(("task", "device"), [("nav", "cuda"), ("nav", "cuda:1"), ("follow", "cpu"),
+                                              ("follow", "cuda")])
+def test_the_paper_settings_elsewhere(task: str, device: str) -> None:
+    s = choose(task, device)
+    assert (s.batch_size, s.share_features) == (PAPER_BATCH, False)
+    assert s.why.startswith("the paper's settings")
+
+
+def test_what_the_user_asks_is_kept() -> None:
+    s = choose("nav", "cpu", batch_size=1024, cnn="separate")
+    assert (s.batch_size, s.share_features, s.why) == (1024, False, "as asked")
+    assert choose("nav", "cuda", cnn="shared").share_features
+    with pytest.raises(ValueError, match="cnn"):
+        choose("nav", "cpu", cnn="both")
+
+
+def test_the_learner_builds_its_model_with_the_chosen_settings() -> None:
+    nav = make_model(LearnerConfig(task="nav", device="cpu", buffer_size=10))
+    assert nav.batch_size == CPU_NAV_BATCH and nav.policy.share_features_extractor
+    assert nav.critic.features_extractor is nav.actor.features_extractor
+    follow = make_model(LearnerConfig(task="follow", device="cpu", buffer_size=10, batch_size=32))
+    assert follow.batch_size == 32 and not follow.policy.share_features_extractor
+
+
+def _bench(path: Path, seeds: int, steps: int = 40) -> list[str]:
+    return ["--steps", str(steps), "--seeds", str(seeds), "--methods", "pvp4real,bc_offline", "--bc-epochs", "2",
+            "--trials", "1", "--eval-every", "0", "--batch-size", "16", "--json", str(path)]
+
+
+def test_learning_benchmark_writes_partial_results_and_resumes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "learning.json"
+    assert bench_learning.cli(_bench(out, seeds=1)) == 0
+    first = json.loads(out.read_text())
+    assert not first["partial"] and [(r["method"], r["seed"]) for r in first["runs"]] == [
+        ("pvp4real", 0), ("bc_offline", 0)]
+    capsys.readouterr()
+    assert bench_learning.cli([*_bench(out, seeds=2), "--resume"]) == 0
+    assert "2 runs already in" in capsys.readouterr().out
+    second = json.loads(out.read_text())
+    assert [(r["method"], r["seed"]) for r in second["runs"]] == [
+        ("pvp4real", 0), ("bc_offline", 0), ("pvp4real", 1), ("bc_offline", 1)]
+    assert second["runs"][:2] == first["runs"]  # kept, not re-run
+    assert len(second["summary"]["pvp4real"]["success_std"]) == 5
+    with pytest.raises(UserError, match="steps"):
+        bench_learning.cli([*_bench(out, seeds=2, steps=41), "--resume"])
