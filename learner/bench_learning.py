@@ -47,6 +47,8 @@ PAPER = {
                       "PVP4Real": {"straight": 1.0, "static": 0.85, "dynamic": 0.9, "estop": 1.0}},
 }
 TAKEOVER_TARGET = 0.15  # design §10: over the last 500 steps
+PAPER_BC_EPOCHS = 5000
+CPU_CNN_BC_EPOCHS = 200  # about 1 s an epoch of 2,000 RGB-D stacks at batch 256 on a 2-core CPU
 
 
 @dataclass
@@ -209,6 +211,7 @@ def summarize(results: list[RunResult], task: str) -> dict[str, Any]:
             "success_std": {s: float(np.std(v)) for s, v in per_sub.items()},
             "takeover": {k: float(np.mean([s[k] for s in stats])) for k in stats[0]} if stats else {},
             "wall_s": float(np.mean([r.wall_s for r in runs])),
+            "seeds": len(runs),
         }
     return summary
 
@@ -247,7 +250,7 @@ def print_report(summary: dict[str, Any], args: argparse.Namespace) -> list[tupl
     for method, row in summary.items():
         t = row["takeover"]
         text = f"{t['overall']:.3f} / {t['first_500']:.3f} / {t['last_500']:.3f}" if t else "n/a (no human)"
-        print(f"  {LABELS[method]:30} {text}   [{row['wall_s']:.0f} s a run]")
+        print(f"  {LABELS[method]:30} {text}   [{row['wall_s']:.0f} s a run, {row['seeds']} seeds]")
     checks = design_checks(summary, args.task, args.embodiment)
     print("\nDesign §10 targets:")
     for text, ok in checks:
@@ -303,7 +306,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--curve-trials", type=int, default=5, help="trials per sub-task of a curve evaluation")
     parser.add_argument("--batch-size", type=int, default=0, help="N (0: by device, as the learner: the paper's 1024; "
                         "64 for nav on a CPU)")
-    parser.add_argument("--bc-epochs", type=int, default=5000, help="offline BC epochs over the expert data")
+    parser.add_argument("--baseline-seeds", type=int, default=None, help="seeds of PVP, online BC and TD3 (default: "
+                        "--seeds)")
+    parser.add_argument("--bc-epochs", type=int, default=0, help="offline BC epochs over the expert data (0: the "
+                        f"paper's 5,000; {CPU_CNN_BC_EPOCHS} for the CNN on a CPU, where 5,000 take hours)")
     # At PVP4Real's lr 1e-4 and N = 1024 (2 steps an epoch) the BC fit was still far from converged after
     # 5,000 epochs (train MSE 0.13 of a 0.16 action variance, success 0 everywhere): an unfair baseline.
     parser.add_argument("--bc-batch-size", type=int, default=256, help="offline BC minibatch size")
@@ -335,6 +341,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     settings = choose(args.task, resolve_device(args.device), args.batch_size, cnn)
     args.batch_size, args.share_features = settings.batch_size, settings.share_features
     args.settings = settings.describe()
+    args.baseline_seeds = args.seeds if args.baseline_seeds is None else args.baseline_seeds
+    if not args.bc_epochs:
+        args.bc_epochs = CPU_CNN_BC_EPOCHS if args.task == "nav" and settings.device == "cpu" else PAPER_BC_EPOCHS
     if args.png is None:
         args.png = (args.json.with_suffix(".png") if args.json else Path("bench_learning.png"))
     return args
@@ -343,6 +352,14 @@ def parse(argv: list[str]) -> argparse.Namespace:
 # Settings that make runs comparable: a resumed file must have been written with the same ones.
 RUN_KEYS = ("task", "embodiment", "steps", "batch_size", "trials", "eval_every", "curve_trials", "bc_epochs",
             "bc_batch_size", "bc_lr", "utd", "tau", "policy_delay", "share_features")
+
+
+def plan(args: argparse.Namespace) -> list[tuple[str, int]]:
+    """(method, seed) of every run, seed by seed: PVP4Real and offline BC get `--seeds`, the other
+    baselines `--baseline-seeds`."""
+    main = ("pvp4real", "bc_offline")
+    return [(m, seed) for seed in range(args.seeds) for m in args.methods
+            if m in main or seed < args.baseline_seeds]
 
 
 def _config(args: argparse.Namespace) -> dict[str, Any]:
@@ -359,7 +376,7 @@ def finished_runs(args: argparse.Namespace) -> list[RunResult]:
     if differ:
         raise UserError(f"--resume: {args.json} was written with other settings ({', '.join(differ)}); "
                         "use another --json file or the same settings")
-    planned = {(m, seed) for seed in range(args.seeds) for m in args.methods}
+    planned = set(plan(args))
     return [RunResult(**r) for r in data.get("runs", []) if (r["method"], r["seed"]) in planned]
 
 
@@ -381,7 +398,7 @@ def cli(argv: list[str]) -> int:
         th.set_num_threads(args.threads)
     results = finished_runs(args)
     done = {(r.method, r.seed) for r in results}
-    todo = [(m, seed) for seed in range(args.seeds) for m in args.methods if (m, seed) not in done]
+    todo = [run for run in plan(args) if run not in done]
     if done:
         print(f"--resume: {len(done)} runs already in {args.json}, {len(todo)} to go", flush=True)
     print(f"training: {args.settings}", flush=True)
@@ -393,7 +410,7 @@ def cli(argv: list[str]) -> int:
         print(f"  -> success {result.final} in {result.wall_s:.0f} s", flush=True)
         results.append(result)
         write_json(args, results)  # partial results: a stopped benchmark resumes from here (--resume)
-    order = {(m, seed): i for i, (m, seed) in enumerate((m, s) for s in range(args.seeds) for m in args.methods)}
+    order = {run: i for i, run in enumerate(plan(args))}
     results.sort(key=lambda r: order[(r.method, r.seed)])
     summary = summarize(results, args.task)
     checks = print_report(summary, args)

@@ -64,3 +64,13 @@ def test_learning_benchmark_writes_partial_results_and_resumes(tmp_path: Path, c
     assert len(second["summary"]["pvp4real"]["success_std"]) == 5
     with pytest.raises(UserError, match="steps"):
         bench_learning.cli([*_bench(out, seeds=2, steps=41), "--resume"])
+
+
+def test_baselines_get_their_own_seed_count_and_nav_on_a_cpu_its_bc_epochs() -> None:
+    args = bench_learning.parse(["--task", "nav", "--device", "cpu", "--seeds", "3", "--baseline-seeds", "1",
+                                 "--methods", "pvp4real,pvp,bc,bc_offline"])
+    assert bench_learning.plan(args) == [("pvp4real", 0), ("pvp", 0), ("bc", 0), ("bc_offline", 0),
+                                         ("pvp4real", 1), ("bc_offline", 1), ("pvp4real", 2), ("bc_offline", 2)]
+    assert args.bc_epochs == bench_learning.CPU_CNN_BC_EPOCHS and args.batch_size == CPU_NAV_BATCH
+    follow = bench_learning.parse(["--seeds", "2"])
+    assert follow.baseline_seeds == 2 and follow.bc_epochs == bench_learning.PAPER_BC_EPOCHS
