@@ -20,7 +20,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 
 from pvp4real.learner.algorithm import PVP4Real
 from pvp4real.learner.losses import bc_term
-from pvp4real.learner.networks import default_policy_kwargs
+from pvp4real.learner.networks import act, default_policy_kwargs, prepare
 
 ENV_IDS = {"nav": "Pvp4Real/Nav-v0", "follow": "Pvp4Real/Follow-v0"}
 
@@ -71,14 +71,15 @@ def offline_bc(observations: np.ndarray, actions: np.ndarray, observation_space:
     """
     model = PVP4Real.from_spaces(observation_space, spaces.Box(-1.0, 1.0, (2,), dtype=np.float32), variant="bc",
                                  learning_rate=learning_rate, batch_size=batch_size, seed=seed, device=device)
-    obs = th.as_tensor(_model_layout(observations, model.observation_space), device=model.device)
+    raw = th.as_tensor(_model_layout(observations, model.observation_space), device=model.device)
+    obs = prepare(raw, model.observation_space, model.policy.normalize_images)  # once, not once per minibatch
     target = th.as_tensor(actions, dtype=th.float32, device=model.device)
     generator = th.Generator().manual_seed(seed)
     model.actor.set_training_mode(True)
     for _ in range(epochs):
         order = th.randperm(len(obs), generator=generator).to(model.device)
         for chunk in order.split(batch_size):
-            loss = bc_term(model.actor(obs[chunk]), target[chunk])
+            loss = bc_term(act(model.actor, obs[chunk]), target[chunk])
             model.actor.optimizer.zero_grad()
             loss.backward()
             model.actor.optimizer.step()
