@@ -38,6 +38,7 @@ FRAME_CHANNELS = 4
 class Result:
     network: str
     batch_size: int
+    shared_cnn: bool
     device: str
     threads: int
     policy_delay: int
@@ -96,12 +97,14 @@ def fill_td3(model: TD3, stream: EpisodeStream, count: int) -> None:
         model.replay_buffer.add(obs[None], nxt[None], action, np.zeros(1), np.array([done]), [{}])
 
 
-def make_td3(space: spaces.Box, batch_size: int, buffer_size: int, device: str, seed: int, policy_delay: int) -> TD3:
+def make_td3(space: spaces.Box, batch_size: int, buffer_size: int, device: str, seed: int, policy_delay: int,
+             shared: bool = False) -> TD3:
     """SB3's TD3 with PVP4Real's networks and hyper-parameters, built from spaces like `PVP4Real.from_spaces`."""
     model_space = VecTransposeImage.transpose_space(space) if len(space.shape) == 3 else space
+    kwargs = {**default_policy_kwargs(model_space), "share_features_extractor": shared}
     model = TD3("CnnPolicy" if len(space.shape) == 3 else "MlpPolicy", None, learning_rate=1e-4,
                 buffer_size=buffer_size, batch_size=batch_size, tau=0.05, gamma=0.99, device=device, seed=seed,
-                policy_delay=policy_delay, policy_kwargs=default_policy_kwargs(model_space), _init_setup_model=False)
+                policy_delay=policy_delay, policy_kwargs=kwargs, _init_setup_model=False)
     model.observation_space, model.action_space, model.n_envs = model_space, ACTIONS, 1
     model._setup_model()
     model.set_logger(Logger(folder=None, output_formats=[]))
@@ -114,11 +117,13 @@ def time_updates(train: Any, updates: int) -> float:
     return time.perf_counter() - start
 
 
-def bench_network(network: str, batch_size: int, updates: int, rounds: int, device: str, seed: int) -> Result:
+def bench_network(network: str, batch_size: int, updates: int, rounds: int, device: str, seed: int,
+                  shared: bool = False) -> Result:
     space = SPACES[network]
     stored = batch_size + 64
-    pvp = PVP4Real.from_spaces(space, ACTIONS, batch_size=batch_size, buffer_size=stored, device=device, seed=seed)
-    td3 = make_td3(space, batch_size, stored, device, seed, pvp.policy_delay)  # same actor-update schedule
+    pvp = PVP4Real.from_spaces(space, ACTIONS, batch_size=batch_size, buffer_size=stored, device=device, seed=seed,
+                               policy_kwargs={"share_features_extractor": shared})
+    td3 = make_td3(space, batch_size, stored, device, seed, pvp.policy_delay, shared)  # same actor-update schedule
     fill_pvp4real(pvp, EpisodeStream(space, np.random.default_rng(seed)), stored)
     fill_td3(td3, EpisodeStream(space, np.random.default_rng(seed)), stored)
     pvp.train(2)  # warm-up: allocator, kernels, and both halves of the policy delay
@@ -127,11 +132,12 @@ def bench_network(network: str, batch_size: int, updates: int, rounds: int, devi
     for r in range(rounds):
         t_pvp += time_updates(lambda n: pvp.train(n), updates)
         t_td3 += time_updates(lambda n: td3.train(n, batch_size), updates)
-        print(f"  [{network}] round {r + 1}/{rounds}: pvp4real {updates * (r + 1) / t_pvp:7.2f} upd/s, "
+        tag = f"{network} N={batch_size}{' shared' if shared else ''}"
+        print(f"  [{tag}] round {r + 1}/{rounds}: pvp4real {updates * (r + 1) / t_pvp:7.2f} upd/s, "
               f"td3 {updates * (r + 1) / t_td3:7.2f} upd/s", flush=True)
     total = updates * rounds
-    return Result(network, batch_size, str(pvp.device), th.get_num_threads(), pvp.policy_delay, total, total / t_pvp,
-                  total / t_td3, t_td3 / t_pvp)
+    return Result(network, batch_size, shared, str(pvp.device), th.get_num_threads(), pvp.policy_delay, total,
+                  total / t_pvp, total / t_td3, t_td3 / t_pvp)
 
 
 def rgbd_bytes_per_step(steps: int, seed: int) -> dict[str, float]:
@@ -149,7 +155,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="pvp4real bench learner", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--json", type=Path, default=None, help="write the figures to this file")
-    parser.add_argument("--batch-size", type=int, default=1024, help="N, the minibatch size")
+    parser.add_argument("--batch-size", default="1024", help="N, the minibatch size (comma-separated: several)")
+    parser.add_argument("--cnn", default="separate", help="RGB-D: separate and/or shared (SB3's "
+                        "share_features_extractor), comma-separated")
     parser.add_argument("--networks", default="box,rgbd", help="comma-separated: box, rgbd")
     parser.add_argument("--box-updates", type=int, default=20, help="updates per timed round, box network")
     parser.add_argument("--rgbd-updates", type=int, default=2, help="updates per timed round, RGB-D network")
@@ -162,11 +170,12 @@ def parse(argv: list[str]) -> argparse.Namespace:
 
 
 def print_table(results: list[Result], memory: dict[str, float]) -> None:
-    print(f"\n{'network':8} {'N':>5} {'device':>7} {'threads':>7} {'delay':>5} {'updates':>8} {'PVP4Real upd/s':>15} "
-          f"{'TD3 upd/s':>10} {'ratio':>6}  (target >= 0.95)")
+    print(f"\n{'network':8} {'N':>5} {'cnn':>8} {'device':>7} {'threads':>7} {'delay':>5} {'updates':>8} "
+          f"{'PVP4Real upd/s':>15} {'TD3 upd/s':>10} {'ratio':>6}  (target >= 0.95)")
     for r in results:
-        print(f"{r.network:8} {r.batch_size:5d} {r.device:>7} {r.threads:7d} {r.policy_delay:5d} {r.updates_timed:8d} "
-              f"{r.pvp4real_updates_per_s:15.2f} {r.td3_updates_per_s:10.2f} {r.ratio:6.3f}")
+        cnn = ("shared" if r.shared_cnn else "separate") if r.network == "rgbd" else "-"
+        print(f"{r.network:8} {r.batch_size:5d} {cnn:>8} {r.device:>7} {r.threads:7d} {r.policy_delay:5d} "
+              f"{r.updates_timed:8d} {r.pvp4real_updates_per_s:15.2f} {r.td3_updates_per_s:10.2f} {r.ratio:6.3f}")
     if memory:
         print(f"\nRGB-D replay memory: {memory['bytes_per_step'] / 1024:.1f} KiB per stored step over "
               f"{memory['steps']} steps ({memory['human']} in D_h, {memory['novice']} in D_n, "
@@ -180,13 +189,22 @@ def cli(argv: list[str]) -> int:
         th.set_num_threads(args.threads)
     networks = [n for n in args.networks.split(",") if n]
     results = []
+    sizes = [int(n) for n in str(args.batch_size).split(",") if n]
+    layouts = [c for c in args.cnn.split(",") if c]
+    if any(c not in ("separate", "shared") for c in layouts):
+        print(f"unknown --cnn {args.cnn!r} (separate, shared)")
+        return 2
     for network in networks:
         if network not in SPACES:
             print(f"unknown network {network!r} (box, rgbd)")
             return 2
         updates = args.rgbd_updates if network == "rgbd" else args.box_updates
-        print(f"timing {network}: N = {args.batch_size}, {args.rounds} rounds of {updates} updates each", flush=True)
-        results.append(bench_network(network, args.batch_size, updates, args.rounds, args.device, args.seed))
+        for n in sizes:
+            for layout in (layouts if network == "rgbd" else ["separate"]):
+                print(f"timing {network}: N = {n}, {layout} CNN, {args.rounds} rounds of {updates} updates each",
+                      flush=True)
+                results.append(bench_network(network, n, updates, args.rounds, args.device, args.seed,
+                                             layout == "shared"))
     memory = rgbd_bytes_per_step(args.memory_steps, args.seed) if "rgbd" in networks else {}
     print_table(results, memory)
     if args.json:
