@@ -26,7 +26,7 @@ import msgpack
 TAKEOVER_MAX_BYTES = 1024  # protocol.Takeover.MAX_BYTES
 MAX_STRING = 256
 PROTOCOL_VERSION = 1
-FIELDS = frozenset({"k", "v", "robot", "t", "seq", "engaged", "a_h", "device", "estop", "teleop"})
+FIELDS = frozenset({"k", "v", "robot", "t", "seq", "engaged", "a_h", "device", "estop", "teleop", "sim_seq"})
 RISE_PER_S = 0.01  # the reference offset may rise 10 ms per second: forgets a slower route in ~30 s per 0.3 s
 
 
@@ -46,6 +46,7 @@ class TakeoverMsg:
     estop: bool
     teleop: str
     device: str = ""
+    sim_seq: int = -1  # the SimState seq this decision answers (the simulated human; -1 from a person's device)
 
 
 def _str(name: str, value: object) -> str:
@@ -86,9 +87,12 @@ def decode_takeover(data: bytes) -> TakeoverMsg:
         raise TakeoverError("seq: expected a non-negative integer")
     if not isinstance(obj["engaged"], bool) or not isinstance(obj["estop"], bool):
         raise TakeoverError("engaged/estop: expected true/false")
+    sim_seq = obj["sim_seq"]
+    if isinstance(sim_seq, bool) or not isinstance(sim_seq, int) or not -1 <= sim_seq < 2**63:
+        raise TakeoverError("sim_seq: expected an integer >= -1")
     return TakeoverMsg(robot=_str("robot", obj["robot"]), t=float(t), seq=seq, engaged=obj["engaged"],
                        a_h=_a_h(obj["a_h"]), estop=obj["estop"], teleop=_str("teleop", obj["teleop"]),
-                       device=_str("device", obj["device"]))
+                       device=_str("device", obj["device"]), sim_seq=sim_seq)
 
 
 class SenderClock:

@@ -490,6 +490,13 @@ class ActorConfig(NetConfig):
                                        "Linux, needs CAP_SYS_NICE)")
     unattended: bool = option(False, "let the policy drive with no teleop alive (default: no motion without a "
                                      "person; logs a warning)")
+    paced: bool = option(False, "fake robot only: the world waits for the learner (its Trained marks) and for the "
+                                "simulated human before each tick, so a run does not depend on the machine's load")
+    pace_lag: int = option(1, "Steps the robot may be ahead of the learner's training when paced (1: none untrained)")
+    pace_timeout_s: float = option(120.0, "paced: end the run with an error after waiting this long for a Trained "
+                                          "mark")
+    pace_human_s: float = option(2.0, "paced: wait at most this long (wall) for the simulated human's answer to "
+                                      "the last SimState, then go on (counted: human_late)")
     fake: FakeConfig = option(FakeConfig(), "fake robot's base: its own command timeout")
     camera: CameraConfig = option(CameraConfig(), "camera of real-robot drivers")
     ros2: Ros2Config = option(Ros2Config(), "ros2 driver: topics, namespace, type hashes")
@@ -510,6 +517,9 @@ class ActorConfig(NetConfig):
         _at_least(self, max_steps=0, spool_max_mb=1, wait_learner_s=0, seed=0)
         if not 0 <= self.realtime_priority <= 99:
             raise ConfigError(f"realtime_priority: must be in [0, 99], got {self.realtime_priority}")
+        if self.paced and self.driver != "fake":
+            raise ConfigError(f"paced: only the fake robot can wait for the learner, not --driver {self.driver}")
+        _at_least(self, pace_lag=1, pace_timeout_s=0.1, pace_human_s=0)
 
 
 def _at_least(cfg: Any, **bounds: float) -> None:
@@ -568,6 +578,8 @@ class LearnerConfig(NetConfig):
     utd_max: float = option(1.0, "train while updates < utd_max x transitions (training never paces ingest)")
     publish_every_updates: int = option(0, "also publish changed weights after this many updates (0: time only)")
     publish_every_s: float = option(0.2, "publish changed weights at most this often (seconds)")
+    paced: bool = option(False, "lockstep with paced fake robots: train each transition's updates as it comes, "
+                                "then publish weights and a Trained mark per robot at once")
     checkpoint_every_steps: int = option(500, "write an atomic checkpoint every this many transitions")
     buffer_size: int = option(100_000, "capacity of each replay buffer")
     run_dir: str = option("", "run folder (empty: runs/<time>-<task>)")

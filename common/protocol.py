@@ -127,6 +127,7 @@ class Takeover(Message):
     device: str = ""
     estop: bool = False
     teleop: str = ""  # the sending teleop process's identity (unique per process start): who owns the robot
+    sim_seq: int = -1  # the SimState seq this decision answers (simulated human); -1 from a person's device
 
 
 @dataclasses.dataclass
@@ -180,7 +181,19 @@ class SimState(Message):
     people: np.ndarray = _array("float64", None, 4)
 
 
-MESSAGE_TYPES: dict[str, type[Message]] = {c.__name__: c for c in (Step, Takeover, Weights, Status, SimState)}
+@dataclasses.dataclass
+class Trained(Message):
+    """A paced learner's mark for one robot (learner → actor): every transition built from that robot's Steps
+    numbered <= `seq` is in the buffers and has had its updates, and weights `version` reflect them all."""
+
+    MAX_BYTES: ClassVar[int] = 1024
+
+    version: int = -1  # the weights version that reflects those updates
+    updates: int = 0  # the learner's update count when the mark was made
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    c.__name__: c for c in (Step, Takeover, Weights, Status, SimState, Trained)}
 M = TypeVar("M", bound=Message)
 MODES = ("agent", "human", "stopped")
 

@@ -69,6 +69,12 @@ def durable(name: str, robot_id: str) -> str:
     return f"{policy(name)}/durable/{rid}"
 
 
+def trained(name: str, robot_id: str) -> str:
+    """A paced learner's Trained mark for one robot: the highest Step seq whose transitions are all trained."""
+    rid = robot_id if robot_id == ANY else _check_id("robot", robot_id)
+    return f"{policy(name)}/trained/{rid}"
+
+
 def robot_of(key: str) -> str | None:
     """The robot id in a concrete key under pvp4real/robot/<id>/..., else None."""
     parts = str(key).split("/")

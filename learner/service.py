@@ -47,12 +47,13 @@ import zenoh
 
 from pvp4real.common import topics, transport
 from pvp4real.common.config import LearnerConfig, parse_or_exit, resolve_device, to_toml
-from pvp4real.common.protocol import DecodeError, Message, Step, Weights, decode, encode
+from pvp4real.common.protocol import DecodeError, Message, Step, Trained, Weights, decode, encode
 from pvp4real.common.recording import Recorder, read_records, record_step_for_foxglove
 from pvp4real.learner import checkpoint
 from pvp4real.learner.delivery import RobotInbox, Watermarks
 from pvp4real.learner.ingest import Ingest, Transition, frame_of, task_mismatch
 from pvp4real.learner.labels import TakeoverLedger, as_novice  # issue 12
+from pvp4real.learner.pace import TrainedMarks  # issue 13: the paced clock
 from pvp4real.learner.robot_stats import RobotStats  # issue 14: per-robot figures of report()
 
 log = logging.getLogger("pvp4real.learner")
@@ -64,6 +65,7 @@ COUNTER_BITS = 24
 DRAIN_WAIT_S = 0.05
 MARK_EVERY_S = 0.02  # under a steady stream, watermarks go out at least this often (batched fsync)
 MARK_REPEAT_S = 1.0  # every watermark again this often (a lost one, an actor that just came back)
+TRAINED_REPEAT_S = 1.0  # paced: each robot's newest Trained mark again this often (a lost sample, a late actor)
 MAX_QUERIES = 64
 DURABLE_LOG = 2000
 DURABLE = transport.StreamQoS(zenoh.Priority.DATA, zenoh.CongestionControl.DROP)
@@ -124,6 +126,12 @@ class LearnerService:
         self._published_at_updates = -1
         self._marks_sent_at = 0.0
         self._marks_repeated_at = 0.0
+        self.trained_marks = TrainedMarks()  # paced (issue 13): per robot, the highest Step seq all trained
+        self.made = 0  # transitions built by the drain thread (all robots)
+        self._queued_version = -1  # the version of the newest weights queued for publication
+        self._trained_out: dict[str, Trained] = {}  # paced: marks to publish after their weights (weights thread)
+        self._trained_last: dict[str, Trained] = {}  # paced: each robot's newest mark published (repeats, queries)
+        self._trained_repeated_at = 0.0
         stored_epoch, self.model = self._load_or_create()
         run_dir.mkdir(parents=True, exist_ok=True)  # only now: the model exists
         self._start_epoch(stored_epoch)
@@ -181,7 +189,7 @@ class LearnerService:
                 self.fed += 1
             self._note_step(step, transition is not None)
         self.marks.take_changed()
-        self._last_checkpoint_at = self.fed
+        self._last_checkpoint_at = self.made = self.fed
         log.info("resume: replayed %d recorded Steps into %d transitions", count, self.fed)
 
     def _declare(self) -> None:
@@ -191,6 +199,8 @@ class LearnerService:
         self.queryable = s.declare_queryable(topics.weights(cfg.policy), lambda q: self._on_query("weights", q))
         self.durable_queryable = s.declare_queryable(topics.durable(cfg.policy, topics.ANY),
                                                      lambda q: self._on_query("durable", q))
+        self.trained_queryable = s.declare_queryable(topics.trained(cfg.policy, topics.ANY),
+                                                     lambda q: self._on_query("trained", q))
         self.token = transport.declare_token(s, topics.learner_alive(cfg.policy))
         self.takeover_sub = self.labels.subscribe(s)  # every robot's takeover key: labels come from the human
 
@@ -240,7 +250,8 @@ class LearnerService:
     def close(self) -> None:
         if self.view is not None:
             self.view.close()  # writes view.png into the run folder
-        for entity in (self.queryable, self.durable_queryable, self.weights_pub, self.token, self.takeover_sub):
+        for entity in (self.queryable, self.durable_queryable, self.trained_queryable, self.weights_pub, self.token,
+                       self.takeover_sub):
             entity.undeclare()
         self.recorder.close()
 
@@ -309,6 +320,7 @@ class LearnerService:
             self.marks.advance(robot, step.seq)
             self.ingest.stats.duplicates += 1
             self._marks_due()
+            self._note_taken(robot, step.seq, None)
             return
         if verdict == "reset":
             log.warning("robot %s numbers its Steps from %d again (its spool was lost?)", robot, step.seq)
@@ -322,8 +334,17 @@ class LearnerService:
         self._marks_due()  # before ingest: the robot hears of it without waiting for the frame work
         transition = self.ingest.add(step)
         self._note_step(step, transition is not None)
+        self._note_taken(robot, step.seq, transition)
+
+    def _note_taken(self, robot: str, seq: int, transition: Transition | None) -> None:
+        """A Step of `robot` was taken (`seq` its watermark now): its transition (if any) goes to training,
+        and a paced learner notes what its Trained mark waits for (woken even with no transition: the mark moves)."""
         if transition is not None:
             self.ready.append(transition)
+            self.made += 1
+        if self.cfg.paced:
+            self.trained_marks.taken(robot, seq, self.made)
+        if transition is not None or self.cfg.paced:
             with self.work:
                 self.work.notify_all()
 
@@ -368,6 +389,49 @@ class LearnerService:
             self._guarded("training", self._train_once)
 
     def _train_once(self) -> None:
+        if self.cfg.paced:
+            self._train_paced()
+        else:
+            self._train_free()
+        if self.fed - self._last_checkpoint_at >= self.cfg.checkpoint_every_steps:
+            self.save_checkpoint()
+
+    def _train_paced(self) -> None:
+        """Lockstep: one transition in, then the updates it is owed, then the next, so the updates are the
+        same whatever the arrival timing; with nothing ready nor owed, weights and Trained marks go out at once."""
+        if self._behind():
+            self._update(min(MAX_CHUNK, self._owed()))
+        elif self.ready:
+            with self.model_lock:
+                _feed(self.model, self.ready.popleft())
+                self.fed += 1
+        else:
+            self._publish_trained()
+            with self.work:
+                if not self.ready:
+                    self.work.wait(DRAIN_WAIT_S)
+
+    def _update(self, n: int) -> None:
+        with self.model_lock:
+            self.model.train(gradient_steps=n)
+        self.updates += n
+
+    def _publish_trained(self) -> None:
+        """Paced and idle: the weights that reflect every update (if they changed), then each robot's mark that
+        moved, carrying that version (the weights thread puts them in this order)."""
+        moved = self.trained_marks.trained(self.fed)
+        if self.updates != self._published_at_updates:
+            self._queue_weights()
+        if not moved:
+            return
+        now = time.monotonic()
+        marks = {robot: Trained(robot=robot, t=now, seq=seq, version=self._queued_version, updates=self.updates)
+                 for robot, seq in moved.items()}
+        with self._publish_lock:
+            self._trained_out.update(marks)
+        self._weights_event.set()
+
+    def _train_free(self) -> None:
         self._feed_ready()
         if self._behind():
             n = min(MAX_CHUNK, self._owed())
@@ -378,8 +442,6 @@ class LearnerService:
             with self.work:
                 self.work.wait(DRAIN_WAIT_S)
         self._maybe_publish()
-        if self.fed - self._last_checkpoint_at >= self.cfg.checkpoint_every_steps:
-            self.save_checkpoint()
 
     def _feed_ready(self) -> None:
         """Every transition the drain thread made ready joins the buffers (under the model lock, briefly)."""
@@ -408,7 +470,8 @@ class LearnerService:
         with self.model_lock:
             spec, params = self.model.export_policy()
         with self._publish_lock:
-            self._to_publish = (spec, params, self._next_version())
+            self._queued_version = self._next_version()
+            self._to_publish = (spec, params, self._queued_version)
         self._published_at_updates = self.updates
         self._last_publish = time.monotonic()
         self._weights_event.set()
@@ -418,10 +481,12 @@ class LearnerService:
         while True:
             self._weights_event.wait(0.05)
             self._weights_event.clear()
-            with self._publish_lock:
+            with self._publish_lock:  # weights and the marks that follow them, taken together
                 item, self._to_publish = self._to_publish, None
+                marks, self._trained_out = self._trained_out, {}
             if item is not None:
                 self._guarded("publishing weights", self._publish, *item)
+            self._guarded("publishing Trained marks", self._put_trained, marks)
             self._guarded("answering queries", self._answer_queries)
             if self._stop_weights.is_set() and self._to_publish is None:
                 return
@@ -437,6 +502,18 @@ class LearnerService:
         self.published_version = version
         self.robot_stats.published(version)
 
+    def _put_trained(self, marks: dict[str, Trained]) -> None:
+        """Paced: the new marks (after the weights they name were put), and every robot's newest one again each
+        TRAINED_REPEAT_S (a lost sample, a late actor)."""
+        if not self.cfg.paced:
+            return
+        self._trained_last.update(marks)
+        if time.monotonic() - self._trained_repeated_at >= TRAINED_REPEAT_S:
+            marks, self._trained_repeated_at = dict(self._trained_last), time.monotonic()
+        for robot, mark in marks.items():
+            self.session.put(topics.trained(self.cfg.policy, robot), encode(mark),
+                             congestion_control=DURABLE.congestion, priority=DURABLE.priority)
+
     def _answer_queries(self) -> None:
         while True:
             try:
@@ -448,6 +525,8 @@ class LearnerService:
                     query.reply(topics.weights(self.cfg.policy), self._latest_weights)
                 elif kind == "durable":
                     self._answer_durable(query)
+                elif kind == "trained":
+                    self._answer_trained(query)
             finally:
                 query.drop()
 
@@ -457,6 +536,12 @@ class LearnerService:
             if wanted in (topics.ANY, robot):
                 query.reply(topics.durable(self.cfg.policy, robot),
                             encode(Message(robot=robot, t=time.monotonic(), seq=seq)))
+
+    def _answer_trained(self, query: Any) -> None:
+        wanted = str(query.key_expr).rsplit("/", 1)[-1]
+        for robot, mark in list(self._trained_last.items()):
+            if wanted in (topics.ANY, robot):
+                query.reply(topics.trained(self.cfg.policy, robot), encode(mark))
 
     # ------------------------------------------------------------------ checkpoints and stats
     def save_checkpoint(self) -> None:
@@ -482,7 +567,7 @@ class LearnerService:
                 "gaps": s.gaps, "missing_steps": s.missing_steps, "refused_jumps": s.refused_jumps,
                 "evicted_open": s.evicted_open, "episodes": s.episodes, "finished": s.finished,
                 "bad_messages": self.bad, "task_mismatch": dict(self.task_mismatch), "errors": self.errors,
-                "updates": self.updates,
+                "updates": self.updates, "paced": self.cfg.paced, "trained_marks": self.trained_marks.snapshot(),
                 "weights_version": self.published_version, "epoch": self.epoch,
                 "queued": self.inbox.qsize(), "ready": len(self.ready), "queue_dropped": dict(self.inbox.dropped),
                 "watermarks": self.marks.snapshot(), "ahead": dict(self.marks.ahead),

@@ -33,7 +33,7 @@ def examples() -> dict[str, p.Message]:
         "StepBox": p.Step(robot="r0", t=1.0, seq=1, episode="e", index=0, a_n=np.array([0.0, 0.1], np.float32),
                           box=np.array([0.5, 0.4, 0.1, 0.3, 1.0], np.float32), done=True, terminal_reason="lost"),
         "Takeover": p.Takeover(robot="r0", t=3.0, seq=77, engaged=True, a_h=np.array([0.5, -1.0], np.float32),
-                               device="gamepad:0", estop=False),
+                               device="gamepad:0", estop=False, sim_seq=12),
         "Weights": p.Weights(robot="learner", t=2.0, seq=3, policy="default", version=12,
                              spec=SMALL_SPEC, spec_hash=spec_hash(SMALL_SPEC),
                              params={"mu.0.weight": rng.standard_normal((8, 25)).astype(np.float32),
@@ -46,4 +46,5 @@ def examples() -> dict[str, p.Message]:
                                pose=np.array([1.0, 0.5, 0.1]), twist=np.array([0.8, 0.0]),
                                a_n=np.array([0.3, 0.2], np.float32), expert_action=np.array([0.9, 0.0], np.float32),
                                obstacles=np.array([[5.0, 0.3, 0.4]]), people=np.zeros((2, 4))),
+        "Trained": p.Trained(robot="r0", t=4.0, seq=31, version=(7 << 24) + 5, updates=62),
     }
