@@ -124,6 +124,8 @@ class Arbiter:
         self._ignored: tuple[str, float] = ("", -math.inf)
         self._accepted = 0
         self._free_after = 0  # the robot became ownerless at this order: only an engage begun later takes it
+        self._routed_sim_seq = -1  # the highest Takeover.sim_seq accepted from a live teleop
+        self.heard_sim_seq = -1  # ... once a decision (update) has taken it into account: the command reflects it
 
     # ------------------------------------------------------------------ inputs (any thread)
     def offer(self, data: bytes, now: float | None = None) -> str:
@@ -164,7 +166,10 @@ class Arbiter:
             slot.engaged_since, slot.engaged_order = math.inf, 0
         slot.msg, slot.arrival, slot.sent_at, slot.order = msg, now, now - age, self._accepted
         # from a teleop without a live token: kept (its token may be on its way), never obeyed until it shows
-        return "accepted" if msg.teleop in self._alive else "unannounced"
+        if msg.teleop not in self._alive:
+            return "unannounced"
+        self._routed_sim_seq = max(self._routed_sim_seq, msg.sim_seq)
+        return "accepted"
 
     def _new_slot(self, teleop: str) -> Slot | None:
         if len(self._slots) >= MAX_SLOTS:
@@ -197,8 +202,10 @@ class Arbiter:
         changes: list[tuple[str, str]] = []
         with self._lock:
             now = self.clock()
+            heard = self._routed_sim_seq  # taken before deciding: the decision below includes that Takeover
             mode, action, reason, applied = self._decide(now)
             self._command(mode, action, reason, applied, now, changes)
+            self.heard_sim_seq = heard
         if self.on_mode is not None:
             for mode_, reason_ in changes:
                 self.on_mode(mode_, reason_)

@@ -183,6 +183,9 @@ class Guard:
             return ("reply", request[1], dataclasses.astuple(self.arbiter.end_period()), self.arbiter.snapshot())
         if kind == "report":
             return ("reply", request[1], self.report(), None)
+        if kind == "sync":  # a paced fake robot, before its world steps: decide now on everything received
+            self.arbiter.update()
+            return ("reply", request[1], self.arbiter.heard_sim_seq, None)
         raise ValueError(f"unknown guard request {kind!r}")
 
     def report(self) -> dict[str, Any]:
@@ -391,6 +394,11 @@ class GuardClient:
 
     def report(self) -> dict[str, Any]:
         return self._request("report")[0]
+
+    def sync(self) -> int:
+        """The guard decides and commands on everything it has received (this client's proposals included: the
+        pipe keeps their order), then says the highest SimState seq a live teleop's Takeover answered (-1: none)."""
+        return int(self._request("sync")[0])
 
     @property
     def mode(self) -> str:

@@ -32,6 +32,7 @@ from pvp4real.actor.driver import RobotDriver
 from pvp4real.actor.guard import GuardClient, GuardConfig, GuardLostError, guard_net
 from pvp4real.actor.inbox import BadMessages, Latest, history
 from pvp4real.actor.observation import Frame, ObservationPipeline, normalise_frame
+from pvp4real.actor.pace import Pacer
 from pvp4real.actor.spool import Spool, default_spool_dir
 from pvp4real.actor.steps import StepSender
 from pvp4real.actor.weights import PolicyHolder
@@ -47,6 +48,8 @@ REQUERY_S = 1.0  # after a bad Weights payload, query the learner at most this o
 PROPOSAL_PERIODS = 1.5  # the guard commands zero once the newest proposal is older than this many periods ...
 PROPOSAL_MIN_S = 0.25  # ... and than this (a sped-up fake robot's 20 ms period would flap on a loaded box)
 SPIN_S = 0.002
+REPROPOSE_S = 0.05  # paced, while the world waits: the last a_n again this often (the guard's staleness is 0.25 s)
+SIM_REPEAT_S = 0.25  # ... and the last SimState (the simulated human lets go after 1 s without one)
 
 
 @dataclass
@@ -107,7 +110,12 @@ class Actor:
         self._stop = threading.Event()
         self._requery = False  # a bad Weights payload arrived: ask the learner's queryable (weights thread)
         self._open_link = transport.security_warning(cfg)  # "" unless --insecure exposed it
+        self._last_a_n: np.ndarray | None = None  # the newest proposal (a paced, waiting robot repeats it)
+        self._proposed_at = self._sim_repeated_at = self._status_at = -math.inf
+        self._ready_at = -math.inf  # perf_counter when the paced wait before this tick ended
+        self._drive = (0.0, 0.0)  # (monotonic) first tick, loop end
         self._declare()
+        self.pacer = Pacer(cfg, session, lambda: bool(self.learner_watch.alive()), self.bad) if cfg.paced else None
 
     # ------------------------------------------------------------------ Zenoh entities (declared once)
     def _declare(self) -> None:
@@ -139,6 +147,8 @@ class Actor:
             thread.join(2.0)
         self.guard_report = self.guard.close() or self.guard_report
         self.sender.close()
+        if self.pacer is not None:
+            self.pacer.close()
         for entity in (self.weights_sub, self.status_pub, self.step_pub, self.token):
             entity.undeclare()
         self.learner_watch.close()
@@ -155,6 +165,8 @@ class Actor:
         log.info("guard pid %d holds the takeover path and the driver's command side", self.guard.pid)
         self._start_threads()
         self._wait_for_learner(stop)
+        if self.pacer is not None:
+            self.pacer.query()  # the newest mark, if this actor starts late
         try:
             self._loop(stop)
         except GuardLostError:
@@ -166,17 +178,47 @@ class Actor:
         period = 1.0 / (self.cfg.rate_hz * self.cfg.speedup)
         next_t = time.perf_counter()
         next_status = 0.0
+        self._drive = (time.monotonic(), time.monotonic())
         while not stop.is_set() and not (self.cfg.max_steps and self.stats.ticks >= self.cfg.max_steps):
-            if _sleep_until(next_t, stop):
+            if _sleep_until(next_t, stop) or self._pace(stop):
                 break
             start = time.perf_counter()
-            self.stats.jitter_ms.append((start - next_t) * 1000.0)
+            self.stats.jitter_ms.append((start - max(next_t, self._ready_at)) * 1000.0)
             self.tick()
             if start >= next_status:
                 self.publish_status()
                 next_status = start + STATUS_PERIOD_S
-            next_t = max(next_t + period, time.perf_counter() - period)  # after an overrun, don't burst
+            # after an overrun, don't burst; paced: a tick starts at least a period after the last one began
+            next_t = start + period if self.pacer is not None else max(next_t + period, time.perf_counter() - period)
+        self._drive = (self._drive[0], time.monotonic())
         self._finish()
+
+    def _pace(self, stop: threading.Event) -> bool:
+        """Paced: the waits before a tick (actor/pace.py); True if `stop` ended them. Raises PaceError."""
+        if self.pacer is None:
+            return False
+        if self.pacer.wait_learner(self._seq, lambda: self.policy.version, stop, self._paused):
+            return True
+        # the guard decides on the last proposal and the human's answer before the world steps (read)
+        self.pacer.wait_human(self.guard.sync, getattr(self.driver, "sim_seq", 0), self.stats.ticks == 0, stop,
+                              self._paused)
+        self.pacer.stats.lag.append((self._seq, self.pacer.mark_seq()))
+        self._ready_at = time.perf_counter()
+        return stop.is_set()
+
+    def _paused(self) -> None:
+        """The world waits: the robot still executes its last command (proposal and SimState repeated), and
+        Status says why it does not tick."""
+        now = time.monotonic()
+        if self._last_a_n is not None and now - self._proposed_at >= REPROPOSE_S:
+            self.guard.propose(self._last_a_n)
+            self._proposed_at = now
+        repeat = getattr(self.driver, "repeat_sim_state", None)
+        if repeat is not None and now - self._sim_repeated_at >= SIM_REPEAT_S:
+            repeat()
+            self._sim_repeated_at = now
+        if now - self._status_at >= STATUS_PERIOD_S:
+            self.publish_status(reason=self.pacer.waiting if self.pacer is not None and self.pacer.waiting else None)
 
     def _last_word(self) -> None:
         """The guard is gone: the actor stops the robot itself (its driver keeps a way to), then exits."""
@@ -218,6 +260,7 @@ class Actor:
             frame, obs = self.pipeline.push(raw)
         a_n, version = self.policy.act(obs)
         self.guard.propose(a_n)  # the guard applies it at once (or zero: NaN, nobody watching, a latched stop)
+        self._last_a_n, self._proposed_at = a_n, time.monotonic()
         self.driver.on_policy_action(a_n, self._episode, self._index)
         wire_a_n = np.clip(np.nan_to_num(a_n, nan=0.0, posinf=0.0, neginf=0.0), -1.0, 1.0).astype(np.float32)
         self._pending = Draft(self._index, frame, wire_a_n, version)
@@ -287,6 +330,7 @@ class Actor:
         ticks = list(self.stats.tick_ms)
         recent = list(self.stats.intervened)
         self._status_seq += 1
+        self._status_at = time.monotonic()
         snap = self.guard.snapshot
         msg = Status(robot=self.cfg.robot, t=time.monotonic(), seq=self._status_seq,
                      mode=mode or snap["mode"], reason=(snap["reason"] if reason is None else reason)[:200],
@@ -388,7 +432,17 @@ class Actor:
             "jitter_ms": list(self.stats.jitter_ms), "tick_ms": list(self.stats.tick_ms),
             "driver_commands": driver_log, "base_timeouts": getattr(self.driver, "timeouts", 0),
             "base_applied": list(getattr(self.driver, "applied", []))[-5000:],
+            "paced": self.pacer is not None, **self._clock_report(),
         }
+
+    def _clock_report(self) -> dict[str, Any]:
+        """The achieved clock: simulated seconds (ticks / rate_hz) over the wall time the loop drove, and the
+        paced waits (`pace`: time waited for the learner and the human, human_late, per-tick lag)."""
+        drive_s = max(self._drive[1] - self._drive[0], 0.0)
+        sim_s = self.stats.ticks / self.cfg.rate_hz
+        return {"drive_s": round(drive_s, 3), "sim_s": round(sim_s, 3),
+                "speedup_achieved": round(sim_s / drive_s, 3) if drive_s > 0 else None,
+                "pace": self.pacer.report() if self.pacer is not None else {}}
 
     def _guard_stats(self) -> dict[str, Any]:
         """The guard's counters: asked now while it runs, else what it said as it closed."""

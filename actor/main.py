@@ -36,6 +36,7 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None, live: bool = Fal
     from pvp4real.actor.driver import DriverUnavailableError, make_driver
     from pvp4real.actor.guard import GuardLostError
     from pvp4real.actor.loop import Actor
+    from pvp4real.actor.pace import PaceError
     from pvp4real.common.transport import open_session
 
     torch.set_num_threads(1)  # one core for inference: the loop must not fight the other processes
@@ -68,6 +69,9 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None, live: bool = Fal
         except GuardLostError as exc:
             print(f"pvp4real actor: {exc}; the robot was stopped", file=sys.stderr)
             code = 3
+        except PaceError as exc:
+            print(f"pvp4real actor: {exc}; the robot was stopped", file=sys.stderr)
+            code = 4
         finally:
             reach.close()
             actor.close()

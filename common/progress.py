@@ -93,7 +93,8 @@ def actor_line(status: Any, report: Mapping[str, Any], learner_alive: bool | Non
     on this machine's clock only), the learner and teleop links."""
     if status is None:
         return "actor: no tick yet"
-    mode = f"{status.mode} ({status.reason})" if status.mode == "stopped" and status.reason else status.mode
+    paused = status.reason.startswith("paced:")  # a paced fake robot whose world waits (actor/pace.py)
+    mode = f"{status.mode} ({status.reason})" if (status.mode == "stopped" or paused) and status.reason else status.mode
     version = f"weights v{status.weights_version}" if status.weights_version >= 0 else "weights: initial (random)"
     age = f", new {weights_age_s:.0f} s ago" if weights_age_s is not None and status.weights_version >= 0 else ""
     parts = [f"step {status.steps}{per_s(steps_per_s)}", mode, f"takeover {pct(status.takeover_rate)}",
@@ -102,6 +103,10 @@ def actor_line(status: Any, report: Mapping[str, Any], learner_alive: bool | Non
         parts.append(f"{report['spool_pending']} Steps spooled")
     if report.get("weights_rejected"):
         parts.append(f"{report['weights_rejected']} weights refused")
+    pace = report.get("pace") or {}
+    if pace:
+        parts.append(f"paced: waited {pace.get('wait_s', 0.0):.0f} s" +
+                     (f", human late x{pace['human_late']}" if pace.get("human_late") else ""))
     return " | ".join(p for p in parts if p)
 
 

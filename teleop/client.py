@@ -149,11 +149,12 @@ def takeover_of(state: DeviceInput, cfg: TeleopConfig, seq: int, teleop: str = "
     action = np.nan_to_num(np.asarray(state.action, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
     a_h = np.clip(action, -1.0, 1.0).astype(np.float32) if engaged else np.zeros(2, np.float32)
     return Takeover(robot=cfg.robot, t=time.monotonic(), seq=seq, engaged=engaged, a_h=a_h,
-                    device=cfg.device, estop=bool(state.estop), teleop=teleop or cfg.teleop_id)
+                    device=cfg.device, estop=bool(state.estop), teleop=teleop or cfg.teleop_id,
+                    sim_seq=int(state.sim_seq) if state.connected else -1)
 
 
 def same_intent(a: Takeover | None, b: Takeover) -> bool:
-    return (a is not None and a.engaged == b.engaged and a.estop == b.estop
+    return (a is not None and a.engaged == b.engaged and a.estop == b.estop and a.sim_seq == b.sim_seq
             and bool(np.array_equal(a.a_h, b.a_h)))
 
 

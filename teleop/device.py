@@ -30,6 +30,7 @@ class DeviceInput:
     estop: bool = False
     connected: bool = True
     detail: str = ""  # for the display: raw stick values, why disconnected, ...
+    sim_seq: int = -1  # the SimState seq this state answers (the simulated human); -1 from a person's device
 
 
 class InputDevice(ABC):

@@ -4,6 +4,9 @@ It listens to the fake robot's `SimState` (privileged state, the policy's a_n an
 and applies `SimulatedHuman`'s rule from `common.sim`: take over when a_n is unlikely under the
 expert, `π_E(a_n|s) < ε`, and drive with the expert's action while engaged. `poll` returns as soon as a
 new SimState arrives, so the decision goes out at once; with no SimState for `SILENT_S` it lets go.
+Each decision carries the seq of the SimState it answers (`DeviceInput.sim_seq`, then `Takeover.sim_seq`): a
+paced fake robot waits for it. A SimState whose seq was already decided on (a paused robot repeats its last
+one) only refreshes the "heard" time: no second decision, the answer stays the one given.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ class SimulatedHumanDevice(InputDevice):
         self._data: bytes | None = None
         self._state = DeviceInput(connected=False, detail="waiting for SimState")
         self._last_at = -1e9
+        self._decided_seq: int | None = None  # the seq of the SimState last decided on
         self.bad = 0
         self.decisions = 0
 
@@ -73,12 +77,15 @@ class SimulatedHumanDevice(InputDevice):
             self.bad += 1
             log.warning("dropped a malformed SimState (%d so far): %s", self.bad, exc)
             return
+        self._last_at = time.monotonic()
+        if state.seq == self._decided_seq and self._state.connected:
+            return  # a repeat (the robot is paused): heard, already answered
         engaged, a_h = self.human.decide(state.a_n, state.expert_action)
         self.decisions += 1
-        self._last_at = time.monotonic()
+        self._decided_seq = state.seq
         action = np.asarray(a_h, np.float32) if engaged else np.zeros(2, np.float32)
         self._state = DeviceInput(engaged=bool(engaged), action=action, connected=True,
-                                  detail=f"episode {state.episode} step {state.index}")
+                                  detail=f"episode {state.episode} step {state.index}", sim_seq=state.seq)
 
     def close(self) -> None:
         if self._sub is not None:

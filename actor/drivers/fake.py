@@ -52,6 +52,7 @@ class FakeDriver(RobotDriver):
         self._fresh = True  # the next read() returns the episode's first frame without stepping
         self._publisher: Any = None
         self._seq = 0
+        self._last_state: bytes | None = None  # the newest SimState sent (a paused world repeats it)
         self.register: MotorRegister | None = None
         self.timeouts = 0  # simulation steps the base stopped by its own command timeout
         self.applied: deque[tuple[float, float, float]] = deque(maxlen=COMMAND_LOG)  # (monotonic, lin, ang) obeyed
@@ -114,7 +115,18 @@ class FakeDriver(RobotDriver):
     def on_policy_action(self, a_n: np.ndarray, episode: str, index: int) -> None:
         if self._publisher is None:
             return
-        self._publisher.put(encode(self.sim_state(a_n, episode, index)))
+        self._last_state = encode(self.sim_state(a_n, episode, index))
+        self._publisher.put(self._last_state)
+
+    @property
+    def sim_seq(self) -> int:
+        """The seq of the newest SimState sent (0: none yet)."""
+        return self._seq
+
+    def repeat_sim_state(self) -> None:
+        """The newest SimState again, same seq (a paced world waits): the simulated human still hears the robot."""
+        if self._publisher is not None and self._last_state is not None:
+            self._publisher.put(self._last_state)
 
     def sim_state(self, a_n: np.ndarray, episode: str, index: int) -> SimState:
         state = self.sim.sim_state()
