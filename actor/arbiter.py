@@ -43,6 +43,8 @@ RATE_HZ = 200.0
 RATE_BURST = 40.0
 WARNING_HOLD_S = 2.0
 HISTORY = 20_000
+# stops that end by themselves once the inputs flow again (a starved teleop or actor): a paced world waits them out
+STALE_STOPS = ("takeover stale", "no fresh Takeover", "policy proposals stale")
 
 
 class Commander(Protocol):
@@ -342,6 +344,11 @@ class Arbiter:
             warning = f"teleop {ignored} ignored: {self._owner or 'another teleop'} has control" \
                 if ignored and now - at <= WARNING_HOLD_S else ""
             return {"mode": self._mode, "reason": self._reason, "owner": self._owner, "warning": warning}
+
+    def stale_stop(self) -> bool:
+        """Stopped only because an input went stale (it ends by itself when the stream resumes)."""
+        with self._lock:
+            return self._mode == "stopped" and self._reason.startswith(STALE_STOPS)
 
     @property
     def mode(self) -> str:

@@ -185,7 +185,7 @@ class Guard:
             return ("reply", request[1], self.report(), None)
         if kind == "sync":  # a paced fake robot, before its world steps: decide now on everything received
             self.arbiter.update()
-            return ("reply", request[1], self.arbiter.heard_sim_seq, None)
+            return ("reply", request[1], (self.arbiter.heard_sim_seq, self.arbiter.stale_stop()), None)
         raise ValueError(f"unknown guard request {kind!r}")
 
     def report(self) -> dict[str, Any]:
@@ -395,10 +395,12 @@ class GuardClient:
     def report(self) -> dict[str, Any]:
         return self._request("report")[0]
 
-    def sync(self) -> int:
+    def sync(self) -> tuple[int, bool]:
         """The guard decides and commands on everything it has received (this client's proposals included: the
-        pipe keeps their order), then says the highest SimState seq a live teleop's Takeover answered (-1: none)."""
-        return int(self._request("sync")[0])
+        pipe keeps their order), then says the highest SimState seq a live teleop's Takeover answered (-1: none)
+        and whether the robot is stopped only by a stale input (`Arbiter.stale_stop`)."""
+        heard, stale = self._request("sync")[0]
+        return int(heard), bool(stale)
 
     @property
     def mode(self) -> str:

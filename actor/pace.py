@@ -10,9 +10,11 @@ Before each tick a paced actor waits until
 (b) the actor uses weights of at least the mark's version (Weights and Trained travel on different keys
     and priorities; either may come first), and some weights at all (the learner's, not a local init);
 (c) the guard has heard the simulated human's answer to the SimState published last tick (a Takeover
-    whose `sim_seq` is that seq), and has decided on it; at most `pace_human_s`, then it goes on and
-    counts `human_late`. Only once a teleop has said it answers SimStates (`sim_seq >= 0`: the simulated
-    human says 0 before its first answer); a person's device never does, and is never waited for.
+    whose `sim_seq` is that seq), and has decided on it, and the robot is not stopped only because an
+    input went stale (a starved teleop or actor on a loaded machine: the world would step with zero);
+    at most `pace_human_s`, then it goes on and counts `human_late`. Only once a teleop has said it
+    answers SimStates (`sim_seq >= 0`: the simulated human says 0 before its first answer); a person's
+    device never does, and is never waited for.
 While waiting, the robot "is still executing" its last command: the caller's `idle` re-proposes the last
 a_n (the guard's proposal staleness would stop it), repeats the last SimState (the simulated human lets go
 after a second without one) and keeps Status going. A stop request ends a wait at once; a learner that
@@ -135,16 +137,16 @@ class Pacer:
         if data is not None:
             self._take(data)
 
-    def wait_human(self, sync: Callable[[], int], answered: int, first: bool, stop: threading.Event,
+    def wait_human(self, sync: Callable[[], tuple[int, bool]], answered: int, first: bool, stop: threading.Event,
                    idle: Callable[[], None]) -> None:
         """Until the guard has decided on the human's answer to SimState `answered` (c), at most pace_human_s.
-        `sync` asks the guard (it decides first); `first`: the first tick, which waits to learn whether a
-        simulated human is there at all (it says sim_seq 0 before its first answer)."""
+        `sync` asks the guard, which decides first: (heard seq, stale stop). `first`: the first tick, which waits
+        to learn whether a simulated human is there at all (it says sim_seq 0 before its first answer)."""
         started = time.monotonic()
         deadline = started + self.cfg.pace_human_s
         target = 0 if first else answered
-        heard = sync()
-        while heard < target and (self.human_seen or first) and not stop.is_set():
+        heard, stale = sync()
+        while (heard < target or stale) and (self.human_seen or first) and not stop.is_set():
             if time.monotonic() >= deadline:
                 self.stats.human_late += int(self.human_seen)
                 if self.human_seen and self.stats.human_late in (1, 10, 100):
@@ -154,7 +156,7 @@ class Pacer:
             self.waiting = "paced: waiting for the simulated human"
             idle()
             time.sleep(POLL_S)
-            heard = sync()
+            heard, stale = sync()
         self.human_seen = self.human_seen or heard >= 0
         self.stats.wait_human_s += time.monotonic() - started
         self.waiting = ""

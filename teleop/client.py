@@ -150,7 +150,7 @@ def takeover_of(state: DeviceInput, cfg: TeleopConfig, seq: int, teleop: str = "
     a_h = np.clip(action, -1.0, 1.0).astype(np.float32) if engaged else np.zeros(2, np.float32)
     return Takeover(robot=cfg.robot, t=time.monotonic(), seq=seq, engaged=engaged, a_h=a_h,
                     device=cfg.device, estop=bool(state.estop), teleop=teleop or cfg.teleop_id,
-                    sim_seq=int(state.sim_seq) if state.connected else -1)
+                    sim_seq=int(state.sim_seq))
 
 
 def same_intent(a: Takeover | None, b: Takeover) -> bool:

@@ -39,7 +39,8 @@ class SimulatedHumanDevice(InputDevice):
         self._lock = threading.Lock()
         self._event = threading.Event()
         self._data: bytes | None = None
-        self._state = DeviceInput(connected=False, detail="waiting for SimState")
+        # sim_seq 0 before any answer: a paced robot learns at once that a simulated human is there (seqs start at 1)
+        self._state = DeviceInput(connected=False, detail="waiting for SimState", sim_seq=0)
         self._last_at = -1e9
         self._decided_seq: int | None = None  # the seq of the SimState last decided on
         self.bad = 0
@@ -67,7 +68,7 @@ class SimulatedHumanDevice(InputDevice):
             if data is not None:
                 self._decide(data)
         if time.monotonic() - self._last_at > SILENT_S:
-            self._state = DeviceInput(connected=False, detail="no SimState")
+            self._state = DeviceInput(connected=False, detail="no SimState", sim_seq=self._decided_seq or 0)
         return self._state
 
     def _decide(self, data: bytes) -> None:

@@ -45,8 +45,8 @@ def paced_run(tmp_path: Path, sessions: Any, ticks: int, seed: int = 0,
     teleop_session = sessions(connect=[hub])
     teleop_stop = threading.Event()
     teleop = in_thread(run_client, tcfg, teleop_session, make_device(tcfg, teleop_session), teleop_stop)
-    acfg = ActorConfig(task=TASK, speedup=speedup, max_steps=ticks, wait_learner_s=30, spool_dir=str(tmp_path / "spool"),
-                       connect=[hub], paced=True, seed=seed)
+    acfg = ActorConfig(task=TASK, speedup=speedup, max_steps=ticks, wait_learner_s=30, paced=True, seed=seed,
+                       spool_dir=str(tmp_path / "spool"), connect=[hub])
     actor_session = sessions(connect=[hub])
     driver = make_driver(acfg, actor_session)
     driver.connect()
@@ -95,11 +95,9 @@ def test_same_seed_gives_the_same_run_whatever_the_timing(tmp_path: Path, sessio
                      report["pace"]["human_late"], service.updates))
     (first, late0, updates0), (second, late1, updates1) = runs
     assert late0 == late1 == 0 and updates0 == updates1
-    print("TMPDIR", tmp_path)
-    diverged = next((i for i, (a, b) in enumerate(zip(first, second)) if a != b), None)
+    diverged = next((i for i, (a, b) in enumerate(zip(first, second, strict=False)) if a != b), None)
     assert diverged is None, f"the runs differ from Step {diverged}: {first[diverged]} vs {second[diverged]}"
     assert len(first) == len(second) > TICKS_SAME // 2
-    print("interventions", sum(i for _, _, i, _ in first))
     assert any(intervened for _, _, intervened, _ in first)  # the simulated human took part
 
 
