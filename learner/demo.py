@@ -1,15 +1,21 @@
 """`pvp4real demo --task follow|nav`: learner, actor (fake robot) and teleop (simulated human) as three
 processes on this machine, talking over Zenoh on loopback exactly as on a real deployment.
 
-It trains for `--steps` actor ticks (the fake robot runs `--speedup` times faster than real time),
-then evaluates the final policy on every sub-task, prints the table and writes the run folder:
-config, checkpoint, MCAP record, `results.json`, `curves.png` (takeover rate and success) and logs.
+It trains for `--steps` actor ticks, then evaluates the final policy on every sub-task, prints the table and
+writes the run folder: config, checkpoint, MCAP record, `results.json`, `curves.png` (takeover rate and success)
+and logs.
 
 `--robots N` (a fleet, issue 14): N fake robots `r0 .. r{N-1}` (world seeds seed, seed+1, ...), each with
 its own simulated-human teleop process, share the one learner; `--steps` is their total (each robot
 makes steps/N). Per-robot logs and stats are `actor-<id>.log`, `teleop-<id>.log`, `actor-stats-<id>.json`;
 `results.json` adds per-robot transitions, takeover rates and weights lag (from the learner's report).
 With one robot (the default) names are as before: `robot0`, `actor.log`, `actor-stats.json`.
+
+The clock (issue 13): by default the learner and the actors run paced (`--paced`): the fake world advances
+only as fast as the learner keeps its update-to-data ratio (at most `--speedup` times real time), so the
+same seed gives the same learning whatever the machine's speed or load; the summary says what speed-up
+that achieved. `--realtime` runs the fake robots free at `--speedup` (what a real robot does: the learner
+falls behind on a busy machine; for latency work).
 """
 
 from __future__ import annotations
@@ -40,7 +46,9 @@ class DemoConfig:
     task: Literal["nav", "follow"] = option("follow", "task to learn")
     steps: int = option(2000, "actor ticks of training, all robots together (the paper: about 2,000)")
     robots: int = option(1, "fake robots, each with its own simulated human, sharing the learner (steps/N each)")
-    speedup: float = option(4.0, "fake robot's clock: this many times faster than real time")
+    speedup: float = option(4.0, "fake robot's clock: this many times faster than real time (paced: at most)")
+    realtime: bool = option(False, "fake robots run free at --speedup whatever the learner does (a real robot's "
+                                   "clock; latency work), not paced by the learner's training")
     embodiment: Literal["coco", "go2"] = option("coco", "fake robot's embodiment profile")
     batch_size: int = option(0, "minibatch N (0: the paper's 1024 for follow, 64 for nav on a CPU)")
     utd: float = option(1.0, "learner updates per received transition")
@@ -125,9 +133,10 @@ def commands(cfg: DemoConfig, run_dir: Path, port: int, view: int = 0) -> dict[s
     then per robot its teleop (`teleop<suffix>`) and its actor (`actor<suffix>`)."""
     hub = f"tcp/127.0.0.1:{port}"
     base = [sys.executable, "-m", "pvp4real.common.cli"]
+    paced = [] if cfg.realtime else ["--paced"]
     argv = {"learner": [*base, "learner", "--task", cfg.task, "--listen", hub, "--run-dir", str(run_dir),
                         "--batch-size", str(_batch(cfg)), "--utd-max", str(cfg.utd), "--variant", cfg.variant,
-                        "--seed", str(cfg.seed), "--device", cfg.device,
+                        "--seed", str(cfg.seed), "--device", cfg.device, *paced,
                         *(["--view", "--view-port", str(view)] if view else [])]}
     for robot in fleet(cfg):
         argv[f"teleop{robot.suffix}"] = [*base, "teleop", "--device", "simulated", "--robot", robot.id,
@@ -136,7 +145,7 @@ def commands(cfg: DemoConfig, run_dir: Path, port: int, view: int = 0) -> dict[s
             *base, "actor", "--driver", "fake", "--robot", robot.id, "--task", cfg.task, "--embodiment",
             cfg.embodiment, "--connect", hub, "--speedup", str(cfg.speedup), "--max-steps", str(robot.steps),
             "--seed", str(robot.seed), "--wait-learner-s", "30", "--stats-file", str(robot.stats_file(run_dir)),
-            "--spool-dir", str(run_dir / f"spool{robot.suffix}")]
+            "--spool-dir", str(run_dir / f"spool{robot.suffix}"), *paced]
     return argv
 
 
@@ -335,8 +344,8 @@ def run(cfg: DemoConfig) -> dict[str, Any]:
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "demo.toml").write_text(to_toml(cfg))
     fleet_text = f" ({cfg.robots} robots, {cfg.steps // cfg.robots} steps each)" if cfg.robots > 1 else ""
-    print(f"pvp4real demo: task {cfg.task}, {cfg.steps} steps{fleet_text} at x{cfg.speedup}, run folder {run_dir}",
-          flush=True)
+    clock = f"at x{cfg.speedup}" if cfg.realtime else f"paced by the learner (at most x{cfg.speedup})"
+    print(f"pvp4real demo: task {cfg.task}, {cfg.steps} steps{fleet_text} {clock}, run folder {run_dir}", flush=True)
     timing = train(cfg, run_dir)
     curves = curves_from_records(record_files(run_dir))
     plot(curves, run_dir / "curves.png", f"PVP4Real demo: {cfg.task}, simulated human")
@@ -361,6 +370,7 @@ def _results(cfg: DemoConfig, run_dir: Path, timing: dict, curves: Any, table: d
     return {
         "task": cfg.task, "embodiment": cfg.embodiment, "policy": str(run_dir / "policy.weights"), "steps": cfg.steps,
         "n_robots": cfg.robots, "speedup": cfg.speedup, "batch_size": _batch(cfg), "variant": cfg.variant,
+        **clock(cfg, robots),
         "wall_s": round(wall_s, 1), **{k: round(v, 1) if isinstance(v, float) else v for k, v in timing.items()},
         "training": {"transitions": learner.get("transitions"), "updates": learner.get("updates"),
                      "gaps": learner.get("gaps"), "duplicates": learner.get("duplicates"),
@@ -388,8 +398,39 @@ def per_robot(cfg: DemoConfig, run_dir: Path, learner: dict[str, Any],
                          "takeover_rate_last_500": heard.get("takeover_rate_last_500"),
                          "weights_lag_steps": heard.get("weights_lag_steps"),
                          "weights_lag_steps_while_driving": _mean_max(lags.get(robot.id, [])),
-                         "weights_version_at_robot": actor.get("weights_version")}
+                         "weights_version_at_robot": actor.get("weights_version"),
+                         "drive_s": actor.get("drive_s"), "speedup_achieved": actor.get("speedup_achieved"),
+                         "wait_s": (actor.get("pace") or {}).get("wait_s"),
+                         "human_late": (actor.get("pace") or {}).get("human_late")}
     return out
+
+
+def clock(cfg: DemoConfig, robots: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The achieved clock, from the actors' own figures: simulated seconds (ticks / rate, per robot) over the
+    longest time an actor's loop drove; with the time the actors waited for the learner and the human."""
+    ticks = sum(r.get("ticks") or 0 for r in robots.values())
+    drive_s = max((r.get("drive_s") or 0.0 for r in robots.values()), default=0.0)
+    from pvp4real.common.config import ActorConfig
+
+    sim_s = ticks / max(len(robots), 1) / ActorConfig().rate_hz  # the demo's actors run at the default rate
+    waits = [r["wait_s"] for r in robots.values() if r.get("wait_s") is not None]
+    return {"paced": not cfg.realtime, "ticks": ticks, "actor_drive_s": round(drive_s, 1),
+            "speedup_achieved": round(sim_s / drive_s, 2) if drive_s > 0 else None,
+            "actor_wait_s": round(sum(waits), 1) if waits else None,
+            "human_late": sum(r.get("human_late") or 0 for r in robots.values())}
+
+
+def clock_line(results: dict[str, Any]) -> str:
+    """E.g. "paced clock: 2,000 ticks in 143 s = x2.8 real time (learner-bound)"."""
+    achieved = results.get("speedup_achieved")
+    if achieved is None:
+        return "clock: the actors reported no drive time"
+    if not results.get("paced"):
+        return f"free clock: {results['ticks']:,} ticks in {results['actor_drive_s']:.0f} s = x{achieved:.1f} real time"
+    bound = "learner-bound" if achieved < 0.9 * results["speedup"] else f"at the --speedup cap x{results['speedup']:g}"
+    return (f"paced clock: {results['ticks']:,} ticks in {results['actor_drive_s']:.0f} s = x{achieved:.1f} real time "
+            f"({bound}); the actors waited {results.get('actor_wait_s') or 0:.0f} s for the learner and the human"
+            + (f", the human was late {results['human_late']} times" if results.get("human_late") else ""))
 
 
 def _mean_max(samples: list[int]) -> dict[str, Any]:
@@ -411,7 +452,7 @@ def format_table(results: dict) -> str:
     return (eval_table(evaluation) + "\n"
             f"takeover rate, last 500 steps: {t['takeover_rate_last_500']:.1%} (overall "
             f"{t['takeover_rate_overall']:.1%}); {t['transitions']} transitions, {t['updates']} updates; "
-            f"wall {results['wall_s']:.0f} s" + rows)
+            f"wall {results['wall_s']:.0f} s" + rows + ("\n" + clock_line(results) if "paced" in results else ""))
 
 
 def _robot_row(rid: str, r: dict[str, Any]) -> str:

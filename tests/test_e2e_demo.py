@@ -22,12 +22,14 @@ def test_short_demo_writes_a_complete_run_folder(tmp_path: Path) -> None:
     steps = 80
     proc = subprocess.run(
         [sys.executable, "-m", "pvp4real.common.cli", "demo", "--task", "follow", "--steps", str(steps),
-         "--speedup", "5", "--batch-size", "32", "--eval-trials", "1", "--run-dir", str(run_dir)],
+         "--speedup", "5", "--batch-size", "32", "--eval-trials", "1", "--run-dir", str(run_dir), "--realtime"],
         capture_output=True, text=True, timeout=280)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "sub-task" in proc.stdout and "robot:" in proc.stdout  # the table, and progress while it ran
     assert "live view: ws://127.0.0.1:" in proc.stdout  # the demo serves the Foxglove view (issue 16)
     results = json.loads((run_dir / "results.json").read_text())
+    assert results["paced"] is False and "free clock:" in proc.stdout  # --realtime: today's free-running robot
+    assert "--paced" not in json.loads((run_dir / "commands.json").read_text())["actor"]
     training = results["training"]
     assert training["transitions"] >= steps - 10 and training["updates"] >= training["transitions"]
     assert training["gaps"] == 0 and training["duplicates"] == 0 and training["weights_version_at_robot"] >= 1
@@ -62,6 +64,8 @@ def test_a_two_robot_demo_feeds_one_learner_from_both_robots(tmp_path: Path) -> 
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "robots: r0" in proc.stdout and "sub-task" in proc.stdout  # per-robot progress, then the table
     results = json.loads((run_dir / "results.json").read_text())
+    assert results["paced"] is True and "paced clock:" in proc.stdout  # the demo's default: paced by the learner
+    assert results["human_late"] == 0 and results["speedup_achieved"] > 0
     robots = results["robots"]
     assert set(robots) == {"r0", "r1"} and results["n_robots"] == 2
     assert [robots[r]["seed"] for r in ("r0", "r1")] == [0, 1]  # different worlds

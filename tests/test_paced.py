@@ -11,14 +11,17 @@ import threading
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 import pytest
 
 import pvp4real.actor.drivers  # noqa: F401 - registers the fake driver
 from pvp4real.actor.driver import make_driver
 from pvp4real.actor.loop import Actor
-from pvp4real.actor.pace import PaceError
+from pvp4real.actor.pace import PaceError, Pacer
+from pvp4real.common import topics
 from pvp4real.common.config import ActorConfig, ConfigError, LearnerConfig, TeleopConfig, parse
+from pvp4real.common.protocol import DecodeError, Step, Trained, decode, encode
 from pvp4real.learner.service import LearnerService
 from pvp4real.teleop.client import load_devices, run_client
 from pvp4real.teleop.device import make_device
@@ -126,3 +129,71 @@ def test_a_paced_robot_without_a_learner_ends_with_a_clear_error(tmp_path: Path,
         actor.close()
         driver.close()
     assert actor.stats.ticks == 0 and np.isfinite(actor.pacer.stats.wait_learner_s)
+
+
+# ---------------------------------------------------------------------------------------------- unit parts
+def test_trained_round_trips_and_a_hostile_one_is_refused() -> None:
+    mark = Trained(robot="r0", t=1.5, seq=41, version=(3 << 24) + 9, updates=82)
+    assert decode(encode(mark), Trained) == mark
+    raw = msgpack.unpackb(encode(mark))
+    hostile = [b"\x00" * 2048, msgpack.packb({**raw, "robot": "x" * 1000}), msgpack.packb({**raw, "seq": "41"}),
+               msgpack.packb({**raw, "extra": 1}), msgpack.packb({k: v for k, v in raw.items() if k != "version"}),
+               msgpack.packb({**raw, "k": "Takeover"}), msgpack.packb({**raw, "updates": 1.5})]
+    for data in hostile:
+        with pytest.raises(DecodeError):
+            decode(data, Trained)
+
+
+def _box_step(seq: int, episode: str, index: int, done: bool = False) -> Step:
+    return Step(robot="r0", t=float(seq), seq=seq, episode=episode, index=index,
+                a_n=np.array([0.1 * index, 0.0], np.float32), done=done, terminal_reason="lost" if done else "",
+                box=np.array([0.5, 0.5, 0.1, 0.3, 1.0], np.float32))
+
+
+def test_the_trained_seq_counts_a_step_once_its_transition_and_its_updates_are_done(tmp_path: Path,
+                                                                                    sessions: Any) -> None:
+    """Hand-built Steps through the learner's own ingest and paced training (no threads): episode a, 0-2 and a
+    terminal Step; episode b, 0-1, a gap (periods 2-4 stopped), 5-6 (no transition: the stack is cut)."""
+    cfg = LearnerConfig(task=TASK, batch_size=4, utd_max=UTD, run_dir=str(tmp_path / "run"), paced=True,
+                        device="cpu", checkpoint_every_steps=10_000)
+    service = LearnerService(cfg, sessions(), tmp_path / "run")
+    try:
+        service._queue_weights()  # as run() does: the first version
+        plan = [("a", 0, False, 0), ("a", 1, False, 1), ("a", 2, False, 1), ("a", 3, True, 1),
+                ("b", 0, False, 0), ("b", 1, False, 1), ("b", 5, False, 0), ("b", 6, False, 0)]
+        marks = []
+        for seq, (episode, index, done, builds) in enumerate(plan, start=1):
+            fed = service.fed
+            service._take("r0", topics.step("r0"), encode(_box_step(seq, episode, index, done)), 0.0)
+            assert service.made - fed == builds
+            assert service.trained_marks.snapshot().get("r0", 0) == seq - 1  # not before its updates are made
+            for _ in range(3):  # feed one, make its updates, then (idle) publish
+                service._train_once()
+            assert service.updates == int(UTD * service.fed)
+            with service._publish_lock:
+                mark, service._trained_out = service._trained_out.pop("r0"), {}
+            assert mark.seq == seq and mark.updates == service.updates and mark.version == service._queued_version
+            marks.append(mark)
+        assert [m.seq for m in marks] == list(range(1, len(plan) + 1))
+        assert service.fed == sum(p[3] for p in plan) == 4
+        versions = [m.version for m in marks]
+        assert versions == sorted(versions) and versions[0] < versions[-1]  # new weights when updates were made
+    finally:
+        service.close()
+
+
+def test_an_actor_keeps_only_marks_of_its_own_robot(sessions: Any) -> None:
+    from pvp4real.actor.inbox import BadMessages
+
+    cfg = ActorConfig(paced=True)
+    pacer = Pacer(cfg, sessions(), lambda: True, BadMessages())
+    try:
+        pacer._take(encode(Trained(robot="robot9", seq=50, version=5)))
+        pacer._take(b"\x81\xa1k\xa7Trained")
+        assert pacer.mark is None and pacer.bad.counts["trained"] == 2
+        pacer._take(encode(Trained(robot="robot0", seq=3, version=5, updates=6)))
+        assert not pacer.learner_ready(4, 5) and pacer.learner_ready(3, 5) and not pacer.learner_ready(3, 4)
+        pacer._take(encode(Trained(robot="robot0", seq=2, version=4, updates=4)))  # an older one, late
+        assert pacer.mark.seq == 3
+    finally:
+        pacer.close()
