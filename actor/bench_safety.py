@@ -57,7 +57,7 @@ def _takeover(robot: str, teleop: str, seq: int, engaged: bool, a_h: tuple[float
     return msgpack.packb({"k": "Takeover", "v": 1, "robot": robot, "t": time.monotonic(), "seq": seq,
                           "engaged": engaged, "a_h": {"dtype": "float32", "shape": [2],
                                                       "data": struct.pack("<2f", *(a_h if engaged else (0, 0)))},
-                          "device": "bench", "estop": False, "teleop": teleop}, use_bin_type=True)
+                          "device": "bench", "estop": False, "teleop": teleop, "sim_seq": -1}, use_bin_type=True)
 
 
 def person(args: argparse.Namespace) -> int:

@@ -191,7 +191,7 @@ class Actor:
             # after an overrun, don't burst; paced: a tick starts at least a period after the last one began
             next_t = start + period if self.pacer is not None else max(next_t + period, time.perf_counter() - period)
         self._drive = (self._drive[0], time.monotonic())
-        self._finish()
+        self._finish(stop)
 
     def _pace(self, stop: threading.Event) -> bool:
         """Paced: the waits before a tick (actor/pace.py); True if `stop` ended them. Raises PaceError."""
@@ -321,8 +321,11 @@ class Actor:
         if self.recorder is not None:
             self.recorder.write(topics.step(self.cfg.robot), "Step", data)
 
-    def _finish(self) -> None:
-        """The last period's Step goes out too (stopped: nothing); the guard stops the robot as it closes."""
+    def _finish(self, stop: threading.Event) -> None:
+        """The last period's Step goes out too (stopped: nothing); the guard stops the robot as it closes.
+        Paced: that period ends, like every other, once the human's answer to its SimState is in."""
+        if self.pacer is not None and not stop.is_set():
+            self.pacer.wait_human(self.guard.sync, getattr(self.driver, "sim_seq", 0), False, stop, self._paused)
         self._end_period(self.guard.end_period())
 
     # ------------------------------------------------------------------ status

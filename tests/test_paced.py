@@ -26,7 +26,7 @@ from pvp4real.learner.service import LearnerService
 from pvp4real.teleop.client import load_devices, run_client
 from pvp4real.teleop.device import make_device
 from tests.conftest import endpoint, free_port
-from tests.system_helpers import CLI, in_thread, recorded_steps, wait_for
+from tests.system_helpers import CLI, in_thread, interrupt, read_json, recorded_steps, start, wait_for
 
 TASK = "follow"
 UTD = 2.0
@@ -43,6 +43,16 @@ def paced_run(tmp_path: Path, sessions: Any, ticks: int, seed: int = 0,
     service = LearnerService(lcfg, sessions(listen=[hub]), run_dir)
     learner_stop = threading.Event()
     learner = in_thread(service.run, learner_stop)
+    actor, report = paced_robot(tmp_path, sessions, hub, ticks, seed, speedup)
+    wait_for(lambda: service.ingest.stats.steps >= actor.stats.steps, 60, "the learner to receive every Step")
+    learner_stop.set()
+    learner.join(60)
+    service.close()
+    return service, actor, report
+
+
+def paced_robot(tmp_path: Path, sessions: Any, hub: str, ticks: int, seed: int, speedup: float) -> tuple[Actor, dict]:
+    """The simulated human and the paced actor (in this process) for `ticks` ticks, against the learner at `hub`."""
     load_devices()
     tcfg = TeleopConfig(device="simulated", robot="robot0")
     teleop_session = sessions(connect=[hub])
@@ -62,11 +72,24 @@ def paced_run(tmp_path: Path, sessions: Any, ticks: int, seed: int = 0,
         driver.close()
     teleop_stop.set()
     teleop.join(10)
-    wait_for(lambda: service.ingest.stats.steps >= actor.stats.steps, 60, "the learner to receive every Step")
-    learner_stop.set()
-    learner.join(60)
-    service.close()
-    return service, actor, report
+    return actor, report
+
+
+def paced_learner_process(tmp_path: Path, sessions: Any, ticks: int, speedup: float) -> tuple[dict, dict, Path]:
+    """As `paced_run`, with the learner a real `pvp4real learner --paced` process: its torch generator is its
+    own, as in the demo (in one process, the actor's network building would draw from the learner's)."""
+    hub, run_dir = endpoint(free_port()), tmp_path / "run"
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    learner = start(["learner", "--task", TASK, "--listen", hub, "--run-dir", str(run_dir), "--batch-size", "8",
+                     "--utd-max", str(UTD), "--paced", "--device", "cpu", "--checkpoint-every-steps", "10000"],
+                    tmp_path / "learner.log")
+    try:
+        actor, report = paced_robot(tmp_path, sessions, hub, ticks, 0, speedup)
+        wait_for(lambda: read_json(run_dir / "stats.json").get("steps", 0) >= actor.stats.steps, 60,
+                 "the learner to receive every Step")
+    finally:
+        assert interrupt(learner) == 0, (tmp_path / "learner.log").read_text()[-3000:]
+    return report, read_json(run_dir / "stats.json"), run_dir
 
 
 @pytest.mark.slow
@@ -90,18 +113,30 @@ def test_paced_robot_never_runs_ahead_of_training_and_waits_for_the_human(tmp_pa
 @pytest.mark.slow
 @pytest.mark.timeout(400)
 def test_same_seed_gives_the_same_run_whatever_the_timing(tmp_path: Path, sessions: Any) -> None:
-    runs = []
+    runs, detail = [], []
     for i, speedup in enumerate((50.0, 20.0)):  # another clock, another timing: the same learning
-        service, _, report = paced_run(tmp_path / f"run{i}", sessions, ticks=TICKS_SAME, speedup=speedup)
-        steps = recorded_steps(tmp_path / f"run{i}" / "run")
+        report, learned, run_dir = paced_learner_process(tmp_path / f"run{i}", sessions, TICKS_SAME, speedup)
+        steps = recorded_steps(run_dir)
         runs.append(([(s.episode.rsplit("-", 1)[-1], s.index, s.intervened, s.a_n.tobytes()) for s in steps],
-                     report["pace"]["human_late"], service.updates))
+                     report["pace"]["human_late"], learned["updates"]))
+        detail.append((steps, {k: report[k] for k in ("stops", "base_timeouts", "engages", "nan_actions")}))
     (first, late0, updates0), (second, late1, updates1) = runs
     assert late0 == late1 == 0 and updates0 == updates1
     diverged = next((i for i, (a, b) in enumerate(zip(first, second, strict=False)) if a != b), None)
-    assert diverged is None, f"the runs differ from Step {diverged}: {first[diverged]} vs {second[diverged]}"
+    assert diverged is None, f"the runs differ from Step {diverged}: {_divergence(detail, diverged)}"
     assert len(first) == len(second) > TICKS_SAME // 2
     assert any(intervened for _, _, intervened, _ in first)  # the simulated human took part
+
+
+def _divergence(detail: list, at: int) -> str:
+    """What each run did around the first Step where they differ (for the failure message)."""
+    lines = []
+    for steps, counters in detail:
+        lines.append(f"run: {counters}")
+        for s in steps[max(at - 2, 0):at + 2]:
+            lines.append(f"  seq {s.seq} {s.episode[-5:]}/{s.index} done={s.done} I={s.intervened} a_n={s.a_n} "
+                         f"a_h={s.a_h} box={s.box} weights#{s.weights_version & 0xFFFFFF}")
+    return "\n".join(lines)
 
 
 def test_paced_needs_the_fake_robot() -> None:
