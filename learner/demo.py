@@ -427,9 +427,12 @@ def clock_line(results: dict[str, Any]) -> str:
         return "clock: the actors reported no drive time"
     if not results.get("paced"):
         return f"free clock: {results['ticks']:,} ticks in {results['actor_drive_s']:.0f} s = x{achieved:.1f} real time"
-    bound = "learner-bound" if achieved < 0.9 * results["speedup"] else f"at the --speedup cap x{results['speedup']:g}"
+    waited = results.get("actor_wait_s") or 0.0
+    # learner-bound when a robot spent most of its drive waiting; else the --speedup cap set the pace
+    held = waited / max(results.get("n_robots") or 1, 1) >= 0.5 * results["actor_drive_s"]
+    bound = "learner-bound" if held else f"mostly the --speedup cap x{results['speedup']:g}"
     return (f"paced clock: {results['ticks']:,} ticks in {results['actor_drive_s']:.0f} s = x{achieved:.1f} real time "
-            f"({bound}); the actors waited {results.get('actor_wait_s') or 0:.0f} s for the learner and the human"
+            f"({bound}); the actors waited {waited:.0f} s for the learner and the human"
             + (f", the human was late {results['human_late']} times" if results.get("human_late") else ""))
 
 
