@@ -190,7 +190,8 @@ def _progress(cfg: DemoConfig, run_dir: Path, views: dict[str, Any], started: fl
     if len(robots) == 1:
         s = views[robots[0].id].latest
         shown = (f"robot: {s.steps:5d}/{cfg.steps} steps, {s.mode:7s}, takeover {s.takeover_rate:4.0%}, "
-                 f"weights v{s.weights_version}" if s else "robot: not yet")
+                 f"weights v{s.weights_version}" + (f" ({s.reason})" if s.reason.startswith("paced:") else "")
+                 if s else "robot: not yet")
     else:
         shown = "robots: " + ", ".join(_robot_progress(r, views[r.id].latest, learner.get("robots") or {})
                                        for r in robots)

@@ -275,3 +275,59 @@ def test_a_takeover_for_another_robot_or_replayed_is_dropped() -> None:
     foreign = encode(Takeover(robot="r9", t=clock.now, seq=99, engaged=True, a_h=np.zeros(2, np.float32),
                               teleop="pad-a"))
     assert arbiter.offer(foreign) == "foreign"
+
+
+def _sim_takeover(clock: Clock, seq: int, sim_seq: int, teleop: str = "sim-a", engaged: bool = False) -> bytes:
+    return encode(Takeover(robot="r0", t=clock.now, seq=seq, engaged=engaged, a_h=np.zeros(2, np.float32),
+                           device="simulated", teleop=teleop, sim_seq=sim_seq))
+
+
+def test_the_guard_hears_the_simulated_humans_answers_only_from_a_live_teleop_and_once_decided() -> None:
+    """A paced robot waits for `heard_sim_seq` (issue 13): the highest Takeover.sim_seq of a live teleop, taken
+    into account by a decision (update), so the command the world steps with reflects that answer."""
+    arbiter, _, clock, _ = make()
+    arbiter.propose((0.2, 0.0))
+    assert arbiter.offer(_sim_takeover(clock, 1, 4, teleop="ghost")) == "unannounced"
+    arbiter.update()
+    assert arbiter.heard_sim_seq == -1  # not a live teleop
+    arbiter.set_alive({"sim-a"})
+    assert arbiter.offer(_sim_takeover(clock, 1, 0)) == "accepted"  # "a simulated human, nothing answered yet"
+    assert arbiter.heard_sim_seq == -1  # routed, not yet decided on
+    arbiter.update()
+    assert arbiter.heard_sim_seq == 0 and arbiter.mode == "agent"
+    arbiter.offer(_sim_takeover(clock, 2, 7))
+    arbiter.offer(_sim_takeover(clock, 3, 6))  # an older answer later: the highest stays
+    arbiter.update()
+    assert arbiter.heard_sim_seq == 7
+
+
+def test_a_stop_only_from_a_stale_input_is_told_apart_from_a_real_one() -> None:
+    arbiter, _, clock, _ = make()
+    arbiter.set_alive({"sim-a"})
+    arbiter.propose((0.2, 0.0))
+    arbiter.offer(_sim_takeover(clock, 1, 0))
+    arbiter.update()
+    assert arbiter.mode == "agent" and not arbiter.stale_stop()
+    clock.now += 0.5  # the teleop starved: its stream is stale (and so is the proposal)
+    arbiter.update()
+    assert arbiter.mode == "stopped" and arbiter.stale_stop()
+    arbiter.propose((0.2, 0.0))
+    arbiter.offer(_sim_takeover(clock, 2, 1))
+    arbiter.update()
+    assert arbiter.mode == "agent" and not arbiter.stale_stop()
+    arbiter.offer(encode(Takeover(robot="r0", t=clock.now, seq=3, a_h=np.zeros(2, np.float32), estop=True,
+                                  teleop="sim-a", sim_seq=1)))
+    arbiter.update()
+    assert arbiter.mode == "stopped" and not arbiter.stale_stop()  # an e-stop is no stale input
+
+
+def test_a_takeover_without_sim_seq_is_refused_by_the_guards_decoder() -> None:
+    """The field set is strict (every part ships together): a Takeover of the old layout is malformed."""
+    raw = msgpack.unpackb(encode(Takeover(robot="r0", a_h=np.zeros(2, np.float32), teleop="t", sim_seq=3)))
+    assert decode_takeover(msgpack.packb(raw)).sim_seq == 3
+    del raw["sim_seq"]
+    with pytest.raises(TakeoverError):
+        decode_takeover(msgpack.packb(raw))
+    for bad in (-2, True, 1.0, "3", 2**63):
+        with pytest.raises(TakeoverError, match="sim_seq"):
+            decode_takeover(msgpack.packb({**raw, "sim_seq": bad}))

@@ -232,3 +232,40 @@ def test_an_actor_keeps_only_marks_of_its_own_robot(sessions: Any) -> None:
         assert pacer.mark.seq == 3
     finally:
         pacer.close()
+
+
+def test_the_simulated_human_answers_a_simstate_once_and_a_repeat_only_keeps_it_heard(sessions: Any) -> None:
+    from pvp4real.common.protocol import SimState
+    from pvp4real.common.transport import SIM_STATE, declare_publisher
+    from pvp4real.teleop.simulated import SimulatedHumanDevice
+
+    hub = endpoint(free_port())
+    robot_session = sessions(listen=[hub])
+    device = SimulatedHumanDevice(TeleopConfig(device="simulated", robot="robot0"), sessions(connect=[hub]))
+    device.connect()
+    publisher = declare_publisher(robot_session, topics.sim_state("robot0"), SIM_STATE)
+    try:
+        assert device.poll(0.0).sim_seq == 0  # a simulated human that has answered nothing yet
+        far_off = np.array([-1.0, 1.0], np.float32)  # a_n far from the expert's action: it takes over
+
+        def state(seq: int) -> bytes:
+            return encode(SimState(robot="robot0", t=1.0, seq=seq, task=TASK, episode="e", index=seq,
+                                   pose=np.zeros(3), twist=np.zeros(2), a_n=far_off,
+                                   expert_action=np.array([0.8, 0.0], np.float32), obstacles=np.zeros((0, 3)),
+                                   people=np.zeros((0, 4))))
+
+        def heard(seq: int, decisions: int) -> Any:
+            publisher.put(state(seq))
+            return wait_for(lambda: (s := device.poll(0.05)).sim_seq == seq and device.decisions == decisions and s,
+                            30, f"the answer to SimState {seq}")
+
+        first = heard(5, 1)
+        assert first.engaged and first.connected
+        before = device._last_at
+        publisher.put(state(5))  # the paused robot repeats its last SimState
+        wait_for(lambda: device.poll(0.05) and device._last_at > before, 30, "the repeat to be heard")
+        assert device.decisions == 1 and device.poll(0.0).sim_seq == 5  # heard, not decided again
+        assert heard(6, 2).engaged
+    finally:
+        publisher.undeclare()
+        device.close()
