@@ -8,9 +8,13 @@ Threads:
   hands them to training through a queue. It never waits for the model: training never paces ingest;
 - the training thread moves ready transitions into the buffers, runs updates whenever fewer than
   `utd_max` × transitions have been made, publishes weights at most every `publish_every_s` seconds when
-  they changed, and writes a checkpoint set every `checkpoint_every_steps` transitions;
+  they changed, and writes a checkpoint set every `checkpoint_every_steps` transitions. Paced (`--paced`, issue
+  13: lockstep with paced fake robots) it feeds one transition, then the updates it is owed, then the next,
+  and once nothing is ready nor owed publishes weights at once and a Trained mark per robot
+  (`learner/pace.py`: the highest Step seq all of whose transitions are trained, and that weights version);
 - the weights thread encodes and publishes (BLOCK, DATA_LOW) and answers queries: the newest weights on
-  the weights key, each robot's watermark on the durable key (a returning actor asks).
+  the weights key, each robot's watermark on the durable key (a returning actor asks); paced, the Trained
+  marks after the weights they name (each robot's newest again every second, and to a query).
 
 Weights versions only go up, across restarts: version = epoch · 2^24 + counter, where the epoch is
 max(wall-clock seconds at start, the last epoch used + 1), written into the run folder (`epoch.json`) before
