@@ -255,9 +255,13 @@ def test_the_simulated_human_answers_a_simstate_once_and_a_repeat_only_keeps_it_
                                    people=np.zeros((0, 4))))
 
         def heard(seq: int, decisions: int) -> Any:
-            publisher.put(state(seq))
-            return wait_for(lambda: (s := device.poll(0.05)).sim_seq == seq and device.decisions == decisions and s,
-                            30, f"the answer to SimState {seq}")
+            def answered() -> Any:
+                publisher.put(state(seq))  # again until heard: the subscription may still be on its way
+                s = device.poll(0.05)
+                return s.sim_seq == seq and s
+            s = wait_for(answered, 30, f"the answer to SimState {seq}")
+            assert device.decisions == decisions  # the repeats were not decided on again
+            return s
 
         first = heard(5, 1)
         assert first.engaged and first.connected
