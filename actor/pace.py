@@ -102,8 +102,10 @@ class Pacer:
         return self.mark.seq if self.mark is not None else 0
 
     def learner_ready(self, sent: int, version: int) -> bool:
+        """(a) and (b) for Steps up to `sent`. A mark above `sent` is of an earlier boot of this robot (seqs start
+        at 1 again): not ready until the learner's mark for this boot's Steps comes (it carries a higher version)."""
         need = sent - self.cfg.pace_lag + 1
-        if self.mark is None:
+        if self.mark is None or self.mark.seq > sent:
             return need <= 0 and version >= 0
         return self.mark.seq >= need and version >= max(self.mark.version, 0)
 

@@ -230,6 +230,9 @@ def test_an_actor_keeps_only_marks_of_its_own_robot(sessions: Any) -> None:
         assert not pacer.learner_ready(4, 5) and pacer.learner_ready(3, 5) and not pacer.learner_ready(3, 4)
         pacer._take(encode(Trained(robot="robot0", seq=2, version=4, updates=4)))  # an older one, late
         assert pacer.mark.seq == 3
+        pacer._take(encode(Trained(robot="robot0", seq=900, version=6, updates=9)))  # of an earlier boot
+        assert not pacer.learner_ready(4, 6)  # never taken as "all of this boot's Steps trained" ...
+        assert pacer.learner_ready(0, 6)  # ... but the first tick (no Step sent yet) need not wait for anything
     finally:
         pacer.close()
 
