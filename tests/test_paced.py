@@ -276,3 +276,32 @@ def test_the_simulated_human_answers_a_simstate_once_and_a_repeat_only_keeps_it_
     finally:
         publisher.undeclare()
         device.close()
+
+
+@pytest.mark.timeout(120)
+def test_a_paced_robot_with_a_learner_that_sends_no_marks_ends_with_a_clear_error(tmp_path: Path,
+                                                                                  sessions: Any) -> None:
+    hub = endpoint(free_port())
+    run_dir = tmp_path / "run"
+    lcfg = LearnerConfig(task=TASK, listen=[hub], batch_size=8, run_dir=str(run_dir), device="cpu")  # not paced
+    service = LearnerService(lcfg, sessions(listen=[hub]), run_dir)
+    learner_stop = threading.Event()
+    learner = in_thread(service.run, learner_stop)
+    acfg = ActorConfig(task=TASK, paced=True, max_steps=50, speedup=50, wait_learner_s=30, pace_timeout_s=1.0,
+                       connect=[hub], spool_dir=str(tmp_path / "spool"), unattended=True)
+    session = sessions(connect=[hub])
+    driver = make_driver(acfg, session)
+    driver.connect()
+    actor = Actor(acfg, session, driver)
+    try:
+        with pytest.raises(PaceError, match=r"no Trained mark for Step \d+ .* started with --paced"):
+            actor.run(threading.Event())
+    finally:
+        actor.close()
+        driver.close()
+        learner_stop.set()
+        learner.join(60)
+        service.close()
+    lag = actor.report()["pace"]["lag"]
+    assert actor.stats.ticks == len(lag) >= 2 and actor._seq >= 1  # it ticked until a Step it sent needed training
+    assert all(sent == 0 and mark == 0 for sent, mark in lag)  # ... and never once one did
