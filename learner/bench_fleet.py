@@ -52,7 +52,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
 def follow_fleet(args: argparse.Namespace, root: Path) -> dict[str, Any]:
     cfg = DemoConfig(task="follow", steps=args.steps, robots=args.robots, speedup=args.speedup,
                      batch_size=args.batch_size, eval_trials=args.trials, seed=args.seed,
-                     run_dir=str(root / "follow"), device=args.device, view=False)
+                     run_dir=str(root / "follow"), device=args.device, view=False,
+                     realtime=True)  # its point: robots at 5 Hz x speedup, not paced by the learner
     cfg.validate()
     print(f"== follow: {args.robots} robots x {args.steps // args.robots} Steps at x{args.speedup:g} "
           f"({RATE_HZ * args.speedup:g} Hz each), one learner, N = {args.batch_size}", flush=True)
@@ -80,7 +81,7 @@ def steps_span_s(run_dir: Path) -> float:
 def nav_memory(args: argparse.Namespace, root: Path) -> dict[str, Any]:
     cfg = DemoConfig(task="nav", steps=args.nav_steps * args.robots, robots=args.robots, speedup=args.nav_speedup,
                      batch_size=8, utd=args.nav_utd, seed=args.seed, run_dir=str(root / "nav"), device=args.device,
-                     view=False)
+                     view=False, realtime=True)
     cfg.validate()
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
