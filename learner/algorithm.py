@@ -193,8 +193,11 @@ class PVP4Real(TD3):
         """`(spec, {name: float32 array})` of the actor, for `common.policy_net.build_policy`/`load_params`."""
         spec = policy_spec(self.actor, self.observation_space, int(np.prod(self.action_space.shape)))
         state = self.actor.state_dict()
-        names = build_policy(spec).state_dict().keys()
-        return spec, {name: state[name].detach().cpu().numpy().astype(np.float32, copy=True) for name in names}
+        with th.random.fork_rng(devices=[]):  # the throw-away net's random init must not move training's RNG
+            names = build_policy(spec).state_dict().keys()
+        # a copy (never a view of the live weights), in C order whatever the tensor's memory format
+        return spec, {name: np.array(state[name].detach().cpu().numpy(), dtype=np.float32, order="C", copy=True)
+                      for name in names}
 
 
 def _default_policy(space: spaces.Space) -> str:

@@ -481,7 +481,7 @@ class LearnerService:
 
     def _queue_weights(self) -> None:
         with self.model_lock:
-            spec, params = _export(self.model)
+            spec, params = self.model.export_policy()
         with self._publish_lock:
             self._queued_version = self._next_version()
             self._to_publish = (spec, params, self._queued_version)
@@ -562,7 +562,7 @@ class LearnerService:
         from pvp4real.common.policy_net import spec_hash
 
         with self.model_lock:
-            spec, params = _export(self.model)
+            spec, params = self.model.export_policy()
             weights = Weights(robot="learner", t=time.monotonic(), seq=0, policy=self.cfg.policy,
                               version=max(self.published_version, 0), spec=spec, spec_hash=spec_hash(spec),
                               params=params)
@@ -644,16 +644,6 @@ def _live_view(cfg: LearnerConfig, session: Any, run_dir: Path, version: Any) ->
     from pvp4real.learner.live_view import LiveView
 
     return LiveView(session, cfg, weights_version=version, run_dir=run_dir)
-
-
-def _export(model: Any) -> tuple[dict, dict]:
-    """The policy's spec and arrays, leaving torch's global generator as it was: `export_policy` builds a
-    throw-away module for the names, whose random init draws from it, and the updates draw their target noise
-    from it too, so without this the updates would depend on how often weights were published (timing)."""
-    import torch
-
-    with torch.random.fork_rng(devices=[]):
-        return model.export_policy()
 
 
 def _feed(model: Any, t: Transition) -> None:

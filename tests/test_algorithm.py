@@ -244,3 +244,15 @@ def test_one_pass_preprocessing_and_feature_reuse_compute_sb3s_update(share: boo
     for name in ("actor", "critic", "actor_target", "critic_target"):
         for got, want in zip(params_of(getattr(model, name)), params_of(getattr(twin, name)), strict=True):
             th.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
+
+
+def test_export_policy_copies_and_leaves_the_training_rng_alone() -> None:
+    """Publishing weights must not change what training does next (a paced run is deterministic only so)."""
+    model = fed_model()
+    state = th.random.get_rng_state()
+    spec, params = model.export_policy()
+    assert th.equal(th.random.get_rng_state(), state)
+    name = next(iter(params))
+    before = params[name].copy()
+    model.train(3)
+    assert np.array_equal(params[name], before) and params[name].flags["C_CONTIGUOUS"]
