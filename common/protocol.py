@@ -130,6 +130,18 @@ class Takeover(Message):
     sim_seq: int = -1  # the SimState seq this decision answers (simulated human); -1 from a person's device
 
 
+WEIGHTS_COUNTER_BITS = 24  # Weights.version = epoch · 2^24 + counter (learner/service.py)
+
+
+def weights_label(version: int) -> str:
+    """A weights version as a person reads it: its counter within the learner's epoch and the epoch's last digits
+    ("v412 e4692"); the whole number stays in logs and refusals."""
+    if version < 0:
+        return "none"
+    epoch, counter = version >> WEIGHTS_COUNTER_BITS, version & ((1 << WEIGHTS_COUNTER_BITS) - 1)
+    return f"v{counter} e{epoch % 10_000:04d}"
+
+
 @dataclasses.dataclass
 class Weights(Message):
     """A versioned policy network: architecture spec, its hash, named float32 arrays (learner → actor)."""

@@ -185,13 +185,15 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 
 def _progress(cfg: DemoConfig, run_dir: Path, views: dict[str, Any], started: float) -> str:
+    from pvp4real.common.protocol import weights_label
+
     learner = _read_json(run_dir / "stats.json")
     robots = fleet(cfg)
     if len(robots) == 1:
         s = views[robots[0].id].latest
+        paced = f" ({s.reason})" if s is not None and s.reason.startswith("paced:") else ""
         shown = (f"robot: {s.steps:5d}/{cfg.steps} steps, {s.mode:7s}, takeover {s.takeover_rate:4.0%}, "
-                 f"weights v{s.weights_version}" + (f" ({s.reason})" if s.reason.startswith("paced:") else "")
-                 if s else "robot: not yet")
+                 f"weights {weights_label(s.weights_version)}{paced}" if s else "robot: not yet")
     else:
         shown = "robots: " + ", ".join(_robot_progress(r, views[r.id].latest, learner.get("robots") or {})
                                        for r in robots)

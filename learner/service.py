@@ -51,7 +51,7 @@ import zenoh
 
 from pvp4real.common import topics, transport
 from pvp4real.common.config import LearnerConfig, parse_or_exit, resolve_device, to_toml
-from pvp4real.common.protocol import DecodeError, Message, Step, Trained, Weights, decode, encode
+from pvp4real.common.protocol import WEIGHTS_COUNTER_BITS, DecodeError, Message, Step, Trained, Weights, decode, encode
 from pvp4real.common.recording import Recorder, read_records, record_step_for_foxglove
 from pvp4real.learner import checkpoint
 from pvp4real.learner.delivery import RobotInbox, Watermarks
@@ -65,7 +65,7 @@ STATS = "stats.json"
 EPOCH = "epoch.json"
 STATS_EVERY_S = 1.0
 MAX_CHUNK = 4  # updates per train() call, between which ready transitions join the buffers
-COUNTER_BITS = 24
+COUNTER_BITS = WEIGHTS_COUNTER_BITS
 DRAIN_WAIT_S = 0.05
 MARK_EVERY_S = 0.02  # under a steady stream, watermarks go out at least this often (batched fsync)
 MARK_REPEAT_S = 1.0  # every watermark again this often (a lost one, an actor that just came back)

@@ -19,7 +19,7 @@ import typing
 from typing import Any, TextIO
 
 from pvp4real.common.config import TeleopConfig
-from pvp4real.common.protocol import Takeover
+from pvp4real.common.protocol import Takeover, weights_label
 from pvp4real.teleop.device import DeviceInput
 from pvp4real.teleop.peers import presence_text
 
@@ -66,7 +66,7 @@ def robot_parts(robot_id: str, robot: Any, presence: str, wide: bool) -> list[Pa
         return [Part(0, f"{robot_id}: no status yet")]
     mode = (ROBOT_MODES_WIDE if wide else ROBOT_MODES).get(status.mode, status.mode)
     why = f" ({status.reason})" if status.reason and status.mode == "stopped" else ""
-    version = f"policy v{status.weights_version}" if status.weights_version >= 0 else "no weights yet"
+    version = f"policy {weights_label(status.weights_version)}" if status.weights_version >= 0 else "no weights yet"
     warned = bool(status.warning)  # a warning the person must read goes before the step count and the link
     parts = [Part(0, f"{robot_id}: {mode}", why), Part(0, f"takeover {100 * status.takeover_rate:.0f}%"),
              Part(3 if warned else 0, f"step {status.steps}"), Part(6, version), Part(8, f"{status.tick_hz:.1f} Hz")]

@@ -250,7 +250,7 @@ def test_export_policy_copies_and_leaves_the_training_rng_alone() -> None:
     """Publishing weights must not change what training does next (a paced run is deterministic only so)."""
     model = fed_model()
     state = th.random.get_rng_state()
-    spec, params = model.export_policy()
+    _spec, params = model.export_policy()
     assert th.equal(th.random.get_rng_state(), state)
     name = next(iter(params))
     before = params[name].copy()

@@ -187,3 +187,10 @@ def test_duplicate_keys_and_trailing_bytes_are_refused() -> None:
     dup = b"\xdf" + (len(obj) + 1).to_bytes(4, "big") + body + msgpack.packb("robot") + msgpack.packb("x")
     with pytest.raises(p.DecodeError, match="robot: duplicate field"):
         p.decode(dup, p.Step)
+
+
+def test_weights_label_is_the_counter_and_the_epochs_last_digits() -> None:
+    from pvp4real.common.protocol import WEIGHTS_COUNTER_BITS, weights_label
+
+    assert weights_label((1_797_654_692 << WEIGHTS_COUNTER_BITS) + 412) == "v412 e4692"
+    assert weights_label(7) == "v7 e0000" and weights_label(-1) == "none"
