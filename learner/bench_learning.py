@@ -167,6 +167,8 @@ def algorithm_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     kwargs: dict[str, Any] = {"gradient_steps": 1 if args.utd == "continuous" else int(args.utd)}
     if args.tau is not None:
         kwargs["tau"] = args.tau
+    if args.learning_rate is not None:
+        kwargs["learning_rate"] = args.learning_rate
     if args.policy_delay is not None:
         kwargs["policy_delay"] = args.policy_delay
     kwargs["policy_kwargs"] = {"share_features_extractor": args.share_features}
@@ -317,6 +319,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--utd", default="1", help="updates per env step (SB3's gradient_steps), or 'continuous': "
                         "as many as fit in each 200 ms control period on this machine (at most 16)")
     parser.add_argument("--tau", type=float, default=None, help="Polyak coefficient (default: PVP4Real's)")
+    parser.add_argument("--learning-rate", type=float, default=None, help="Adam's learning rate (default: PVP4Real's)")
     parser.add_argument("--policy-delay", type=int, default=None, help="critic updates per actor update (default: "
                         "PVP4Real's)")
     parser.add_argument("--share-features", action=argparse.BooleanOptionalAction, default=None,
@@ -351,7 +354,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
 
 # Settings that make runs comparable: a resumed file must have been written with the same ones.
 RUN_KEYS = ("task", "embodiment", "steps", "batch_size", "trials", "eval_every", "curve_trials", "bc_epochs",
-            "bc_batch_size", "bc_lr", "utd", "tau", "policy_delay", "share_features")
+            "bc_batch_size", "bc_lr", "utd", "tau", "policy_delay", "share_features",
+            "learning_rate")
 
 
 def plan(args: argparse.Namespace) -> list[tuple[str, int]]:
