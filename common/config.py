@@ -571,7 +571,7 @@ class LearnerConfig(NetConfig):
     batch_size: int = option(0, "minibatch size N, half from each buffer (0: by device: the paper's 1024; 64 for "
                              "nav on a CPU)")
     cnn: Literal["auto", "separate", "shared"] = option("auto", "nav's CNN: separate for actor and critic (the "
-                                                        "paper's), shared (SB3's), auto: shared on a CPU")
+                                                        "paper's), shared (SB3's, faster), auto: separate")
     learning_rate: float = option(1e-4, "Adam learning rate of policy and critic")
     gamma: float = option(0.99, "discount of the reward-free TD target")
     tau: float = option(0.05, "Polyak coefficient of the target networks")

@@ -324,7 +324,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
                         "PVP4Real's)")
     parser.add_argument("--share-features", action=argparse.BooleanOptionalAction, default=None,
                         help="one CNN for actor and critic (SB3's share_features_extractor; default: by device, as "
-                        "the learner: shared for nav on a CPU)")
+                        "the learner: separate)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these nets on CPU)")
     parser.add_argument("--json", type=Path, default=None, help="write the figures to this file")

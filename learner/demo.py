@@ -367,7 +367,8 @@ def _results(cfg: DemoConfig, run_dir: Path, timing: dict, curves: Any, table: d
     return {
         "task": cfg.task, "embodiment": cfg.embodiment, "policy": str(run_dir / "policy.weights"), "steps": cfg.steps,
         "n_robots": cfg.robots, "speedup": cfg.speedup, "batch_size": learner.get("batch_size"),
-        "share_features": learner.get("share_features"), "variant": cfg.variant, **clock(cfg, robots),
+        "share_features": learner.get("share_features"), "device": learner.get("device"),
+        "variant": cfg.variant, **clock(cfg, robots),
         "wall_s": round(wall_s, 1), **{k: round(v, 1) if isinstance(v, float) else v for k, v in timing.items()},
         "training": {"transitions": learner.get("transitions"), "updates": learner.get("updates"),
                      "gaps": learner.get("gaps"), "duplicates": learner.get("duplicates"),
@@ -452,7 +453,17 @@ def format_table(results: dict) -> str:
     return (eval_table(evaluation) + "\n"
             f"takeover rate, last 500 steps: {t['takeover_rate_last_500']:.1%} (overall "
             f"{t['takeover_rate_overall']:.1%}); {t['transitions']} transitions, {t['updates']} updates; "
-            f"wall {results['wall_s']:.0f} s" + rows + ("\n" + clock_line(results) if "paced" in results else ""))
+            f"wall {results['wall_s']:.0f} s" + rows + ("\n" + clock_line(results) if "paced" in results else "")
+            + _settings_line(results))
+
+
+def _settings_line(results: dict) -> str:
+    """The training settings the learner chose (by device unless asked), as its log says them."""
+    if results.get("batch_size") is None:
+        return ""
+    cnn = " (one CNN shared by actor and critic)" if results.get("share_features") else ""
+    device = results.get("device") or "?"
+    return f"\ntraining: N = {results['batch_size']}{cnn}, device {device} (learner.log says why)"
 
 
 def _robot_row(rid: str, r: dict[str, Any]) -> str:

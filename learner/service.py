@@ -588,7 +588,7 @@ class LearnerService:
                 "evicted_open": s.evicted_open, "episodes": s.episodes, "finished": s.finished,
                 "bad_messages": self.bad, "task_mismatch": dict(self.task_mismatch), "errors": self.errors,
                 "updates": self.updates, "batch_size": self.model.batch_size,
-                "share_features": bool(self.model.policy.share_features_extractor),
+                "share_features": bool(self.model.policy.share_features_extractor), "device": str(self.model.device),
                 "paced": self.cfg.paced, "trained_marks": self.trained_marks.snapshot(),
                 "weights_version": self.published_version, "epoch": self.epoch,
                 "queued": self.inbox.qsize(), "ready": len(self.ready), "queue_dropped": dict(self.inbox.dropped),

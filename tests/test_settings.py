@@ -15,7 +15,7 @@ from pvp4real.learner.settings import CPU_NAV_BATCH, PAPER_BATCH, choose
 
 def test_nav_on_a_cpu_gets_the_cpu_settings_and_says_why() -> None:
     s = choose("nav", "cpu")
-    assert (s.batch_size, s.share_features) == (CPU_NAV_BATCH, True)
+    assert (s.batch_size, s.share_features) == (CPU_NAV_BATCH, False)
     assert "CPU" in s.why and "docs/benchmarks.md" in s.describe()
 
 
@@ -37,8 +37,9 @@ def test_what_the_user_asks_is_kept() -> None:
 
 def test_the_learner_builds_its_model_with_the_chosen_settings() -> None:
     nav = make_model(LearnerConfig(task="nav", device="cpu", buffer_size=10))
-    assert nav.batch_size == CPU_NAV_BATCH and nav.policy.share_features_extractor
-    assert nav.critic.features_extractor is nav.actor.features_extractor
+    assert nav.batch_size == CPU_NAV_BATCH and not nav.policy.share_features_extractor
+    shared = make_model(LearnerConfig(task="nav", device="cpu", buffer_size=10, cnn="shared"))
+    assert shared.critic.features_extractor is shared.actor.features_extractor
     follow = make_model(LearnerConfig(task="follow", device="cpu", buffer_size=10, batch_size=32))
     assert follow.batch_size == 32 and not follow.policy.share_features_extractor
 
