@@ -71,9 +71,9 @@ def prepare(obs: Observations, space: gym.Space, normalize_images: bool = True) 
     """A sampled batch as every network of one update takes it: SB3's preprocessing (uint8 images to float
     in [0, 1], the same values) done once, with images in channels-last memory (still NCHW logically).
 
-    SB3's `extract_features` preprocesses on every network call, and `x.float() / 255` is two passes over
-    the batch: at N = 256 on RGB-D, about 0.23 s of a 0.53 s update went into that. Channels-last makes
-    the CPU convolutions about 3x faster (measured, docs/benchmarks.md).
+    SB3's `extract_features` preprocesses on every network call: five or six `x.float() / 255` of the batch
+    per update, 63 ms each at N = 256 on RGB-D (2 threads), against 49 ms for this one pass. Channels-last
+    makes the CPU convolutions about 3x faster (measured, docs/benchmarks.md).
     """
     if isinstance(space, gym.spaces.Dict):
         return {k: prepare(v, space[k], normalize_images) for k, v in obs.items()}
