@@ -578,7 +578,8 @@ class LearnerConfig(NetConfig):
     proxy_value: float = option(1.0, "B: proxy value of human (+B) and intervened novice (-B) actions")
     bc_weight: float = option(2.0, "lambda_BC on the BC error averaged over action dimensions "
                               "(2 = the paper's 1 on the sum over 2-D actions: docs/benchmarks.md)")
-    utd_max: float = option(1.0, "train while updates < utd_max x transitions (training never paces ingest)")
+    utd_max: float = option(16.0, "train continuously while updates < utd_max x transitions (16: continuous, "
+                            "measured best on follow: docs/benchmarks.md); --paced: exactly this many")
     publish_every_updates: int = option(0, "also publish changed weights after this many updates (0: time only)")
     publish_every_s: float = option(0.2, "publish changed weights at most this often (seconds)")
     paced: bool = option(False, "lockstep with paced fake robots: train each transition's updates as it comes, "

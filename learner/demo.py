@@ -51,7 +51,8 @@ class DemoConfig:
                                    "clock; latency work), not paced by the learner's training")
     embodiment: Literal["coco", "go2"] = option("coco", "fake robot's embodiment profile")
     batch_size: int = option(0, "minibatch N (0: the learner picks by device: the paper's 1024; 64 for nav on a CPU)")
-    utd: float = option(1.0, "learner updates per received transition")
+    utd: float = option(1.0, "learner updates per transition: exactly this many when paced (a fixed ratio keeps "
+                        "a seed's run reproducible), at most this many with --realtime")
     variant: Literal["pvp4real", "pvp", "bc"] = option("pvp4real", "learning method")
     eval_trials: int = option(20, "evaluation trials per sub-task")
     seed: int = option(0, "seed of the world and the networks")

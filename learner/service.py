@@ -248,7 +248,7 @@ class LearnerService:
         threads[0].join()
         with self.work:
             self.work.notify_all()
-        while (self.ready or self._behind()) and threads[1].is_alive():
+        while (self.ready or self._finish_owed() > 0) and threads[1].is_alive():
             time.sleep(0.05)
         self._stop_training.set()
         with self.work:
@@ -396,6 +396,12 @@ class LearnerService:
 
     def _behind(self) -> bool:
         return self._owed() > 0 and self.fed > 0
+
+    def _finish_owed(self) -> int:
+        """Updates a stopping learner still makes: paced, all it owes (exactly utd_max per transition); free,
+        up to one per transition: `utd_max` bounds continuous training, it is not a debt to pay at exit."""
+        ratio = self.cfg.utd_max if self.cfg.paced else min(1.0, self.cfg.utd_max)
+        return int(ratio * self.fed) - self.updates if self.fed else 0
 
     def _train_loop(self) -> None:
         while not self._stop_training.is_set():
