@@ -24,10 +24,13 @@ from pvp4real.learner.demo import DemoConfig, run, train
 
 RATE_HZ = 5.0
 TARGET_BYTES = 30 * 1024  # ≤ 30 KB a stored RGB-D step (KB as docs/benchmarks.md counts it: KiB)
-# This project's single-robot PVP4Real row: `bench learning --task follow --steps 2000 --seeds 3`
-# (docs/benchmarks.md, 2026-12-13): 1.00 on every sub-task, takeover rate over the last 500 steps 0.015.
-MEASURED_SINGLE = {"straight": 1.0, "left_curve": 1.0, "right_curve": 1.0, "sharp_turn": 1.0, "sudden_stop": 1.0}
-MEASURED_SINGLE_TAKEOVER_LAST_500 = 0.015
+# This project's single-robot PVP4Real row: `bench learning --task follow --steps 2000 --seeds 3` (mean, std over
+# seeds; docs/benchmarks.md, the utd 1 row of 2026-12-15), takeover rate over the last 500 steps 0.012. A fleet
+# meets it where it is within the seed spread: at least mean - 2 std - one trial (0.05 of 20).
+MEASURED_SINGLE = {"straight": (1.0, 0.0), "left_curve": (1.0, 0.0), "right_curve": (0.98, 0.02),
+                   "sharp_turn": (0.97, 0.05), "sudden_stop": (0.98, 0.02)}
+MEASURED_SINGLE_TAKEOVER_LAST_500 = 0.012
+ONE_TRIAL = 0.05
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
@@ -64,8 +67,8 @@ def follow_fleet(args: argparse.Namespace, root: Path) -> dict[str, Any]:
     results["drive_ratio"] = round(results["drive_wall_s"] / single_s, 3)
     results["steps_span_ratio"] = round(results["steps_span_s"] / single_s, 3)
     results["meets_paper"] = all(results["eval"].get(k, 0.0) >= v for k, v in results["paper_pvp4real"].items())
-    results["meets_measured_single"] = all(results["eval"].get(k, 0.0) >= v for k, v in MEASURED_SINGLE.items()
-                                           if k in results["eval"])
+    results["meets_measured_single"] = all(results["eval"].get(k, 0.0) >= mean - 2 * std - ONE_TRIAL
+                                           for k, (mean, std) in MEASURED_SINGLE.items() if k in results["eval"])
     return results
 
 
@@ -107,10 +110,10 @@ def table(follow: dict[str, Any] | None, memory: dict[str, Any] | None) -> str:
                   f"{'sub-task':14}{'fleet':>7}{'paper PVP4Real':>16}{'bench learning (1 robot)':>26}"]
         for name, value in ev.items():
             ref = f"{paper[name]:.2f}" if name in paper else "-"
-            lines.append(f"{name:14}{value:>7.2f}{ref:>16}{MEASURED_SINGLE.get(name, float('nan')):>26.2f}")
+            lines.append(f"{name:14}{value:>7.2f}{ref:>16}{MEASURED_SINGLE.get(name, (float('nan'), 0))[0]:>26.2f}")
         t = follow["training"]
         lines += [f"meets the paper's PVP4Real row: {follow['meets_paper']}; meets the single-robot bench "
-                  f"learning row: {follow['meets_measured_single']}",
+                  f"learning row (within its seed spread): {follow['meets_measured_single']}",
                   f"takeover rate, last 500 Steps: {t['takeover_rate_last_500']:.3f} (overall "
                   f"{t['takeover_rate_overall']:.3f}; single robot, bench learning: "
                   f"{MEASURED_SINGLE_TAKEOVER_LAST_500:.3f})",
