@@ -75,3 +75,22 @@ def test_baselines_get_their_own_seed_count_and_nav_on_a_cpu_its_bc_epochs() -> 
     assert args.bc_epochs == bench_learning.CPU_CNN_BC_EPOCHS and args.batch_size == CPU_NAV_BATCH
     follow = bench_learning.parse(["--seeds", "2"])
     assert follow.baseline_seeds == 2 and follow.bc_epochs == bench_learning.PAPER_BC_EPOCHS
+
+
+def test_continuous_training_makes_one_update_at_least_and_utd_max_at_most() -> None:
+    import numpy as np
+    from gymnasium import spaces
+
+    from pvp4real.learner import PVP4Real
+
+    box = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+    model = PVP4Real.from_spaces(box, spaces.Box(-1.0, 1.0, (2,), dtype=np.float32), batch_size=4, device="cpu")
+    for i in range(8):
+        model.add_transition(np.full(3, i / 8, np.float32), np.zeros(3, np.float32), np.zeros(2), None, False)
+    slow_robot = bench_learning.ContinuousTraining(model, rate_hz=1e-3, utd_max=3)  # a 1000 s period: the cap binds
+    slow_robot()
+    assert (slow_robot.steps, slow_robot.updates, model._n_updates) == (1, 3, 3)
+    fast_robot = bench_learning.ContinuousTraining(model, rate_hz=1e6, utd_max=3)  # a period already over: one update
+    fast_robot.last -= 1.0
+    fast_robot()
+    assert (fast_robot.steps, fast_robot.updates, model._n_updates) == (1, 1, 4)
