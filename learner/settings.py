@@ -2,8 +2,8 @@
 
 On a GPU, and for the follow task's MLP anywhere, the paper's settings: N = 1024, actor and critic each
 with their own CNN. Nav's RGB-D CNN on a CPU is another matter: one update at the paper's settings takes
-about 2 s on a 2-core laptop, so 2,000 of them would take over an hour. There the learner takes N = 64 and
-keeps the paper's separate CNNs: measured on nav (docs/benchmarks.md, "Nav on a CPU"), one CNN shared by
+about 4.5 s on one thread of a 2-core laptop, so 2,000 of them take 2.5 hours. There the learner takes
+N = 64 and keeps the paper's separate CNNs: measured on nav (docs/benchmarks.md, "Nav on a CPU"), one CNN shared by
 actor and critic (SB3's `share_features_extractor`) is 1.9x faster per update but learned worse at N = 64,
 and N = 256 costs 3x the time per update. No CPU setting measured reaches the paper's nav figures in 2,000
 steps: the log says so. Whatever is chosen is logged with the reason; `--batch-size` and `--cnn` override.
@@ -40,7 +40,7 @@ def choose(task: str, device: str, batch_size: int = 0, cnn: str = "auto") -> Tr
         raise ValueError(f"cnn: one of {CNN_CHOICES}, got {cnn!r}")
     cpu_nav = task == "nav" and device == "cpu"
     if cpu_nav:
-        why = (f"nav on a CPU: the paper's N = {PAPER_BATCH} takes ~2 s an update, so N = {CPU_NAV_BATCH}; on a CPU "
+        why = (f"nav on a CPU: the paper's N = {PAPER_BATCH} takes seconds an update, so N = {CPU_NAV_BATCH}; on a CPU "
                "nav does not reach the paper's figures in 2,000 steps (docs/benchmarks.md, Nav on a CPU)")
     else:
         why = "the paper's settings" if task == "nav" else "the paper's settings (MLP: fast on any device)"
