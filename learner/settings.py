@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 PAPER_BATCH = 1024
 CPU_NAV_BATCH = 64
-CPU_NAV_SHARED = False
 CNN_CHOICES = ("auto", "separate", "shared")
 
 
@@ -45,9 +44,7 @@ def choose(task: str, device: str, batch_size: int = 0, cnn: str = "auto") -> Tr
     else:
         why = "the paper's settings" if task == "nav" else "the paper's settings (MLP: fast on any device)"
     auto_batch = CPU_NAV_BATCH if cpu_nav else PAPER_BATCH
-    auto_shared = CPU_NAV_SHARED if cpu_nav else False
-    chosen_batch = batch_size or auto_batch
-    shared = auto_shared if cnn == "auto" else cnn == "shared"
-    if (batch_size and batch_size != auto_batch) or (cnn != "auto" and shared != auto_shared):
+    shared = cnn == "shared"  # auto: separate everywhere (a shared CNN learned nav worse on a CPU: measured)
+    if (batch_size and batch_size != auto_batch) or shared:
         why = "as asked"
-    return TrainingSettings(device, chosen_batch, shared, why)
+    return TrainingSettings(device, batch_size or auto_batch, shared, why)
