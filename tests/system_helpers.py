@@ -62,6 +62,44 @@ def recorded_steps(run_dir: Path) -> list[Step]:
     return [decode(r.data, Step) for r in read_records(record_files(run_dir), schema="Step")]
 
 
+@contextlib.contextmanager
+def simulated_teleop(sessions: Any, hub: str, robot: str = "robot0") -> Any:
+    """The simulated human's teleop client, on its own session at `hub`, in a thread for the `with` block."""
+    from pvp4real.common.config import TeleopConfig
+    from pvp4real.teleop.client import load_devices, run_client
+    from pvp4real.teleop.device import make_device
+
+    load_devices()
+    cfg = TeleopConfig(device="simulated", robot=robot)
+    session = sessions(connect=[hub])
+    stop = threading.Event()
+    thread = in_thread(run_client, cfg, session, make_device(cfg, session), stop)
+    try:
+        yield thread
+    finally:
+        stop.set()
+        thread.join(10)
+
+
+def drive(cfg: Any, session: Any) -> tuple[Any, dict[str, Any]]:
+    """An actor on the fake driver in this process, until its `max_steps`; (actor, its report taken before it
+    closed)."""
+    import pvp4real.actor.drivers  # noqa: F401 - registers the fake driver
+    from pvp4real.actor.driver import make_driver
+    from pvp4real.actor.loop import Actor
+
+    driver = make_driver(cfg, session)
+    driver.connect()
+    actor = Actor(cfg, session, driver)
+    try:
+        actor.run(threading.Event())
+        report = actor.report()
+    finally:
+        actor.close()
+        driver.close()
+    return actor, report
+
+
 def in_thread(target: Callable[..., Any], *args: Any) -> threading.Thread:
     thread = threading.Thread(target=target, args=args, daemon=True)
     thread.start()

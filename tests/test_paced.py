@@ -23,10 +23,18 @@ from pvp4real.common import topics
 from pvp4real.common.config import ActorConfig, ConfigError, LearnerConfig, TeleopConfig, parse
 from pvp4real.common.protocol import DecodeError, Step, Trained, decode, encode
 from pvp4real.learner.service import LearnerService
-from pvp4real.teleop.client import load_devices, run_client
-from pvp4real.teleop.device import make_device
 from tests.conftest import endpoint, free_port
-from tests.system_helpers import CLI, in_thread, interrupt, read_json, recorded_steps, start, wait_for
+from tests.system_helpers import (
+    CLI,
+    drive,
+    in_thread,
+    interrupt,
+    read_json,
+    recorded_steps,
+    simulated_teleop,
+    start,
+    wait_for,
+)
 
 TASK = "follow"
 UTD = 2.0
@@ -53,26 +61,10 @@ def paced_run(tmp_path: Path, sessions: Any, ticks: int, seed: int = 0,
 
 def paced_robot(tmp_path: Path, sessions: Any, hub: str, ticks: int, seed: int, speedup: float) -> tuple[Actor, dict]:
     """The simulated human and the paced actor (in this process) for `ticks` ticks, against the learner at `hub`."""
-    load_devices()
-    tcfg = TeleopConfig(device="simulated", robot="robot0")
-    teleop_session = sessions(connect=[hub])
-    teleop_stop = threading.Event()
-    teleop = in_thread(run_client, tcfg, teleop_session, make_device(tcfg, teleop_session), teleop_stop)
     acfg = ActorConfig(task=TASK, speedup=speedup, max_steps=ticks, wait_learner_s=30, paced=True, seed=seed,
                        spool_dir=str(tmp_path / "spool"), connect=[hub])
-    actor_session = sessions(connect=[hub])
-    driver = make_driver(acfg, actor_session)
-    driver.connect()
-    actor = Actor(acfg, actor_session, driver)
-    try:
-        actor.run(threading.Event())
-        report = actor.report()
-    finally:
-        actor.close()
-        driver.close()
-    teleop_stop.set()
-    teleop.join(10)
-    return actor, report
+    with simulated_teleop(sessions, hub):
+        return drive(acfg, sessions(connect=[hub]))
 
 
 def paced_learner_process(tmp_path: Path, sessions: Any, ticks: int, speedup: float) -> tuple[dict, dict, Path]:

@@ -9,13 +9,9 @@ from pathlib import Path
 import pytest
 
 import pvp4real.actor.drivers  # noqa: F401 - registers the fake driver
-from pvp4real.actor.driver import make_driver
-from pvp4real.actor.loop import Actor
-from pvp4real.common.config import ActorConfig, LearnerConfig, TeleopConfig
+from pvp4real.common.config import ActorConfig, LearnerConfig
 from pvp4real.learner.service import LearnerService
-from pvp4real.teleop.client import load_devices, run_client
-from pvp4real.teleop.device import make_device
-from tests.system_helpers import expected_transitions, in_thread, recorded_steps, wait_for
+from tests.system_helpers import drive, expected_transitions, in_thread, recorded_steps, simulated_teleop, wait_for
 
 TASK = "follow"
 TICKS = 300
@@ -31,26 +27,11 @@ def test_weights_rise_transitions_arrive_in_order_takeovers_engage_and_release(h
     learner_stop = threading.Event()
     learner = in_thread(service.run, learner_stop)
 
-    load_devices()
-    tcfg = TeleopConfig(device="simulated", robot="robot0")
-    teleop_session = sessions(connect=[hub])
-    teleop_stop = threading.Event()
-    teleop = in_thread(run_client, tcfg, teleop_session, make_device(tcfg, teleop_session), teleop_stop)
-
     # connect: the guard's own session joins there (the actor's session below is opened by the test)
     acfg = ActorConfig(task=TASK, speedup=10, max_steps=TICKS, wait_learner_s=30, spool_dir=str(tmp_path / "spool"),
                        connect=[hub], record=str(tmp_path / "actor.mcap"))
-    actor_session = sessions(connect=[hub])
-    driver = make_driver(acfg, actor_session)
-    driver.connect()
-    actor = Actor(acfg, actor_session, driver)
-    try:
-        actor.run(threading.Event())
-    finally:
-        actor.close()
-        driver.close()
-    teleop_stop.set()
-    teleop.join(10)
+    with simulated_teleop(sessions, hub):
+        actor, _ = drive(acfg, sessions(connect=[hub]))
     wait_for(lambda: service.ingest.stats.steps >= actor.stats.steps, 60, "the learner to receive every Step")
     learner_stop.set()
     learner.join(60)
