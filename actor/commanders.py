@@ -112,31 +112,45 @@ def twist_cdr(linear_mps: float, angular_rps: float) -> bytes:
     return CDR_LE + struct.pack("<6d", float(linear_mps), 0.0, 0.0, 0.0, 0.0, float(angular_rps))
 
 
+class CmdVelPublisher:
+    """A ROS 2 cmd_vel publisher on Zenoh (real-time priority, dropped rather than queued), and its puts: with
+    rmw_zenoh's attachment (sequence number, source time, this publisher's gid) when that is the flavor."""
+
+    def __init__(self, session: Any, key: str, flavor: str) -> None:
+        import zenoh
+
+        self.flavor = flavor
+        self._publisher = session.declare_publisher(key, priority=zenoh.Priority.REAL_TIME,
+                                                    congestion_control=zenoh.CongestionControl.DROP, express=True)
+        self._seq = 0
+        self._gid = uuid.uuid4().bytes
+
+    def put(self, payload: bytes) -> None:
+        if self.flavor == "rmw_zenoh":
+            self._seq += 1
+            self._publisher.put(payload, attachment=rmw_attachment(self._seq, time.time_ns(), self._gid))
+        else:
+            self._publisher.put(payload)
+
+    def undeclare(self) -> None:
+        self._publisher.undeclare()
+
+
 class Ros2Commander(Commander):
     """Twist on cmd_vel over Zenoh (the robot's own bridge/router if `[ros2] connect` is set, else `session`)."""
 
     def __init__(self, spec: CommandSpec, session: Any) -> None:
         super().__init__(spec)
-        import zenoh
-
         from pvp4real.common.transport import open_session
 
         self.ros = spec.ros2 or Ros2Config()
         self._own = open_session(NetConfig(mode="client", connect=list(self.ros.connect))) if self.ros.connect \
             else None
         key = topic_key(self.ros, self.ros.cmd_vel, "Twist", self.ros.twist_hash)
-        self._publisher = (self._own or session).declare_publisher(
-            key, priority=zenoh.Priority.REAL_TIME, congestion_control=zenoh.CongestionControl.DROP, express=True)
-        self._seq = 0
-        self._gid = uuid.uuid4().bytes
+        self._publisher = CmdVelPublisher(self._own or session, key, self.ros.flavor)
 
     def send_velocity(self, linear_mps: float, angular_rps: float) -> None:
-        payload = twist_cdr(linear_mps, angular_rps)
-        if self.ros.flavor == "rmw_zenoh":
-            self._seq += 1
-            self._publisher.put(payload, attachment=rmw_attachment(self._seq, time.time_ns(), self._gid))
-        else:
-            self._publisher.put(payload)
+        self._publisher.put(twist_cdr(linear_mps, angular_rps))
 
     def close(self) -> None:
         self.stop()

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import threading
 import time
-import uuid
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,7 +22,7 @@ import cv2
 import numpy as np
 import zenoh
 
-from pvp4real.actor.commanders import CommandSpec, rmw_attachment, topic_key
+from pvp4real.actor.commanders import CmdVelPublisher, CommandSpec, topic_key
 from pvp4real.actor.driver import DriverUnavailableError, Frame, RobotDriver, VelocityLimits, register_driver
 from pvp4real.actor.drivers import cdr
 from pvp4real.actor.drivers.cameras import FrameMaker, FrameWorker
@@ -141,19 +140,15 @@ class Ros2Driver(RobotDriver):
         self.limits = VelocityLimits(cfg.ros2.max_linear_mps, cfg.ros2.max_angular_rps)
         self._given = session
         self._own: zenoh.Session | None = None
-        self._publisher: Any = None
+        self._publisher: CmdVelPublisher | None = None
         self._subscribers: list[Any] = []
         self._colour, self._depth = _Newest(), _Newest()
         self._worker: FrameWorker | None = None
-        self._seq = 0
-        self._gid = uuid.uuid4().bytes
 
     def connect(self) -> None:
         maker = FrameMaker(self.cfg.task, self.cfg.camera.detector, self.cfg.camera.detect_width)
         session = self._session()
-        self._publisher = session.declare_publisher(
-            self.keys.cmd_vel, priority=zenoh.Priority.REAL_TIME, congestion_control=zenoh.CongestionControl.DROP,
-            express=True)
+        self._publisher = CmdVelPublisher(session, self.keys.cmd_vel, self.ros.flavor)
         self._subscribers.append(session.declare_subscriber(self.keys.image, self._colour))
         if self.keys.depth and self.cfg.task == "nav":
             self._subscribers.append(session.declare_subscriber(self.keys.depth, self._depth))
@@ -202,12 +197,7 @@ class Ros2Driver(RobotDriver):
         if self._publisher is None:
             return
         twist = cdr.Twist(linear=(float(linear_mps), 0.0, 0.0), angular=(0.0, 0.0, float(angular_rps)))
-        payload = cdr.encode_twist(twist)
-        if self.ros.flavor == "rmw_zenoh":
-            self._seq += 1
-            self._publisher.put(payload, attachment=rmw_attachment(self._seq, time.time_ns(), self._gid))
-        else:
-            self._publisher.put(payload)
+        self._publisher.put(cdr.encode_twist(twist))
 
     def close(self) -> None:
         if self._publisher is not None:
