@@ -92,8 +92,8 @@ class Pacer:
         if self.mark is None or (mark.version, mark.updates) >= (self.mark.version, self.mark.updates):
             self.mark = mark  # the learner's versions only go up: the highest is its newest word
 
-    def _poll(self) -> None:
-        data = self._box.take(POLL_S)
+    def _poll(self, timeout: float = POLL_S) -> None:
+        data = self._box.take(timeout)
         if data is not None:
             self._take(data)
 
@@ -114,7 +114,7 @@ class Pacer:
         """Until (a) and (b) hold for Steps up to `sent`; True if `stop` was set. Raises PaceError."""
         started = time.monotonic()
         deadline = started + self.cfg.pace_timeout_s
-        self._poll_nowait()
+        self._poll(0.0)
         if not self.learner_ready(sent, version()):
             self.stats.waits += 1
             self.waiting = "paced: waiting for the learner"
@@ -133,11 +133,6 @@ class Pacer:
         self.stats.wait_learner_s += time.monotonic() - started
         self.waiting = ""
         return stop.is_set()
-
-    def _poll_nowait(self) -> None:
-        data = self._box.take(0.0)
-        if data is not None:
-            self._take(data)
 
     def wait_human(self, sync: Callable[[], tuple[int, bool]], answered: int, first: bool, stop: threading.Event,
                    idle: Callable[[], None]) -> None:
