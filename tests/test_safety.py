@@ -105,8 +105,8 @@ def test_a_takeover_composed_before_a_freeze_is_not_applied_after_it(tmp_path: P
         frozen = time.monotonic()
         wait_for(lambda: rig._first_zero(frozen - 0.1), 10, "the stale stop")
         time.sleep(max(0.0, frozen + 0.5 - time.monotonic()))
+        resumed = time.monotonic()  # before SIGCONT: the person may send before this process runs again
         os.kill(rig.person.pid, signal.SIGCONT)
-        resumed = time.monotonic()
         wait_for(lambda: any(t > resumed for t, *_ in rig.sent()), 10, "the frozen message to go out")
         time.sleep(1.0)
         after = [c for c in rig.register.log(3000) if c[0] > resumed]
