@@ -23,12 +23,15 @@ from .nav import NavSim
 ENV_IDS = {"nav": "Pvp4Real/Nav-v0", "follow": "Pvp4Real/Follow-v0"}
 
 
-def make_sim(task: str, embodiment: str = "coco", seed: int = 0, scenario: str = "train",
+def make_sim(task: str, embodiment: str = "coco", seed: int = 0, scenario: str = "train", look: str | None = None,
              **profile_overrides: float) -> BaseSim:
-    """The fake robot of one task (contracts.md); `profile_overrides` e.g. latency_s=0.2, v_noise=0."""
+    """The fake robot of one task (contracts.md); `profile_overrides` e.g. latency_s=0.2, v_noise=0; `look` (nav
+    only): "building" (default, one corridor's appearance) or "random" (drawn per episode)."""
     if task == "nav":
-        return NavSim(embodiment, seed, scenario, **profile_overrides)
+        return NavSim(embodiment, seed, scenario, look=look or "building", **profile_overrides)
     if task == "follow":
+        if look not in (None, "building"):
+            raise ValueError(f"look {look!r}: only the nav task has looks")
         return FollowSim(embodiment, seed, scenario, **profile_overrides)
     raise ValueError(f"task {task!r}: must be nav or follow")
 
@@ -40,9 +43,9 @@ class Pvp4RealEnv(gym.Env):
 
     def __init__(self, task: str, embodiment: str = "coco", scenario: str = "train", human: bool = True,
                  sigma: Sequence[float] = DEFAULT_SIGMA, epsilon: float = DEFAULT_EPSILON,
-                 render_mode: str | None = None, **profile_overrides: float) -> None:
+                 render_mode: str | None = None, look: str | None = None, **profile_overrides: float) -> None:
         self.task = task
-        self.sim = make_sim(task, embodiment, seed=0, scenario=scenario, **profile_overrides)
+        self.sim = make_sim(task, embodiment, seed=0, scenario=scenario, look=look, **profile_overrides)
         self.stack = FrameStack(task)
         self.observation_space = observation_space(task)
         self.action_space = action_space()

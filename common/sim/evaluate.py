@@ -57,8 +57,10 @@ def straight_policy(obs: np.ndarray) -> np.ndarray:
 
 def evaluate(policy_fn: PolicyFn | str, task: str, embodiment: str = "coco", trials: int = 20,
              subtasks: Sequence[str] | None = None, name: str | None = None,
-             progress: Callable[[str], None] | None = None, **profile_overrides: float) -> dict[str, Any]:
-    """Runs every sub-task `trials` times; returns {"task", "embodiment", "policy", "subtasks": {...}}."""
+             progress: Callable[[str], None] | None = None, look: str | None = None,
+             **profile_overrides: float) -> dict[str, Any]:
+    """Runs every sub-task `trials` times; returns {"task", "embodiment", "policy", "subtasks": {...}}; `look`:
+    the nav corridor's appearance (`make_sim`)."""
     names = tuple(subtasks) if subtasks else SUBTASKS[task]
     unknown = [s for s in names if s not in SUBTASKS[task]]
     if unknown:
@@ -67,7 +69,7 @@ def evaluate(policy_fn: PolicyFn | str, task: str, embodiment: str = "coco", tri
     result: dict[str, Any] = {"task": task, "embodiment": embodiment, "policy": label, "subtasks": {}}
     for subtask in names:
         start = time.perf_counter()
-        row = _run_subtask(policy_fn, task, embodiment, subtask, trials, profile_overrides)
+        row = _run_subtask(policy_fn, task, embodiment, subtask, trials, look, profile_overrides)
         result["subtasks"][subtask] = row
         if progress is not None:
             progress(f"{task}/{subtask} ({embodiment}, {label}): success {row['success_rate']:.2f} over {trials} "
@@ -76,8 +78,8 @@ def evaluate(policy_fn: PolicyFn | str, task: str, embodiment: str = "coco", tri
 
 
 def _run_subtask(policy_fn: PolicyFn | str, task: str, embodiment: str, subtask: str, trials: int,
-                 overrides: dict[str, float]) -> dict[str, Any]:
-    sim = make_sim(task, embodiment, seed=eval_seed(task, subtask, 0), scenario=subtask, **overrides)
+                 look: str | None, overrides: dict[str, float]) -> dict[str, Any]:
+    sim = make_sim(task, embodiment, seed=eval_seed(task, subtask, 0), scenario=subtask, look=look, **overrides)
     stack = FrameStack(task)
     reasons: collections.Counter[str] = collections.Counter()
     scores, steps = [], []

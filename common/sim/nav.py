@@ -16,7 +16,7 @@ from . import nav_expert
 from .base import BaseSim
 from .camera import RGBDRenderer
 from .geometry import point_box_distance, point_segment_distance
-from .nav_world import GOAL_X, NAV_SCENARIOS, ZONE_HALF_M, ZONES_X, NavWorld, build_world
+from .nav_world import GOAL_X, NAV_SCENARIOS, ZONE_HALF_M, ZONES_X, NavWorld, build_world, check_look
 from .profiles import CONTROL_DT
 
 STUCK_WINDOW_STEPS = 30
@@ -30,8 +30,10 @@ class NavSim(BaseSim):
     task = "nav"
     max_steps = 300
 
-    def __init__(self, embodiment="coco", seed: int = 0, scenario: str = "train", **overrides: float) -> None:
+    def __init__(self, embodiment="coco", seed: int = 0, scenario: str = "train", look: str = "building",
+                 **overrides: float) -> None:
         self.renderer: RGBDRenderer | None = None
+        self.look = check_look(look)
         super().__init__(embodiment, seed, scenario, **overrides)
 
     def _check_scenario(self, scenario: str) -> str:
@@ -42,7 +44,7 @@ class NavSim(BaseSim):
     def _build(self, scenario: str) -> None:
         if self.renderer is None:
             self.renderer = RGBDRenderer(self.profile.nav_camera)
-        self._start(build_world(scenario, self.world_rng))
+        self._start(build_world(scenario, self.world_rng, self.look))
 
     def _start(self, world: NavWorld) -> None:
         self.world = world

@@ -27,6 +27,10 @@ CRUISE_MPS = 0.9  # the expert's cruising speed; hazards are timed for it
 ESTOP_WAIT_S = 2.0
 
 NAV_SCENARIOS = ("train", "straight", "static", "dynamic", "estop")
+# "building": the one corridor that training and evaluation share, as the paper's robot had one real corridor;
+# "random": materials and lighting drawn per episode (a harder benchmark of appearance)
+LOOKS = ("building", "random")
+BUILDING_LOOK_SEED = 7
 TRAIN_HAZARDS = ("none", "box", "crossing", "headon", "estop")
 TRAIN_WEIGHTS = (0.15, 0.35, 0.17, 0.17, 0.16)
 
@@ -113,7 +117,18 @@ def zone_hazards(scenario: str, rng: np.random.Generator) -> list[str]:
     return hazards
 
 
-def build_world(scenario: str, rng: np.random.Generator) -> NavWorld:
+def check_look(look: str) -> str:
+    if look not in LOOKS:
+        raise ValueError(f"nav look {look!r}: must be one of {LOOKS}")
+    return look
+
+
+def building_look() -> Look:
+    """The fixed appearance of the default corridor (a fresh copy: callers may not share arrays)."""
+    return Look.random(np.random.default_rng(BUILDING_LOOK_SEED), MID_Y)
+
+
+def build_world(scenario: str, rng: np.random.Generator, look: str = "building") -> NavWorld:
     evaluating = scenario != "train"
     hazards = zone_hazards(scenario, rng)
     parts = _Parts()
@@ -131,7 +146,7 @@ def build_world(scenario: str, rng: np.random.Generator) -> NavWorld:
         bins=np.array(parts.bins, np.float64).reshape(-1, 4), bin_colour=np.array(parts.bin_colour).reshape(-1, 3),
         walkers=parts.walkers, recesses=parts.recesses,
         hazards=[(z, k) for z, k in enumerate(hazards) if k != "none"],
-        start=start, look=Look.random(rng, MID_Y),
+        start=start, look=Look.random(rng, MID_Y) if check_look(look) == "random" else building_look(),
     )
 
 
