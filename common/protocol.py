@@ -191,6 +191,8 @@ class SimState(Message):
     expert_action: np.ndarray = _array("float32", 2)
     obstacles: np.ndarray = _array("float64", None, 3)
     people: np.ndarray = _array("float64", None, 4)
+    moved_m: float = 1e3  # distance the robot moved over the last second (1e3: not a second of history yet)
+    ttc_s: float = 1e3  # time to contact if the robot kept a_n (1e3: none within the horizon)
 
 
 @dataclasses.dataclass

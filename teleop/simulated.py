@@ -2,7 +2,8 @@
 
 It listens to the fake robot's `SimState` (privileged state, the policy's a_n and the expert's action)
 and applies `SimulatedHuman`'s rule from `common.sim`: take over when a_n is unlikely under the
-expert, `π_E(a_n|s) < ε`, and drive with the expert's action while engaged. `poll` returns as soon as a
+expert, `π_E(a_n|s) < ε`, when the robot stalls or is about to touch something (the SimState's `moved_m` and
+`ttc_s`), and drive with the expert's action while engaged. `poll` returns as soon as a
 new SimState arrives, so the decision goes out at once; with no SimState for `SILENT_S` it lets go.
 Each decision carries the seq of the SimState it answers (`DeviceInput.sim_seq`, then `Takeover.sim_seq`): a
 paced fake robot waits for it. A SimState whose seq was already decided on (a paused robot repeats its last
@@ -43,6 +44,7 @@ class SimulatedHumanDevice(InputDevice):
         self._state = DeviceInput(connected=False, detail="waiting for SimState", sim_seq=0)
         self._last_at = -1e9
         self._decided_seq: int | None = None  # the seq of the SimState last decided on
+        self._episode = ""
         self.bad = 0
         self.decisions = 0
 
@@ -81,7 +83,10 @@ class SimulatedHumanDevice(InputDevice):
         self._last_at = time.monotonic()
         if state.seq == self._decided_seq and self._state.connected:
             return  # a repeat (the robot is paused): heard, already answered
-        engaged, a_h = self.human.decide(state.a_n, state.expert_action)
+        if state.episode != self._episode:
+            self.human.reset()  # a watched takeover's hold does not carry into the next episode
+            self._episode = state.episode
+        engaged, _, a_h = self.human.step(state.a_n, state.expert_action, state)  # it carries moved_m and ttc_s
         self.decisions += 1
         self._decided_seq = state.seq
         action = np.asarray(a_h, np.float32) if engaged else np.zeros(2, np.float32)

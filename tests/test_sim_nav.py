@@ -98,8 +98,8 @@ def test_a_box_ahead_appears_in_the_middle_of_the_frame_and_nearer_than_the_wall
     assert near == pytest.approx(3.0 - 0.5 - sim.profile.nav_camera.forward_offset_m, abs=0.1)
 
 
-def test_lighting_and_colours_vary_between_episodes() -> None:
-    means = [make_sim("nav", seed=s).frame["rgb"].reshape(-1, 3).mean(axis=0) for s in range(4)]
+def test_random_looks_vary_lighting_and_colours_between_episodes() -> None:
+    means = [make_sim("nav", seed=s, look="random").frame["rgb"].reshape(-1, 3).mean(axis=0) for s in range(4)]
     assert np.ptp(np.array(means), axis=0).max() > 15.0
 
 

@@ -131,6 +131,7 @@ class FakeDriver(RobotDriver):
     def sim_state(self, a_n: np.ndarray, episode: str, index: int) -> SimState:
         state = self.sim.sim_state()
         robot = state.get("robot", {})
+        watch = self.sim.watch(a_n)
         self._seq += 1
         return SimState(
             robot=self.cfg.robot, t=time.monotonic(), seq=self._seq, task=self.cfg.task, episode=episode,
@@ -140,7 +141,7 @@ class FakeDriver(RobotDriver):
             a_n=np.nan_to_num(np.clip(a_n, -1, 1), nan=0.0).astype(np.float32),
             expert_action=np.asarray(state["expert_action"], np.float32),
             obstacles=_rows(state.get("boxes", state.get("obstacles")), 3),
-            people=_rows(state.get("people"), 4))
+            people=_rows(state.get("people"), 4), moved_m=float(watch.moved_m), ttc_s=float(watch.ttc_s))
 
     def close(self) -> None:
         if self.sim is not None:

@@ -7,7 +7,7 @@ Gymnasium envs `Pvp4Real/Nav-v0` and `Pvp4Real/Follow-v0`.
 from .base import FAILURES, REASONS, BaseSim
 from .envs import ENV_IDS, FollowEnv, NavEnv, Pvp4RealEnv, make_sim, register_envs
 from .follow import FollowSim
-from .human import DEFAULT_EPSILON, DEFAULT_SIGMA, SimulatedHuman, gaussian_density
+from .human import DEFAULT_EPSILON, DEFAULT_SIGMA, SimulatedHuman, Watch, gaussian_density
 from .nav import NavSim
 from .nav_world import NAV_SCENARIOS
 from .person import FOLLOW_SCENARIOS
@@ -21,6 +21,6 @@ register_envs()
 __all__ = [
     "CONTROL_DT", "CONTROL_HZ", "DEFAULT_EPSILON", "DEFAULT_SIGMA", "ENV_IDS", "FAILURES", "FOLLOW_SCENARIOS",
     "NAV_SCENARIOS", "PROFILES", "REASONS", "SCENARIOS", "BaseSim", "FollowEnv", "FollowSim", "NavEnv", "NavSim",
-    "Profile", "Pvp4RealEnv", "Sim", "SimulatedHuman", "gaussian_density", "get_profile", "make_sim",
+    "Profile", "Pvp4RealEnv", "Sim", "SimulatedHuman", "Watch", "gaussian_density", "get_profile", "make_sim",
     "register_envs",
 ]

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import collections
+import math
 from typing import Any
 
 import numpy as np
 
+from .human import NOT_SEEN, STALL_S, Watch
 from .profiles import CONTROL_DT, SUBSTEPS, Profile, get_profile
 from .robot import Robot
+
+STALL_STEPS = round(STALL_S / CONTROL_DT)
 
 REASONS = ("success", "collision", "stuck", "lost", "too_close", "too_far", "timeout")
 FAILURES = tuple(r for r in REASONS if r != "success")
@@ -46,8 +51,13 @@ class BaseSim:
         self.last_reward = 0.0
         self._expert_cache: tuple[int, np.ndarray] | None = None
         self._build(self._check_scenario(self.scenario))
+        self._restart_trail()
         self.frame = self._observe()
         return self.frame
+
+    def _restart_trail(self) -> None:
+        self._trail: collections.deque[tuple[float, float]] = collections.deque(maxlen=STALL_STEPS + 1)
+        self._trail.append((self.robot.x, self.robot.y))
 
     def step(self, action: np.ndarray) -> dict[str, np.ndarray]:
         """One control period (1/5 s) under the normalised action; returns the new frame."""
@@ -66,6 +76,7 @@ class BaseSim:
                 break
         self.steps += 1
         self.t = self.steps * CONTROL_DT
+        self._trail.append((self.robot.x, self.robot.y))
         self.frame = self._observe()  # first: what the robot sees now can end the episode (a lost person)
         self._after_step()
         if self.outcome is None and self.steps >= self.max_steps:
@@ -81,6 +92,20 @@ class BaseSim:
         if self._expert_cache is None or self._expert_cache[0] != self.steps:
             self._expert_cache = (self.steps, np.clip(self._expert(), -1.0, 1.0).astype(np.float32))
         return self._expert_cache[1].copy()
+
+    def watch(self, a_n: np.ndarray) -> Watch:
+        """What a person watching sees besides the action (`human.Watch`): the distance moved over the last
+        second (`NOT_SEEN` before a second has passed), and the time to contact if the robot kept `a_n`."""
+        moved = NOT_SEEN
+        if len(self._trail) == self._trail.maxlen:
+            (x0, y0), (x1, y1) = self._trail[0], self._trail[-1]
+            moved = math.hypot(x1 - x0, y1 - y0)
+        return Watch(moved_m=moved, ttc_s=self._time_to_contact(np.asarray(a_n, np.float64).reshape(2)))
+
+    def _time_to_contact(self, a_n: np.ndarray) -> float:
+        """Seconds until the robot, keeping `a_n`, would touch something that ends the episode (a task with
+        nothing to run into: `NOT_SEEN`)."""
+        return NOT_SEEN
 
     def sim_state(self) -> dict[str, Any]:
         """Privileged state for a remote simulated human (the SimState message): plain floats, lists, arrays."""

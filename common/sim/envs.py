@@ -66,7 +66,7 @@ class Pvp4RealEnv(gym.Env):
         expert = self.sim.expert_action()
         engaged, start, applied = False, False, a_n
         if self.human is not None:
-            engaged, start, a_h = self.human.step(a_n, expert)
+            engaged, start, a_h = self.human.step(a_n, expert, self.sim.watch(a_n))
             applied = a_h if engaged else a_n
         obs = self.stack.push(self.sim.step(applied))
         outcome = self.sim.outcome

@@ -16,12 +16,14 @@ from . import nav_expert
 from .base import BaseSim
 from .camera import RGBDRenderer
 from .geometry import point_box_distance, point_segment_distance
+from .human import NOT_SEEN
 from .nav_world import GOAL_X, NAV_SCENARIOS, ZONE_HALF_M, ZONES_X, NavWorld, build_world, check_look
 from .profiles import CONTROL_DT
 
 STUCK_WINDOW_STEPS = 30
 STUCK_MIN_PROGRESS_M = 0.3
 KEEP_CLEAR_M = 0.05  # people stop walking this far from touching the robot
+TTC_DT, TTC_HORIZON_S = 0.1, 1.5
 
 
 class NavSim(BaseSim):
@@ -57,6 +59,7 @@ class NavSim(BaseSim):
         """Restarts the episode in a hand-built world (tests, demos); returns the first frame."""
         self._start(world)
         self.steps, self.t, self.outcome, self._expert_cache = 0, 0.0, None, None
+        self._restart_trail()
         self.frame = self._observe()
         return self.frame
 
@@ -82,7 +85,10 @@ class NavSim(BaseSim):
         return min(self._static_clearance(), self._people_clearance())
 
     def _static_clearance(self) -> float:
-        x, y, r, w = self.robot.x, self.robot.y, self.profile.radius_m, self.world
+        return self._static_clearance_at(self.robot.x, self.robot.y)
+
+    def _static_clearance_at(self, x: float, y: float) -> float:
+        r, w = self.profile.radius_m, self.world
         d = float(point_segment_distance(x, y, w.walls).min())
         if len(w.boxes):
             d = min(d, float(point_box_distance(x, y, w.boxes).min()))
@@ -94,6 +100,25 @@ class NavSim(BaseSim):
         x, y = self.robot.x, self.robot.y
         d = min((math.hypot(p.x - x, p.y - y) - p.radius for p in self.world.walkers), default=math.inf)
         return d - self.profile.radius_m
+
+    def _time_to_contact(self, a_n: np.ndarray) -> float:
+        """The robot rolled forward under `a_n` (first-order velocity lag, after its latency), people at their
+        velocity, in `TTC_DT` steps over `TTC_HORIZON_S`: the first instant of contact."""
+        p, r = self.profile, self.robot
+        v_cmd, w_cmd = p.command(np.clip(a_n, -1.0, 1.0))
+        x, y, th, v, w = r.x, r.y, r.theta, r.v, r.w
+        for k in range(1, round(TTC_HORIZON_S / TTC_DT) + 1):
+            t = k * TTC_DT
+            if t > p.latency_s:
+                v += (v_cmd - v) * (1.0 - math.exp(-TTC_DT / p.tau_v))
+                w += (w_cmd - w) * (1.0 - math.exp(-TTC_DT / p.tau_w))
+            th += w * TTC_DT
+            x, y = x + v * math.cos(th) * TTC_DT, y + v * math.sin(th) * TTC_DT
+            people = min((math.hypot(q.x + q.vx * t - x, q.y + q.vy * t - y) - q.radius for q in self.world.walkers),
+                         default=math.inf)
+            if min(self._static_clearance_at(x, y), people - p.radius_m) < 0.0:
+                return t
+        return NOT_SEEN
 
     def _after_step(self) -> None:
         x = self.robot.x

@@ -4,7 +4,8 @@ Three parts, each simple: (1) a lane target, the nearest point of the free gap b
 bins, people walking along the corridor); (2) pure pursuit of that lane; (3) a speed governor that rolls the
 robot's own pure-pursuit motion forward 3 s at a few speeds, with the people predicted at constant velocity, and
 keeps the fastest speed that stays clear. People crossing or stepping in front are never swerved around: the
-governor makes the robot wait for them, which is the e-stop behaviour of the paper.
+governor makes the robot wait for them, which is the e-stop behaviour of the paper. The expert tells the two
+apart by how a person moves (`walking_along`), never by what the simulator knows of them.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from .robot import wrap
 
 if TYPE_CHECKING:
     from .nav import NavSim
+    from .walkers import Walker
 
 LOOKAHEAD_M = 6.0
 PEOPLE_LOOKAHEAD_M = 8.0
@@ -33,6 +35,8 @@ CANDIDATES = np.array([*(CRUISE_MPS * np.array([1.0, 0.8, 0.6, 0.45, 0.3, 0.15])
 CREEP_MPS = 0.3 * CRUISE_MPS
 _CREEPING = (CANDIDATES > 0.0) & (CANDIDATES < CREEP_MPS)
 HORIZON_STEPS, HORIZON_DT = 20, 0.15
+WALKING_MPS = 0.25  # slower than this along the corridor, a person counts as standing
+BACK_OFF_MPS = -0.25
 EMERGENCY_V = 0.25  # m/s: faster than this when a stop is needed, the expert brakes hard (throttle -1)
 
 
@@ -54,10 +58,15 @@ def act(sim: NavSim) -> np.ndarray:
     mem.reach = min(mem.reach, max(PURSUIT_MIN_M, 3.0 * wall_clearance))
     mem.lane_y = target if mem.lane_y is None else mem.lane_y + float(np.clip(target - mem.lane_y, -LANE_SLEW_M,
                                                                                LANE_SLEW_M))
+    v, people_block = safe_speed(sim, target, mem.reach)  # judged on where it heads for, not on the gliding lane
+    if v <= 0.0 and not people_block:
+        v, mem.reach = _unblock(sim, target, mem.reach)
     w = pursuit(robot.x, robot.y, robot.theta, mem.lane_y, mem.reach, sim.profile.w_max)
-    v = safe_speed(sim, target, mem.reach)  # judged on where the robot is heading for, not on the gliding lane
+    if v < 0.0:
+        w = 0.0  # backing off: straight back, then the steeper approach
     heading_error = abs(wrap(math.atan2(mem.lane_y - robot.y, mem.reach) - robot.theta))
-    v = min(v, CRUISE_MPS * max(0.0, math.cos(heading_error)))  # turn first when facing away
+    if v > 0.0:
+        v = min(v, CRUISE_MPS * max(0.0, math.cos(heading_error)))  # turn first when facing away
     throttle = float(sim.profile.normalise(v, 0.0)[0])
     if v <= 0.0 and robot.v > EMERGENCY_V:
         # must stop while still moving: full brake, as a person would yank the stick back. (It also makes the
@@ -85,13 +94,18 @@ def lateral_obstacles(sim: NavSim) -> list[tuple[int, float, float, float, float
         m = br + r + OBSTACLE_MARGIN_M
         out.append((100 + i, bx - m, bx + m, by - m, by + m))
     for i, p in enumerate(world.walkers):
-        if p.kind == "estop" or p.moving_laterally or (p.kind == "crossing" and p.triggered_at is not None
-                                                       and not p.arrived_at):
-            continue  # these are waited for, not passed
+        if not walking_along(p):
+            continue  # someone crossing, stepping out or standing in the way is waited for, not passed
         m = p.radius + r + PEOPLE_MARGIN_M
         x_meet = _meeting_x(sim, p.x, p.vx)
         out.append((200 + i, min(p.x, x_meet) - m, max(p.x, x_meet) + m, p.y - m, p.y + m))
     return out
+
+
+def walking_along(person: Walker) -> bool:
+    """Whether a person walks along the corridor (to be passed beside) rather than across it or not at all: read
+    off their motion, what five camera frames show, never off what the simulator knows they will do."""
+    return abs(person.vx) > WALKING_MPS and abs(person.vy) < abs(person.vx)
 
 
 def _meeting_x(sim: NavSim, px: float, pvx: float) -> float:
@@ -149,20 +163,35 @@ def _choose_gap(gaps: list[tuple[float, float]], y: float, side: int | None) -> 
 
 
 # ----------------------------------------------------------------------------------------------- speed
-def safe_speed(sim: NavSim, lane_y: float, reach: float) -> float:
-    """The fastest candidate speed whose 3 s rollout keeps clear of walls, obstacles and (predicted) people."""
+def safe_speed(sim: NavSim, lane_y: float, reach: float) -> tuple[float, bool]:
+    """The fastest candidate speed whose 3 s rollout keeps clear of walls, obstacles and (predicted) people, and
+    whether people are what stops the robot driving on."""
     xs, ys = rollout(sim, lane_y, reach, CANDIDATES)
     people = _people_margin(sim, xs, ys).min(axis=1)
     margin = np.minimum(_static_margin(sim, xs, ys).min(axis=1), people)
-    if (people[CANDIDATES >= CREEP_MPS] <= 0.0).all():
+    people_block = bool((people[CANDIDATES >= CREEP_MPS] <= 0.0).all())
+    if people_block:
         margin[_CREEPING] = -1.0  # someone is in the way: stop and wait rather than creep towards them
     safe = np.flatnonzero(margin > 0.0)
     # none is safe (someone walks at the robot): the one that stays clearest
-    return float(CANDIDATES[safe[0]] if len(safe) else CANDIDATES[np.argmax(margin)])
+    return float(CANDIDATES[safe[0]] if len(safe) else CANDIDATES[np.argmax(margin)]), people_block
 
 
-def rollout(sim: NavSim, lane_y: float, reach: float, speeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Positions (S, T) of the robot under pure pursuit at each commanded speed, with its velocity lag."""
+def _unblock(sim: NavSim, lane_y: float, reach: float) -> tuple[float, float]:
+    """(speed, reach) out of a dead end of walls and obstacles (a robot handed over nose to a box or a wall): a
+    steeper approach to the lane if one is safe, else straight back a little (nothing behind), else stand."""
+    for steeper in (0.6 * reach, 0.3 * reach):
+        v, _ = safe_speed(sim, lane_y, steeper)
+        if v > 0.0:
+            return v, steeper
+    xs, ys = rollout(sim, lane_y, reach, np.array([BACK_OFF_MPS]), steer=False)
+    clear = _static_margin(sim, xs, ys).min() > 0.0 and _people_margin(sim, xs, ys).min() > 0.0
+    return (BACK_OFF_MPS if clear else 0.0), reach
+
+
+def rollout(sim: NavSim, lane_y: float, reach: float, speeds: np.ndarray,
+            steer: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (S, T) of the robot under pure pursuit (or none) at each commanded speed, with its velocity lag."""
     p, r = sim.profile, sim.robot
     x = np.full(len(speeds), r.x)
     y = np.full(len(speeds), r.y)
@@ -172,8 +201,8 @@ def rollout(sim: NavSim, lane_y: float, reach: float, speeds: np.ndarray) -> tup
         t = (k + 1) * HORIZON_DT
         lag = math.exp(-max(0.0, t - p.latency_s) / p.tau_v)
         v = speeds + (r.v - speeds) * lag
-        w = pursuit(x, y, th, lane_y, reach, p.w_max)
-        th = th + w * HORIZON_DT
+        if steer:
+            th = th + pursuit(x, y, th, lane_y, reach, p.w_max) * HORIZON_DT
         x = x + v * np.cos(th) * HORIZON_DT
         y = y + v * np.sin(th) * HORIZON_DT
         xs[:, k], ys[:, k] = x, y

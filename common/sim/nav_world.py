@@ -34,6 +34,8 @@ BUILDING_LOOK_SEED = 7
 TRAIN_HAZARDS = ("none", "box", "crossing", "headon", "estop")
 TRAIN_WEIGHTS = (0.15, 0.35, 0.17, 0.17, 0.16)
 
+IN_CORRIDOR = (0.33, WIDTH_M - 0.33)  # where a person's centre may be when they step aside (radius 0.28)
+
 MAT_WALL, MAT_DOOR, MAT_END, MAT_RECESS = 0, 1, 2, 3
 
 
@@ -198,7 +200,8 @@ def _crossing(parts: _Parts, zone: int, x_zone: float, rng: np.random.Generator)
     trigger_dist = CRUISE_MPS * time_to_lane * float(rng.uniform(1.0, 1.5)) + 0.6
     path = [Waypoint(x_c, _inside_recess(far_side), speed)]
     parts.walkers.append(Walker("crossing", x_c, y0, path, trigger_x=x_c - trigger_dist,
-                                height=float(rng.uniform(1.55, 1.9)), colours=random_colours(rng), zone=zone))
+                                height=float(rng.uniform(1.55, 1.9)), colours=random_colours(rng), zone=zone,
+                                y_limits=IN_CORRIDOR))
 
 
 def _headon(parts: _Parts, zone: int, x_zone: float, rng: np.random.Generator) -> None:
@@ -211,7 +214,8 @@ def _headon(parts: _Parts, zone: int, x_zone: float, rng: np.random.Generator) -
     speed = float(rng.uniform(0.6, 1.0))
     path = [Waypoint(x_e, y, speed), Waypoint(x_e - 0.3, _inside_recess(side), 0.8)]
     parts.walkers.append(Walker("headon", x_s, y, path, trigger_x=x_s - float(rng.uniform(6.5, 8.0)),
-                                height=float(rng.uniform(1.55, 1.9)), colours=random_colours(rng), zone=zone))
+                                height=float(rng.uniform(1.55, 1.9)), colours=random_colours(rng), zone=zone,
+                                y_limits=IN_CORRIDOR))
 
 
 def _inside_recess(side: int) -> float:
