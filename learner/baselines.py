@@ -25,11 +25,15 @@ from pvp4real.learner.networks import act, default_policy_kwargs, prepare
 ENV_IDS = {"nav": "Pvp4Real/Nav-v0", "follow": "Pvp4Real/Follow-v0"}
 
 
-def make_env(task: str, embodiment: str = "coco", human: bool = True) -> gym.Env:
-    """The fake robot's Gymnasium env of a task (registered by `pvp4real.common.sim`)."""
+def make_env(task: str, embodiment: str = "coco", human: bool = True, obs: str = "image",
+             look: str | None = None) -> gym.Env:
+    """The fake robot's Gymnasium env of a task (registered by `pvp4real.common.sim`); `obs` "state": nav's
+    privileged state instead of the camera (`common.sim.state_obs`); `look`: nav's corridor appearance."""
     import pvp4real.common.sim  # noqa: F401  (registers the envs)
+    from pvp4real.common.sim.envs import StateObservation, check_obs
 
-    return gym.make(ENV_IDS[task], embodiment=embodiment, human=human)
+    env = gym.make(ENV_IDS[task], embodiment=embodiment, human=human, look=look)
+    return StateObservation(env) if check_obs(task, obs) == "state" else env
 
 
 def reward_td3(env: gym.Env, seed: int = 0, batch_size: int = 1024, exploration_std: float = 0.1,
@@ -46,19 +50,21 @@ def reward_td3(env: gym.Env, seed: int = 0, batch_size: int = 1024, exploration_
     return TD3("CnnPolicy" if len(space.shape) == 3 else "MlpPolicy", env, **options)
 
 
-def collect_expert(task: str, embodiment: str, steps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(observations, expert actions) of `steps` steps of the privileged expert driving alone."""
-    env = make_env(task, embodiment, human=False)
+def collect_expert(task: str, embodiment: str, steps: int, seed: int, obs: str = "image",
+                   look: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(observations, expert actions) of `steps` steps of the privileged expert driving alone (`make_env`'s
+    `obs` and `look`)."""
+    env = make_env(task, embodiment, human=False, obs=obs, look=look)
     sim = env.unwrapped.sim
-    obs, _ = env.reset(seed=seed)
+    current, _ = env.reset(seed=seed)
     observations, actions = [], []
     for _ in range(steps):
         action = np.clip(sim.expert_action(), -1.0, 1.0).astype(np.float32)
-        observations.append(obs)
+        observations.append(current)
         actions.append(action)
-        obs, _, terminated, truncated, _ = env.step(action)
+        current, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
-            obs, _ = env.reset()
+            current, _ = env.reset()
     env.close()
     return np.stack(observations), np.stack(actions)
 

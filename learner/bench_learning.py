@@ -6,6 +6,10 @@ the same number of steps of the expert driving alone, then MSE training offline 
 paper used 5,000). Each final policy, as exported to the robot (`common.policy_net`), is evaluated on
 every sub-task (`--trials` each). Prints the paper-style table, the takeover rates, the design §10
 checks, and writes the figures (`--json`) and a PNG of the takeover-rate and success curves.
+
+`--obs state` trains and evaluates every method on nav's privileged state vector (`common.sim.state_obs`, a
+256-256 MLP) instead of the camera's frames: an upper bound that tells perception from the task
+(docs/benchmarks.md). `--look` picks the corridor's appearance.
 """
 
 from __future__ import annotations
@@ -25,7 +29,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from pvp4real.common.config import UserError, resolve_device
 from pvp4real.common.policy_net import build_policy, load_params
+from pvp4real.common.sim.envs import OBS_KINDS
 from pvp4real.common.sim.evaluate import SUBTASKS, evaluate
+from pvp4real.common.sim.nav_world import LOOKS
 from pvp4real.learner.algorithm import PVP4Real
 from pvp4real.learner.baselines import collect_expert, make_env, offline_bc, reward_td3
 from pvp4real.learner.networks import policy_spec
@@ -81,17 +87,23 @@ def exported_policy(model: BaseAlgorithm) -> Callable[[np.ndarray], np.ndarray]:
     return act
 
 
-def evaluate_model(model: BaseAlgorithm, task: str, embodiment: str, trials: int) -> dict[str, Any]:
-    return evaluate(exported_policy(model), task, embodiment, trials)["subtasks"]
+def evaluate_model(model: BaseAlgorithm, task: str, embodiment: str, trials: int, **options: Any) -> dict[str, Any]:
+    """Every sub-task's row of the exported policy; `options`: `evaluate`'s `obs` and `look`."""
+    return evaluate(exported_policy(model), task, embodiment, trials, **options)["subtasks"]
+
+
+def sim_options(args: argparse.Namespace) -> dict[str, Any]:
+    """What the policy observes and how the corridor looks, the same in training, expert data and evaluation."""
+    return {"obs": args.obs, "look": args.look}
 
 
 class Recorder(BaseCallback):
     """Per-step takeover flags, training-episode ends, periodic evaluation and a status line."""
 
     def __init__(self, label: str, task: str, embodiment: str, eval_every: int, curve_trials: int,
-                 total: int, human: bool = True) -> None:
+                 total: int, human: bool = True, options: dict[str, Any] | None = None) -> None:
         super().__init__()
-        self.human = human
+        self.human, self.options = human, options or {}
         self.label, self.task, self.embodiment = label, task, embodiment
         self.eval_every, self.curve_trials, self.total = eval_every, curve_trials, total
         self.takeovers: list[int] = []
@@ -107,7 +119,7 @@ class Recorder(BaseCallback):
             self.ends[info["reason"]] = self.ends.get(info["reason"], 0) + 1
         step = self.num_timesteps
         if self.eval_every and step % self.eval_every == 0 and step < self.total:
-            rows = evaluate_model(self.model, self.task, self.embodiment, self.curve_trials)
+            rows = evaluate_model(self.model, self.task, self.embodiment, self.curve_trials, **self.options)
             self.curve.append((step, float(np.mean([r["success_rate"] for r in rows.values()]))))
         if step % 250 == 0:
             recent = f"{np.mean(self.takeovers[-250:]):.2f}" if self.takeovers else "n/a"
@@ -137,15 +149,15 @@ class ContinuousTraining:
 
 
 def run_online(method: str, seed: int, args: argparse.Namespace) -> RunResult:
-    env = make_env(args.task, args.embodiment, human=method != "td3")
-    policy = "CnnPolicy" if args.task == "nav" else "MlpPolicy"
+    env = make_env(args.task, args.embodiment, human=method != "td3", **sim_options(args))
+    policy = "CnnPolicy" if args.task == "nav" and args.obs == "image" else "MlpPolicy"
     if method == "td3":
         model: BaseAlgorithm = reward_td3(env, seed=seed, batch_size=args.batch_size, device=args.device)
     else:
         model = PVP4Real(policy, env, variant=method, seed=seed, batch_size=args.batch_size, device=args.device,
                          **algorithm_kwargs(args))
     recorder = Recorder(f"{method} seed {seed}", args.task, args.embodiment, args.eval_every, args.curve_trials,
-                        args.steps, human=method != "td3")
+                        args.steps, human=method != "td3", options=sim_options(args))
     continuous = ContinuousTraining(model) if args.utd == "continuous" and method != "td3" else None
     if continuous is not None:
         model.train = continuous  # type: ignore[method-assign]
@@ -155,7 +167,7 @@ def run_online(method: str, seed: int, args: argparse.Namespace) -> RunResult:
     if continuous is not None:
         print(f"  [{method} seed {seed}] continuous: {continuous.updates} updates over {continuous.steps} steps "
               f"(utd {continuous.updates / max(1, continuous.steps):.2f})", flush=True)
-    rows = evaluate_model(model, args.task, args.embodiment, args.trials)
+    rows = evaluate_model(model, args.task, args.embodiment, args.trials, **sim_options(args))
     final = {name: row["success_rate"] for name, row in rows.items()}
     curve = [*recorder.curve, (args.steps, float(np.mean(list(final.values()))))]
     env.close()
@@ -177,8 +189,8 @@ def algorithm_kwargs(args: argparse.Namespace) -> dict[str, Any]:
 
 def run_offline_bc(seed: int, args: argparse.Namespace) -> RunResult:
     start = time.perf_counter()
-    obs, actions = collect_expert(args.task, args.embodiment, args.steps, seed)
-    env = make_env(args.task, args.embodiment)
+    obs, actions = collect_expert(args.task, args.embodiment, args.steps, seed, **sim_options(args))
+    env = make_env(args.task, args.embodiment, **sim_options(args))
     print(f"  [bc_offline seed {seed}] {len(obs)} expert steps; {args.bc_epochs} epochs of MSE "
           f"(batch {args.bc_batch_size}, lr {args.bc_lr}) ...", flush=True)
     model = offline_bc(obs, actions, env.observation_space, epochs=args.bc_epochs, batch_size=args.bc_batch_size,
@@ -188,7 +200,7 @@ def run_offline_bc(seed: int, args: argparse.Namespace) -> RunResult:
     fn = exported_policy(model)
     mse = float(np.mean([np.sum((fn(o) - a) ** 2) for o, a in zip(obs, actions, strict=True)]))
     print(f"  [bc_offline seed {seed}] train MSE {mse:.4f} (action variance {actions.var(0).sum():.4f})", flush=True)
-    rows = evaluate_model(model, args.task, args.embodiment, args.trials)
+    rows = evaluate_model(model, args.task, args.embodiment, args.trials, **sim_options(args))
     final = {name: row["success_rate"] for name, row in rows.items()}
     return RunResult("bc_offline", seed, final, rows, [], [(args.steps, float(np.mean(list(final.values()))))],
                      {}, wall)
@@ -240,7 +252,7 @@ def print_report(summary: dict[str, Any], args: argparse.Namespace) -> list[tupl
     subs = SUBTASKS[args.task]
     width = max(12, *(len(s) + 2 for s in subs))
     print(f"\nSuccess rate, {args.task} / {args.embodiment}: {args.steps} steps, {args.seeds} seeds (mean ± std), "
-          f"{args.trials} trials per sub-task, N = {args.batch_size}")
+          f"{args.trials} trials per sub-task, N = {args.batch_size}, {observed(args)}")
     print(f"{'':30}" + "".join(f"{s:>{width}}" for s in subs))
     for method, row in summary.items():
         cells = "".join(f"{row['success_mean'][s]:>{width - 5}.2f}±{row['success_std'][s]:.2f}" for s in subs)
@@ -258,6 +270,15 @@ def print_report(summary: dict[str, Any], args: argparse.Namespace) -> list[tupl
     for text, ok in checks:
         print(f"  [{'pass' if ok else 'FAIL'}] {text}")
     return checks
+
+
+def observed(args: argparse.Namespace) -> str:
+    """The observation and appearance of a run, for its table and plot titles."""
+    if args.task != "nav":
+        return "detector boxes"
+    if args.obs == "state":
+        return "privileged state (MLP)"
+    return f"images ({args.look} look)"
 
 
 def rolling(flags: list[int], window: int = 100) -> np.ndarray:
@@ -300,6 +321,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--task", choices=("follow", "nav"), default="follow")
     parser.add_argument("--embodiment", choices=("coco", "go2"), default="coco")
+    parser.add_argument("--obs", choices=OBS_KINDS, default="image", help="what every method observes: the camera's "
+                        "frame stack, or (nav) the privileged state vector, an upper bound (256-256 MLP)")
+    parser.add_argument("--look", choices=LOOKS, default="building", help="nav: one building's corridor, or "
+                        "materials and lighting drawn per episode (a harder benchmark)")
     parser.add_argument("--steps", type=int, default=2000, help="env steps of training (and of expert data for BC)")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--methods", default=",".join(DEFAULT_METHODS), help=f"comma-separated, of {METHODS}")
@@ -340,22 +365,30 @@ def parse(argv: list[str]) -> argparse.Namespace:
     unknown = [m for m in args.methods if m not in METHODS]
     if unknown:
         parser.error(f"unknown method {unknown[0]!r}: choose from {METHODS}")
+    _check_observation(parser, args)
     cnn = "auto" if args.share_features is None else ("shared" if args.share_features else "separate")
-    settings = choose(args.task, resolve_device(args.device), args.batch_size, cnn)
+    settings = choose(args.task, resolve_device(args.device), args.batch_size, cnn, images=args.obs == "image")
     args.batch_size, args.share_features = settings.batch_size, settings.share_features
     args.settings = settings.describe()
     args.baseline_seeds = args.seeds if args.baseline_seeds is None else args.baseline_seeds
     if not args.bc_epochs:
-        args.bc_epochs = CPU_CNN_BC_EPOCHS if args.task == "nav" and settings.device == "cpu" else PAPER_BC_EPOCHS
+        cnn_on_cpu = args.task == "nav" and args.obs == "image" and settings.device == "cpu"
+        args.bc_epochs = CPU_CNN_BC_EPOCHS if cnn_on_cpu else PAPER_BC_EPOCHS
     if args.png is None:
         args.png = (args.json.with_suffix(".png") if args.json else Path("bench_learning.png"))
     return args
 
 
+def _check_observation(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    if args.task != "nav" and (args.obs == "state" or args.look != "building"):
+        parser.error("--obs state and --look random: nav only (follow observes a detector's boxes)")
+
+
 # Settings that make runs comparable: a resumed file must have been written with the same ones.
 RUN_KEYS = ("task", "embodiment", "steps", "batch_size", "trials", "eval_every", "curve_trials", "bc_epochs",
             "bc_batch_size", "bc_lr", "utd", "tau", "policy_delay", "share_features",
-            "learning_rate")
+            "learning_rate", "obs", "look")
+RUN_DEFAULTS = {"obs": "image", "look": "building"}  # of files written before these existed
 
 
 def plan(args: argparse.Namespace) -> list[tuple[str, int]]:
@@ -376,7 +409,7 @@ def finished_runs(args: argparse.Namespace) -> list[RunResult]:
         return []
     data = json.loads(args.json.read_text())
     before = data.get("config", {})
-    differ = [k for k in RUN_KEYS if before.get(k) != _config(args).get(k)]
+    differ = [k for k in RUN_KEYS if before.get(k, RUN_DEFAULTS.get(k)) != _config(args).get(k)]
     if differ:
         raise UserError(f"--resume: {args.json} was written with other settings ({', '.join(differ)}); "
                         "use another --json file or the same settings")
@@ -419,7 +452,7 @@ def cli(argv: list[str]) -> int:
     summary = summarize(results, args.task)
     checks = print_report(summary, args)
     plot(results, args.png, f"{args.task} / {args.embodiment}, simulated human, {args.seeds} seeds, "
-                            f"N = {args.batch_size}")
+                            f"N = {args.batch_size}, {observed(args)}")
     print(f"\ncurves: {args.png}")
     write_json(args, results, summary, checks)
     return 0

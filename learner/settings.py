@@ -32,17 +32,18 @@ class TrainingSettings:
         return f"device {self.device}, N = {self.batch_size}, {cnn} ({self.why})"
 
 
-def choose(task: str, device: str, batch_size: int = 0, cnn: str = "auto") -> TrainingSettings:
+def choose(task: str, device: str, batch_size: int = 0, cnn: str = "auto", images: bool = True) -> TrainingSettings:
     """The settings for `task` on `device` ("cpu", "cuda", ...: resolved, not "auto"); `batch_size` 0 and
-    `cnn` "auto" are chosen here, anything else is kept as given."""
+    `cnn` "auto" are chosen here, anything else is kept as given. `images` False: nav on its privileged state
+    vector (`bench learning --obs state`), an MLP as fast as follow's, so the paper's settings."""
     if cnn not in CNN_CHOICES:
         raise ValueError(f"cnn: one of {CNN_CHOICES}, got {cnn!r}")
-    cpu_nav = task == "nav" and device == "cpu"
+    cpu_nav = task == "nav" and images and device == "cpu"
     if cpu_nav:
         why = (f"nav on a CPU: the paper's N = {PAPER_BATCH} takes seconds an update, so N = {CPU_NAV_BATCH}; on a CPU "
                "nav does not reach the paper's figures in 2,000 steps (docs/benchmarks.md, Nav on a CPU)")
     else:
-        why = "the paper's settings" if task == "nav" else "the paper's settings (MLP: fast on any device)"
+        why = "the paper's settings" if task == "nav" and images else "the paper's settings (MLP: fast on any device)"
     auto_batch = CPU_NAV_BATCH if cpu_nav else PAPER_BATCH
     shared = cnn == "shared"  # auto: separate everywhere (a shared CNN learned nav worse on a CPU: measured)
     if (batch_size and batch_size != auto_batch) or shared:

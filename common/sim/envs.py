@@ -19,8 +19,11 @@ from .base import BaseSim
 from .follow import FollowSim
 from .human import DEFAULT_EPSILON, DEFAULT_SIGMA, SimulatedHuman
 from .nav import NavSim
+from .state_obs import STATE_DIM, StateObserver, privileged_obs
 
 ENV_IDS = {"nav": "Pvp4Real/Nav-v0", "follow": "Pvp4Real/Follow-v0"}
+# "image": the camera's frame stack, as on the robot; "state": nav's privileged state (state_obs), an upper bound
+OBS_KINDS = ("image", "state")
 
 
 def make_sim(task: str, embodiment: str = "coco", seed: int = 0, scenario: str = "train", look: str | None = None,
@@ -99,3 +102,29 @@ def register_envs() -> None:
     for env_id, cls in ((ENV_IDS["nav"], "NavEnv"), (ENV_IDS["follow"], "FollowEnv")):
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point=f"pvp4real.common.sim.envs:{cls}")
+
+
+def check_obs(task: str, obs: str) -> str:
+    if obs not in OBS_KINDS:
+        raise ValueError(f"obs {obs!r}: must be one of {OBS_KINDS}")
+    if obs == "state" and task != "nav":
+        raise ValueError(f"obs 'state': only the nav task has a privileged state vector, not {task!r}")
+    return obs
+
+
+def observer(task: str, obs: str, sim: BaseSim) -> FrameStack | StateObserver:
+    """What turns a sim's frames into observations: the actor's frame stack, or the privileged state."""
+    return StateObserver(sim) if check_obs(task, obs) == "state" else FrameStack(task)
+
+
+class StateObservation(gym.ObservationWrapper):
+    """A nav env that observes `state_obs.privileged_obs` of its sim instead of the camera's frame stack
+    (same simulated human, same rewards and infos): float32[STATE_DIM] in [-1, 1]."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        check_obs(env.unwrapped.task, "state")
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (STATE_DIM,), dtype=np.float32)
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        return privileged_obs(self.env.unwrapped.sim)

@@ -15,8 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ..obs import FrameStack
-from .envs import make_sim
+from .envs import make_sim, observer
 
 SUBTASKS = {
     "nav": ("straight", "static", "dynamic", "estop"),
@@ -57,10 +56,11 @@ def straight_policy(obs: np.ndarray) -> np.ndarray:
 
 def evaluate(policy_fn: PolicyFn | str, task: str, embodiment: str = "coco", trials: int = 20,
              subtasks: Sequence[str] | None = None, name: str | None = None,
-             progress: Callable[[str], None] | None = None, look: str | None = None,
+             progress: Callable[[str], None] | None = None, look: str | None = None, obs: str = "image",
              **profile_overrides: float) -> dict[str, Any]:
     """Runs every sub-task `trials` times; returns {"task", "embodiment", "policy", "subtasks": {...}}; `look`:
-    the nav corridor's appearance (`make_sim`)."""
+    the nav corridor's appearance (`make_sim`); `obs`: what `policy_fn` observes, "image" (the actor's frame
+    stack) or "state" (nav's privileged state, `state_obs.privileged_obs`)."""
     names = tuple(subtasks) if subtasks else SUBTASKS[task]
     unknown = [s for s in names if s not in SUBTASKS[task]]
     if unknown:
@@ -69,7 +69,7 @@ def evaluate(policy_fn: PolicyFn | str, task: str, embodiment: str = "coco", tri
     result: dict[str, Any] = {"task": task, "embodiment": embodiment, "policy": label, "subtasks": {}}
     for subtask in names:
         start = time.perf_counter()
-        row = _run_subtask(policy_fn, task, embodiment, subtask, trials, look, profile_overrides)
+        row = _run_subtask(policy_fn, task, embodiment, subtask, trials, look, profile_overrides, obs)
         result["subtasks"][subtask] = row
         if progress is not None:
             progress(f"{task}/{subtask} ({embodiment}, {label}): success {row['success_rate']:.2f} over {trials} "
@@ -78,9 +78,9 @@ def evaluate(policy_fn: PolicyFn | str, task: str, embodiment: str = "coco", tri
 
 
 def _run_subtask(policy_fn: PolicyFn | str, task: str, embodiment: str, subtask: str, trials: int,
-                 look: str | None, overrides: dict[str, float]) -> dict[str, Any]:
+                 look: str | None, overrides: dict[str, float], obs_kind: str = "image") -> dict[str, Any]:
     sim = make_sim(task, embodiment, seed=eval_seed(task, subtask, 0), scenario=subtask, look=look, **overrides)
-    stack = FrameStack(task)
+    stack = observer(task, obs_kind, sim)
     reasons: collections.Counter[str] = collections.Counter()
     scores, steps = [], []
     for trial in range(trials):
