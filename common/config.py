@@ -572,6 +572,8 @@ class LearnerConfig(NetConfig):
                              "nav on a CPU)")
     cnn: Literal["auto", "separate", "shared"] = option("auto", "nav's CNN: separate for actor and critic (the "
                                                         "paper's), shared (SB3's, faster), auto: separate")
+    augment: bool = option(False, "nav: train on randomly shifted images (DrQ's random shift of s and s', 4 pixels; "
+                           "off until measured: docs/benchmarks.md)")
     learning_rate: float = option(1e-4, "Adam learning rate of policy and critic")
     gamma: float = option(0.99, "discount of the reward-free TD target")
     tau: float = option(0.05, "Polyak coefficient of the target networks")

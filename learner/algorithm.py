@@ -27,6 +27,7 @@ from stable_baselines3.common.vec_env import VecTransposeImage
 
 from pvp4real.common.policy_net import build_policy
 from pvp4real.learner import losses, networks
+from pvp4real.learner.augment import augment
 from pvp4real.learner.buffers import HumanNoviceBuffers, Obs
 from pvp4real.learner.networks import default_policy_kwargs, policy_spec
 
@@ -43,6 +44,8 @@ class PVP4Real(TD3):
     `buffer_size` is the capacity of each of D_h and D_n. `policy_delay` is 1, not TD3's 2: the paper
     updates the policy at every interaction, and on the Follow task with the simulated human the
     takeover rate over steps 400-600 was 0.05 with 1 against 0.21 with 2 (N = 256, mean of 3 seeds).
+    `augment`: shift every sampled image batch (s and s', independently per sample) by DrQ's random shift
+    (`learner.augment`); off until measured (docs/benchmarks.md); image observations only, a no-op otherwise.
     """
 
     LOG_KEYS: ClassVar[tuple[str, ...]] = ("critic_td_loss", "critic_proxy_loss", "q_human", "q_novice")
@@ -51,8 +54,9 @@ class PVP4Real(TD3):
                  learning_rate: float = 1e-4, buffer_size: int = 100_000, learning_starts: int = 0,
                  batch_size: int = 1024, tau: float = 0.05, gamma: float = 0.99, proxy_value: float = 1.0,
                  bc_weight: float = 2.0, policy_delay: int = 1, replay_buffer_class: type | None = None,
-                 _init_setup_model: bool = True, **kwargs: Any) -> None:
+                 augment: bool = False, _init_setup_model: bool = True, **kwargs: Any) -> None:
         self.variant = losses.check_variant(variant)
+        self.augment = bool(augment)
         self.proxy_value = float(proxy_value)
         self.bc_weight = float(bc_weight)
         super().__init__(policy, env, learning_rate=learning_rate, buffer_size=buffer_size,
@@ -103,10 +107,15 @@ class PVP4Real(TD3):
         self._log_train(critic_parts, actor_parts, gradient_steps / (time.perf_counter() - start))
 
     def _prepared(self, batch: losses.TransitionBatch) -> losses.TransitionBatch:
-        """Observations preprocessed once for every network of the update (`networks.prepare`)."""
+        """Observations preprocessed once for every network of the update (`networks.prepare`); with `augment`,
+        first randomly shifted, s and s' each with their own offsets (as DrQ does). Shifting the sampled uint8
+        images before the float conversion moves a quarter of the bytes (docs/benchmarks.md)."""
         space, normalize = self.observation_space, self.policy.normalize_images
-        return batch._replace(observations=networks.prepare(batch.observations, space, normalize),
-                              next_observations=networks.prepare(batch.next_observations, space, normalize))
+        obs, next_obs = batch.observations, batch.next_observations
+        if self.augment:
+            obs, next_obs = augment(obs, space), augment(next_obs, space)
+        return batch._replace(observations=networks.prepare(obs, space, normalize),
+                              next_observations=networks.prepare(next_obs, space, normalize))
 
     def _shared_features(self, batch: losses.TransitionBatch, actor_due: bool) -> th.Tensor | None:
         """With one extractor shared by actor and critic (SB3's `share_features_extractor`): the features of s,

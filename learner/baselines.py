@@ -19,6 +19,7 @@ from stable_baselines3 import TD3
 from stable_baselines3.common.noise import NormalActionNoise
 
 from pvp4real.learner.algorithm import PVP4Real
+from pvp4real.learner.augment import augment as shifted
 from pvp4real.learner.losses import bc_term
 from pvp4real.learner.networks import act, default_policy_kwargs, prepare
 
@@ -70,13 +71,16 @@ def collect_expert(task: str, embodiment: str, steps: int, seed: int, obs: str =
 
 
 def offline_bc(observations: np.ndarray, actions: np.ndarray, observation_space: spaces.Space, epochs: int = 5000,
-               batch_size: int = 1024, learning_rate: float = 1e-4, seed: int = 0, device: str = "auto") -> PVP4Real:
+               batch_size: int = 1024, learning_rate: float = 1e-4, seed: int = 0, device: str = "auto",
+               augment: bool = False) -> PVP4Real:
     """A PVP4Real model (variant `bc`) whose actor was fitted to (obs, action) pairs by MSE, offline.
 
-    Only the actor is trained (the critic plays no part in BC); `export_policy()` works as usual.
+    Only the actor is trained (the critic plays no part in BC); `export_policy()` works as usual. `augment`:
+    every minibatch's images randomly shifted (`learner.augment`), as PVP4Real's `augment` does online.
     """
     model = PVP4Real.from_spaces(observation_space, spaces.Box(-1.0, 1.0, (2,), dtype=np.float32), variant="bc",
-                                 learning_rate=learning_rate, batch_size=batch_size, seed=seed, device=device)
+                                 learning_rate=learning_rate, batch_size=batch_size, seed=seed, device=device,
+                                 augment=augment)
     raw = th.as_tensor(_model_layout(observations, model.observation_space), device=model.device)
     obs = prepare(raw, model.observation_space, model.policy.normalize_images)  # once, not once per minibatch
     target = th.as_tensor(actions, dtype=th.float32, device=model.device)
@@ -85,7 +89,8 @@ def offline_bc(observations: np.ndarray, actions: np.ndarray, observation_space:
     for _ in range(epochs):
         order = th.randperm(len(obs), generator=generator).to(model.device)
         for chunk in order.split(batch_size):
-            loss = bc_term(act(model.actor, obs[chunk]), target[chunk])
+            batch = shifted(obs[chunk], model.observation_space, generator=generator) if augment else obs[chunk]
+            loss = bc_term(act(model.actor, batch), target[chunk])
             model.actor.optimizer.zero_grad()
             loss.backward()
             model.actor.optimizer.step()

@@ -4,7 +4,8 @@ Both algorithms get the same networks (the paper's: 256-256 MLPs, the 16-32-64-1
 the same batch size and the same device, in the same process; their timed rounds alternate so that
 load from other processes hits both alike. The ratio is PVP4Real's updates/s over TD3's (target
 >= 0.95, design §10 asks >= 0.8). Bytes per stored RGB-D step are measured on a stream of episodes
-with takeovers, so steps alternate between the two buffers as they do in training.
+with takeovers, so steps alternate between the two buffers as they do in training. `--augment` also times
+PVP4Real with random-shift augmentation (`learner.augment`) in the same rounds, for its cost per update.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ class Result:
     pvp4real_updates_per_s: float
     td3_updates_per_s: float
     ratio: float
+    augmented_updates_per_s: float | None = None  # PVP4Real with `augment` (random shifts), RGB-D only
 
 
 class EpisodeStream:
@@ -117,27 +119,39 @@ def time_updates(train: Any, updates: int) -> float:
     return time.perf_counter() - start
 
 
-def bench_network(network: str, batch_size: int, updates: int, rounds: int, device: str, seed: int,
-                  shared: bool = False) -> Result:
-    space = SPACES[network]
+def make_pvp4real(space: spaces.Box, batch_size: int, device: str, seed: int, shared: bool,
+                  augment: bool = False) -> PVP4Real:
+    """PVP4Real from spaces with `batch_size + 64` stored steps of the episode stream."""
     stored = batch_size + 64
-    pvp = PVP4Real.from_spaces(space, ACTIONS, batch_size=batch_size, buffer_size=stored, device=device, seed=seed,
-                               policy_kwargs={"share_features_extractor": shared})
-    td3 = make_td3(space, batch_size, stored, device, seed, pvp.policy_delay, shared)  # same actor-update schedule
-    fill_pvp4real(pvp, EpisodeStream(space, np.random.default_rng(seed)), stored)
-    fill_td3(td3, EpisodeStream(space, np.random.default_rng(seed)), stored)
-    pvp.train(2)  # warm-up: allocator, kernels, and both halves of the policy delay
-    td3.train(2, batch_size)
-    t_pvp = t_td3 = 0.0
+    model = PVP4Real.from_spaces(space, ACTIONS, batch_size=batch_size, buffer_size=stored, device=device, seed=seed,
+                                 augment=augment, policy_kwargs={"share_features_extractor": shared})
+    fill_pvp4real(model, EpisodeStream(space, np.random.default_rng(seed)), stored)
+    return model
+
+
+def bench_network(network: str, batch_size: int, updates: int, rounds: int, device: str, seed: int,
+                  shared: bool = False, augment: bool = False) -> Result:
+    """PVP4Real's and TD3's updates/s in alternating rounds; with `augment` (RGB-D), a third model: PVP4Real with
+    random shifts, timed in the same rounds."""
+    space = SPACES[network]
+    pvp = make_pvp4real(space, batch_size, device, seed, shared)
+    td3 = make_td3(space, batch_size, batch_size + 64, device, seed, pvp.policy_delay, shared)  # same schedule
+    fill_td3(td3, EpisodeStream(space, np.random.default_rng(seed)), batch_size + 64)
+    trainers = {"pvp4real": pvp.train, "td3": lambda n: td3.train(n, batch_size)}
+    if augment and network == "rgbd":
+        trainers["augmented"] = make_pvp4real(space, batch_size, device, seed, shared, augment=True).train
+    for train in trainers.values():
+        train(2)  # warm-up: allocator, kernels, and both halves of the policy delay
+    seconds = dict.fromkeys(trainers, 0.0)
     for r in range(rounds):
-        t_pvp += time_updates(lambda n: pvp.train(n), updates)
-        t_td3 += time_updates(lambda n: td3.train(n, batch_size), updates)
-        tag = f"{network} N={batch_size}{' shared' if shared else ''}"
-        print(f"  [{tag}] round {r + 1}/{rounds}: pvp4real {updates * (r + 1) / t_pvp:7.2f} upd/s, "
-              f"td3 {updates * (r + 1) / t_td3:7.2f} upd/s", flush=True)
+        for name, train in trainers.items():
+            seconds[name] += time_updates(train, updates)
+        rates = ", ".join(f"{name} {updates * (r + 1) / t:7.2f} upd/s" for name, t in seconds.items())
+        print(f"  [{network} N={batch_size}{' shared' if shared else ''}] round {r + 1}/{rounds}: {rates}", flush=True)
     total = updates * rounds
+    augmented = total / seconds["augmented"] if "augmented" in seconds else None
     return Result(network, batch_size, shared, str(pvp.device), th.get_num_threads(), pvp.policy_delay, total,
-                  total / t_pvp, total / t_td3, t_td3 / t_pvp)
+                  total / seconds["pvp4real"], total / seconds["td3"], seconds["td3"] / seconds["pvp4real"], augmented)
 
 
 def rgbd_bytes_per_step(steps: int, seed: int) -> dict[str, float]:
@@ -166,16 +180,19 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--device", default="auto", help="torch device: auto, cpu, cuda")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--augment", action="store_true", help="RGB-D: also time PVP4Real with random-shift "
+                        "augmentation (its updates/s in the last column)")
     return parser.parse_args(argv)
 
 
 def print_table(results: list[Result], memory: dict[str, float]) -> None:
     print(f"\n{'network':8} {'N':>5} {'cnn':>8} {'device':>7} {'threads':>7} {'delay':>5} {'updates':>8} "
-          f"{'PVP4Real upd/s':>15} {'TD3 upd/s':>10} {'ratio':>6}  (target >= 0.95)")
+          f"{'PVP4Real upd/s':>15} {'TD3 upd/s':>10} {'ratio':>6} {'augmented upd/s':>16}  (ratio target >= 0.95)")
     for r in results:
         cnn = ("shared" if r.shared_cnn else "separate") if r.network == "rgbd" else "-"
         print(f"{r.network:8} {r.batch_size:5d} {cnn:>8} {r.device:>7} {r.threads:7d} {r.policy_delay:5d} "
-              f"{r.updates_timed:8d} {r.pvp4real_updates_per_s:15.2f} {r.td3_updates_per_s:10.2f} {r.ratio:6.3f}")
+              f"{r.updates_timed:8d} {r.pvp4real_updates_per_s:15.2f} {r.td3_updates_per_s:10.2f} {r.ratio:6.3f} "
+              f"{'-' if r.augmented_updates_per_s is None else f'{r.augmented_updates_per_s:.2f}':>16}")
     if memory:
         print(f"\nRGB-D replay memory: {memory['bytes_per_step'] / 1024:.1f} KiB per stored step over "
               f"{memory['steps']} steps ({memory['human']} in D_h, {memory['novice']} in D_n, "
@@ -204,7 +221,7 @@ def cli(argv: list[str]) -> int:
                 print(f"timing {network}: N = {n}, {layout} CNN, {args.rounds} rounds of {updates} updates each",
                       flush=True)
                 results.append(bench_network(network, n, updates, args.rounds, args.device, args.seed,
-                                             layout == "shared"))
+                                             layout == "shared", args.augment))
     memory = rgbd_bytes_per_step(args.memory_steps, args.seed) if "rgbd" in networks else {}
     print_table(results, memory)
     if args.json:

@@ -9,7 +9,8 @@ checks, and writes the figures (`--json`) and a PNG of the takeover-rate and suc
 
 `--obs state` trains and evaluates every method on nav's privileged state vector (`common.sim.state_obs`, a
 256-256 MLP) instead of the camera's frames: an upper bound that tells perception from the task
-(docs/benchmarks.md). `--look` picks the corridor's appearance.
+(docs/benchmarks.md). `--look` picks the corridor's appearance; `--augment` trains every learned method (not TD3) on
+randomly shifted images (DrQ's random shift, `learner.augment`).
 """
 
 from __future__ import annotations
@@ -184,6 +185,7 @@ def algorithm_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     if args.policy_delay is not None:
         kwargs["policy_delay"] = args.policy_delay
     kwargs["policy_kwargs"] = {"share_features_extractor": args.share_features}
+    kwargs["augment"] = args.augment
     return kwargs
 
 
@@ -194,7 +196,7 @@ def run_offline_bc(seed: int, args: argparse.Namespace) -> RunResult:
     print(f"  [bc_offline seed {seed}] {len(obs)} expert steps; {args.bc_epochs} epochs of MSE "
           f"(batch {args.bc_batch_size}, lr {args.bc_lr}) ...", flush=True)
     model = offline_bc(obs, actions, env.observation_space, epochs=args.bc_epochs, batch_size=args.bc_batch_size,
-                       learning_rate=args.bc_lr, seed=seed, device=args.device)
+                       learning_rate=args.bc_lr, seed=seed, device=args.device, augment=args.augment)
     env.close()
     wall = time.perf_counter() - start
     fn = exported_policy(model)
@@ -278,7 +280,7 @@ def observed(args: argparse.Namespace) -> str:
         return "detector boxes"
     if args.obs == "state":
         return "privileged state (MLP)"
-    return f"images ({args.look} look)"
+    return f"images ({args.look} look{', random-shift augmentation' if args.augment else ''})"
 
 
 def rolling(flags: list[int], window: int = 100) -> np.ndarray:
@@ -325,6 +327,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
                         "frame stack, or (nav) the privileged state vector, an upper bound (256-256 MLP)")
     parser.add_argument("--look", choices=LOOKS, default="building", help="nav: one building's corridor, or "
                         "materials and lighting drawn per episode (a harder benchmark)")
+    parser.add_argument("--augment", action=argparse.BooleanOptionalAction, default=False, help="nav images: every "
+                        "learned method trains on randomly shifted images (DrQ: pad 4 by edge replication, random "
+                        "84x84 crop per sample)")
     parser.add_argument("--steps", type=int, default=2000, help="env steps of training (and of expert data for BC)")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--methods", default=",".join(DEFAULT_METHODS), help=f"comma-separated, of {METHODS}")
@@ -382,13 +387,15 @@ def parse(argv: list[str]) -> argparse.Namespace:
 def _check_observation(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     if args.task != "nav" and (args.obs == "state" or args.look != "building"):
         parser.error("--obs state and --look random: nav only (follow observes a detector's boxes)")
+    if args.augment and (args.task != "nav" or args.obs != "image"):
+        parser.error("--augment shifts images: nav with --obs image only")
 
 
 # Settings that make runs comparable: a resumed file must have been written with the same ones.
 RUN_KEYS = ("task", "embodiment", "steps", "batch_size", "trials", "eval_every", "curve_trials", "bc_epochs",
             "bc_batch_size", "bc_lr", "utd", "tau", "policy_delay", "share_features",
-            "learning_rate", "obs", "look")
-RUN_DEFAULTS = {"obs": "image", "look": "building"}  # of files written before these existed
+            "learning_rate", "obs", "look", "augment")
+RUN_DEFAULTS = {"obs": "image", "look": "building", "augment": False}  # of files written before these existed
 
 
 def plan(args: argparse.Namespace) -> list[tuple[str, int]]:

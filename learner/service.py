@@ -101,7 +101,7 @@ def make_model(cfg: LearnerConfig) -> Any:
         observation_space(cfg.task), action_space(), variant=cfg.variant, learning_rate=cfg.learning_rate,
         buffer_size=cfg.buffer_size, batch_size=settings.batch_size, tau=cfg.tau, gamma=cfg.gamma,
         proxy_value=cfg.proxy_value, bc_weight=cfg.bc_weight, seed=cfg.seed, device=cfg.device,
-        policy_kwargs={"share_features_extractor": settings.share_features})
+        augment=cfg.augment, policy_kwargs={"share_features_extractor": settings.share_features})
 
 
 class LearnerService:
