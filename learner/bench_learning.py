@@ -176,7 +176,7 @@ def run_online(method: str, seed: int, args: argparse.Namespace) -> RunResult:
 
 
 def algorithm_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    """The variant's settings that differ from PVP4Real's defaults (utd, tau, policy delay, shared CNN)."""
+    """The variant's settings that differ from PVP4Real's defaults (utd, tau, policy delay, shared CNN, augment)."""
     kwargs: dict[str, Any] = {"gradient_steps": 1 if args.utd == "continuous" else int(args.utd)}
     if args.tau is not None:
         kwargs["tau"] = args.tau

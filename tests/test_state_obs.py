@@ -146,3 +146,14 @@ def test_bench_learning_on_the_state_trains_and_evaluates_on_it(tmp_path: Path) 
 def test_bench_learning_refuses_a_state_for_follow() -> None:
     with pytest.raises(SystemExit):
         bench_learning.parse(["--task", "follow", "--obs", "state"])
+
+
+def test_look_reaches_the_env_and_the_expert_data() -> None:
+    args = bench_learning.parse(["--task", "nav", "--look", "random", "--device", "cpu"])
+    assert bench_learning.sim_options(args) == {"obs": "image", "look": "random"}
+    env = make_env("nav", **bench_learning.sim_options(args))
+    assert env.unwrapped.sim.look == "random"
+    env.close()
+    assert make_env("nav", obs="state", look="random").unwrapped.sim.look == "random"
+    with pytest.raises(SystemExit):
+        bench_learning.parse(["--task", "follow", "--look", "random"])
