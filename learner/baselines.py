@@ -19,17 +19,22 @@ from stable_baselines3 import TD3
 from stable_baselines3.common.noise import NormalActionNoise
 
 from pvp4real.learner.algorithm import PVP4Real
+from pvp4real.learner.augment import augment as shifted
 from pvp4real.learner.losses import bc_term
 from pvp4real.learner.networks import act, default_policy_kwargs, prepare
 
 ENV_IDS = {"nav": "Pvp4Real/Nav-v0", "follow": "Pvp4Real/Follow-v0"}
 
 
-def make_env(task: str, embodiment: str = "coco", human: bool = True) -> gym.Env:
-    """The fake robot's Gymnasium env of a task (registered by `pvp4real.common.sim`)."""
+def make_env(task: str, embodiment: str = "coco", human: bool = True, obs: str = "image",
+             look: str | None = None) -> gym.Env:
+    """The fake robot's Gymnasium env of a task (registered by `pvp4real.common.sim`); `obs` "state": nav's
+    privileged state instead of the camera (`common.sim.state_obs`); `look`: nav's corridor appearance."""
     import pvp4real.common.sim  # noqa: F401  (registers the envs)
+    from pvp4real.common.sim.envs import StateObservation, check_obs
 
-    return gym.make(ENV_IDS[task], embodiment=embodiment, human=human)
+    env = gym.make(ENV_IDS[task], embodiment=embodiment, human=human, look=look)
+    return StateObservation(env) if check_obs(task, obs) == "state" else env
 
 
 def reward_td3(env: gym.Env, seed: int = 0, batch_size: int = 1024, exploration_std: float = 0.1,
@@ -46,31 +51,36 @@ def reward_td3(env: gym.Env, seed: int = 0, batch_size: int = 1024, exploration_
     return TD3("CnnPolicy" if len(space.shape) == 3 else "MlpPolicy", env, **options)
 
 
-def collect_expert(task: str, embodiment: str, steps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(observations, expert actions) of `steps` steps of the privileged expert driving alone."""
-    env = make_env(task, embodiment, human=False)
+def collect_expert(task: str, embodiment: str, steps: int, seed: int, obs: str = "image",
+                   look: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(observations, expert actions) of `steps` steps of the privileged expert driving alone (`make_env`'s
+    `obs` and `look`)."""
+    env = make_env(task, embodiment, human=False, obs=obs, look=look)
     sim = env.unwrapped.sim
-    obs, _ = env.reset(seed=seed)
+    current, _ = env.reset(seed=seed)
     observations, actions = [], []
     for _ in range(steps):
         action = np.clip(sim.expert_action(), -1.0, 1.0).astype(np.float32)
-        observations.append(obs)
+        observations.append(current)
         actions.append(action)
-        obs, _, terminated, truncated, _ = env.step(action)
+        current, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
-            obs, _ = env.reset()
+            current, _ = env.reset()
     env.close()
     return np.stack(observations), np.stack(actions)
 
 
 def offline_bc(observations: np.ndarray, actions: np.ndarray, observation_space: spaces.Space, epochs: int = 5000,
-               batch_size: int = 1024, learning_rate: float = 1e-4, seed: int = 0, device: str = "auto") -> PVP4Real:
+               batch_size: int = 1024, learning_rate: float = 1e-4, seed: int = 0, device: str = "auto",
+               augment: bool = False) -> PVP4Real:
     """A PVP4Real model (variant `bc`) whose actor was fitted to (obs, action) pairs by MSE, offline.
 
-    Only the actor is trained (the critic plays no part in BC); `export_policy()` works as usual.
+    Only the actor is trained (the critic plays no part in BC); `export_policy()` works as usual. `augment`:
+    every minibatch's images randomly shifted (`learner.augment`), as PVP4Real's `augment` does online.
     """
     model = PVP4Real.from_spaces(observation_space, spaces.Box(-1.0, 1.0, (2,), dtype=np.float32), variant="bc",
-                                 learning_rate=learning_rate, batch_size=batch_size, seed=seed, device=device)
+                                 learning_rate=learning_rate, batch_size=batch_size, seed=seed, device=device,
+                                 augment=augment)
     raw = th.as_tensor(_model_layout(observations, model.observation_space), device=model.device)
     obs = prepare(raw, model.observation_space, model.policy.normalize_images)  # once, not once per minibatch
     target = th.as_tensor(actions, dtype=th.float32, device=model.device)
@@ -79,7 +89,8 @@ def offline_bc(observations: np.ndarray, actions: np.ndarray, observation_space:
     for _ in range(epochs):
         order = th.randperm(len(obs), generator=generator).to(model.device)
         for chunk in order.split(batch_size):
-            loss = bc_term(act(model.actor, obs[chunk]), target[chunk])
+            batch = shifted(obs[chunk], model.observation_space, generator=generator) if augment else obs[chunk]
+            loss = bc_term(act(model.actor, batch), target[chunk])
             model.actor.optimizer.zero_grad()
             loss.backward()
             model.actor.optimizer.step()
