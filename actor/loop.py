@@ -35,7 +35,7 @@ from pvp4real.actor.observation import Frame, ObservationPipeline, normalise_fra
 from pvp4real.actor.pace import Pacer
 from pvp4real.actor.spool import Spool, default_spool_dir
 from pvp4real.actor.steps import StepSender
-from pvp4real.actor.weights import PolicyHolder
+from pvp4real.actor.weights import PolicyHolder, payload_hash, read_weights_file
 from pvp4real.common import topics, transport
 from pvp4real.common.config import ActorConfig
 from pvp4real.common.protocol import DecodeError, Status, Step, Weights, decode, encode
@@ -95,6 +95,8 @@ class Actor:
         self.stats = LoopStats()
         self.bad = BadMessages(log)
         self.policy = PolicyHolder(cfg.task, cfg.seed)
+        if cfg.weights:  # before the guard starts: a file that cannot drive leaves nothing running
+            self.policy.install_saved(read_weights_file(cfg.weights, cfg.task), cfg.frozen)
         self.pipeline = ObservationPipeline(cfg.task)
         self.guard = GuardClient(self._guard_config(guard_connect), on_mode=self._on_mode)
         self.guard_report: dict[str, Any] = {}
@@ -342,7 +344,9 @@ class Actor:
                      takeover_rate=float(np.mean(recent)) if recent else 0.0,
                      tick_hz=self.cfg.rate_hz * self.cfg.speedup,
                      tick_p99_ms=float(np.percentile(ticks, 99)) if ticks else 0.0,
-                     steps=self.stats.steps, episode=self._episode, spooled=len(self.sender.spool))
+                     steps=self.stats.steps, episode=self._episode, spooled=len(self.sender.spool),
+                     policy_source=self.policy.source[-200:], policy_hash=self.policy.policy_hash,
+                     frozen=self.policy.frozen)
         data = encode(msg)
         self.status_pub.put(data)
         if self.recorder is not None:
@@ -367,7 +371,7 @@ class Actor:
                 # every REQUERY_S): garbage or a flood on the key may have overwritten good weights in the one-slot
                 # mailbox, while a query's replies come from the learner's queryable, past any flood
                 again = self._requery and time.monotonic() - last_query >= REQUERY_S
-                if (alive and not learner_was_alive) or again:
+                if ((alive and not learner_was_alive) or again) and not self.policy.frozen:
                     self._requery, last_query = False, time.monotonic()
                     self._query_weights()
                 learner_was_alive = alive
@@ -389,6 +393,9 @@ class Actor:
             log.warning("weights query failed: %s", exc)
 
     def _take_weights(self, data: bytes, live: bool = True) -> None:
+        if self.policy.frozen:  # the saved policy stays: not even decoded
+            self.policy.stats.frozen_out += 1
+            return
         try:
             msg = decode(data, Weights)
         except DecodeError as exc:
@@ -398,6 +405,7 @@ class Actor:
             self.policy.stats.last_reason = ""  # logged (rate-limited) by `bad` already
             return
         if self.policy.offer(msg, live):
+            self.policy.policy_hash = payload_hash(data)
             log.debug("weights v%d in use", msg.version)  # the progress line shows the version
             return
         self._requery = self._requery or live
@@ -430,6 +438,8 @@ class Actor:
             "weights_version": self.policy.version, "weights_accepted": weights.accepted,
             "weights_rejected": weights.rejected, "weights_latency_ms": list(weights.latencies_ms),
             "weights_refused": self.policy.weights_refused, "weights_versions": list(weights.versions),
+            "weights_frozen_out": weights.frozen_out, "policy_source": self.policy.source,
+            "policy_hash": self.policy.policy_hash, "frozen": self.policy.frozen,
             "nan_actions": guard.get("nan_actions", 0), "stops": guard.get("stops", 0),
             "engages": guard.get("engages", 0), "engage_latency_ms": guard.get("engage_latency_ms", []),
             "jitter_ms": list(self.stats.jitter_ms), "tick_ms": list(self.stats.tick_ms),

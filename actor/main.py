@@ -37,8 +37,11 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None, live: bool = Fal
     from pvp4real.actor.guard import GuardLostError
     from pvp4real.actor.loop import Actor
     from pvp4real.actor.pace import PaceError
+    from pvp4real.actor.weights import read_weights_file
     from pvp4real.common.transport import open_session
 
+    if cfg.weights:
+        read_weights_file(cfg.weights, cfg.task)  # a file that cannot drive: one line (UserError), nothing started
     torch.set_num_threads(1)  # one core for inference: the loop must not fight the other processes
     # A Takeover wakes the Zenoh and safety threads while the loop may hold the GIL (rendering, encoding);
     # the default 5 ms switch interval would then be the engage latency's floor.
@@ -63,8 +66,8 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None, live: bool = Fal
         reach.ignore(lambda: actor.guard.zid)
         progress = ActorProgress(session, cfg, actor, log).start() if live else None
         try:
-            log.info("actor %s: driver %s, task %s, policy %s, %.1f Hz x%.0f", cfg.robot, cfg.driver, cfg.task,
-                     cfg.policy, cfg.rate_hz, cfg.speedup)
+            log.info("actor %s: driver %s, task %s, policy %s, %.1f Hz x%.0f; drives with %s", cfg.robot, cfg.driver,
+                     cfg.task, cfg.policy, cfg.rate_hz, cfg.speedup, actor.policy.describe())
             actor.run(stop)
         except GuardLostError as exc:
             print(f"pvp4real actor: {exc}; the robot was stopped", file=sys.stderr)

@@ -12,14 +12,21 @@ duplicate (a query reply racing the live stream), ignored. Every refusal or reje
 that do not fit this actor — a learner of the other `--task` (read from the spec's observation shape) or
 another architecture than the one in use — are a *mismatch* (`spec_mismatch`), said in those words, logged
 once per learner start, and held in `warning()` until weights are accepted.
+
+A saved policy (`--weights`: a run folder, a checkpoint set's folder or a `policy.weights` file) is read
+through the same decoder and checks, and the robot starts with it; `--frozen` then refuses every Weights
+message (counted in `stats.frozen_out`), so the file's policy drives whatever the network offers. `source`,
+`policy_hash` (sha256 of the encoded Weights: for a file, of the file's bytes) and `frozen` go in Status.
 """
 
 from __future__ import annotations
 
 import collections
+import hashlib
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,8 +34,9 @@ import torch
 
 from pvp4real.actor.inbox import history
 from pvp4real.common import policy_net
+from pvp4real.common.config import UserError
 from pvp4real.common.obs import TASKS, observation_shape
-from pvp4real.common.protocol import Weights
+from pvp4real.common.protocol import DecodeError, Weights, decode
 
 
 def initial_spec(task: str) -> dict[str, Any]:
@@ -97,6 +105,66 @@ def verified_module(msg: Weights, task: str, locked: dict[str, Any] | None,
     return module
 
 
+POLICY_FILE = "policy.weights"  # what a run folder and each checkpoint set hold (learner/checkpoint.py)
+
+
+class WeightsFileError(UserError):
+    """--weights names no saved policy, a corrupt one, or one of another task or architecture."""
+
+
+def payload_hash(data: bytes) -> str:
+    """The policy's identity in Status: sha256 of its encoded Weights (a policy.weights file's bytes), 16 hex."""
+    return hashlib.sha256(data).hexdigest()[:16]
+
+
+def weights_path(path: str | Path) -> Path:
+    """The policy.weights file of a run folder or a checkpoint set's folder, or the file named."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / POLICY_FILE
+        if not path.is_file():
+            raise WeightsFileError(f"--weights {path.parent}: the folder holds no {POLICY_FILE} (give a run folder, "
+                                   f"a checkpoint set under checkpoints/, or a {POLICY_FILE} file)")
+        return path
+    if path.suffix == ".zip":
+        raise WeightsFileError(f"--weights {path}: the robot runs {POLICY_FILE}, not the SB3 model (no "
+                               f"stable-baselines3 here): give the run folder or its {POLICY_FILE}")
+    if not path.is_file():
+        raise WeightsFileError(f"--weights {path}: no such file (give a run folder, a checkpoint set or a "
+                               f"{POLICY_FILE} file)")
+    return path
+
+
+@dataclass
+class SavedPolicy:
+    """A policy read from disk and verified like received weights, ready to drive."""
+
+    path: Path
+    msg: Weights
+    module: torch.nn.Module
+    digest: str
+
+
+def read_weights_file(path: str | Path, task: str) -> SavedPolicy:
+    """The saved policy at `path` for a `task` actor; WeightsFileError (one line) if it cannot drive it."""
+    file = weights_path(path)
+    try:
+        data = file.read_bytes()
+        msg = decode(data, Weights)
+    except (OSError, DecodeError) as exc:
+        raise WeightsFileError(f"--weights {file}: not a {POLICY_FILE} file of pvp4real ({exc})") from None
+    shape = list(msg.spec.get("obs_shape", [])) if isinstance(msg.spec, dict) else []
+    theirs = next((t for t in TASKS if list(observation_shape(t)) == shape), None)
+    if theirs is not None and theirs != task:
+        raise WeightsFileError(f"--weights {file}: a policy of task {theirs} ({_input_words(theirs)}), this actor "
+                               f"runs task {task}: add --task {theirs}")
+    try:
+        module = verified_module(msg, task, None)
+    except Exception as exc:  # every refusal of the network path, in the file's words
+        raise WeightsFileError(f"--weights {file}: refused ({str(exc)[:200]})") from None
+    return SavedPolicy(file, msg, module, payload_hash(data))
+
+
 WARNING_HOLD_S = 60.0  # a refusal stays in `warning()` this long after the last one
 
 
@@ -113,6 +181,7 @@ class WeightsStats:
     versions: collections.deque = field(default_factory=history)  # every version swapped in, in order
     mismatch: str = ""  # the last task/architecture mismatch, in `warning()` until weights are accepted
     mismatches: int = 0  # Weights refused for a mismatch (also in `rejected`)
+    frozen_out: int = 0  # Weights payloads ignored because the saved policy in use is frozen
 
 
 class PolicyHolder:
@@ -129,6 +198,24 @@ class PolicyHolder:
         self._spare: torch.nn.Module | None = None
         self.lock = threading.Lock()
         self.stats = WeightsStats()
+        self.source = ""  # what drives: "" (random initial weights), "learner", or the saved policy's file
+        self.policy_hash = ""  # payload_hash of the weights in use ("" for the random initial ones)
+        self.frozen = False  # the saved policy stays whatever the network offers
+
+    def install_saved(self, saved: SavedPolicy, frozen: bool) -> None:
+        """Starts with a saved policy (before the loop runs); `frozen`: no Weights message replaces it."""
+        with self.lock:
+            self._module, self.version, self.locked_hash = saved.module, saved.msg.version, saved.msg.spec_hash
+        self.locked_spec = policy_net.validate_spec(saved.msg.spec)
+        self.source, self.policy_hash, self.frozen = str(saved.path), saved.digest, frozen
+        self.stats.versions.append(saved.msg.version)
+
+    def describe(self) -> str:
+        """Which policy drives, in a person's words (the start-up log and the progress line)."""
+        if not self.source:
+            return "random initial policy (until a learner's weights arrive)"
+        what = "frozen" if self.frozen else "learning"
+        return f"{self.source} ({self.policy_hash}, {what})"
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
         """(a_n = π(obs), the version that computed it); a_n may be NaN if the weights are bad: the arbiter guards."""
@@ -158,6 +245,9 @@ class PolicyHolder:
         """Verifies and swaps in `msg`; False (previous weights kept) with `stats.last_reason` if refused.
 
         `live`: it came on the weights stream just now (its stamp then dates the publication), not from a query."""
+        if self.frozen:
+            self.stats.frozen_out += 1
+            return False
         if msg.version == self.version:
             self.stats.duplicates += 1  # the same version again (a late-joiner query racing the live stream)
             return False
@@ -177,6 +267,7 @@ class PolicyHolder:
             previous = self._module
             self._module, self.version, self.locked_hash = module, msg.version, msg.spec_hash
         self.locked_spec, self.stats.mismatch = policy_net.validate_spec(msg.spec), ""
+        self.source, self.policy_hash = "learner", ""  # the caller, who holds the payload, sets the hash
         # double buffer: the module just retired (no tick uses it once the lock is released) takes the next weights
         self._spare = previous if self.stats.accepted > 0 else None
         self.stats.accepted += 1

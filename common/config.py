@@ -497,6 +497,9 @@ class ActorConfig(NetConfig):
                                           "mark")
     pace_human_s: float = option(2.0, "paced: wait at most this long (wall) for the simulated human's answer to "
                                       "the last SimState, then go on (counted: human_late)")
+    weights: str = option("", "start with this saved policy: a run folder, a checkpoint set's folder or a "
+                              "policy.weights file (empty: random until a learner's weights arrive)")
+    frozen: bool = option(False, "keep the --weights policy whatever weights the network offers (no learner needed)")
     fake: FakeConfig = option(FakeConfig(), "fake robot's base: its own command timeout")
     camera: CameraConfig = option(CameraConfig(), "camera of real-robot drivers")
     ros2: Ros2Config = option(Ros2Config(), "ros2 driver: topics, namespace, type hashes")
@@ -520,6 +523,10 @@ class ActorConfig(NetConfig):
         if self.paced and self.driver != "fake":
             raise ConfigError(f"paced: only the fake robot can wait for the learner, not --driver {self.driver}")
         _at_least(self, pace_lag=1, pace_timeout_s=0.1, pace_human_s=0)
+        if self.frozen and not self.weights:
+            raise ConfigError("frozen: needs the policy to keep: add --weights RUN_FOLDER (or its policy.weights)")
+        if self.frozen and self.paced:
+            raise ConfigError("paced: waits for a learner's weights, which a --frozen actor never takes")
 
 
 def _at_least(cfg: Any, **bounds: float) -> None:

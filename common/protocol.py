@@ -174,6 +174,9 @@ class Status(Message):
     owner: str = ""  # the teleop in control ("" when none)
     warning: str = ""  # what a person must know (insecure link, ignored teleop, refused weights), "" when none
     weights_refused: int = 0  # Weights refused so far (older version, bad spec, bad arrays)
+    policy_source: str = ""  # what drives: "" (random initial), "learner", or the saved policy's file (--weights)
+    policy_hash: str = ""  # sha256 (16 hex) of the encoded Weights in use: a policy.weights file's own bytes
+    frozen: bool = False  # the saved policy stays whatever the network offers (--frozen)
 
 
 @dataclasses.dataclass

@@ -57,6 +57,17 @@ def sent_text(takeover: Takeover | None) -> str:
     return "sending e-stop" if takeover.estop else "sending takeover"
 
 
+def policy_text(status: Any) -> str:
+    """Which policy drives: a saved one frozen (its hash), or the version in use and whether it learns."""
+    if status.frozen:
+        return f"policy frozen {status.policy_hash[:8]}"
+    if status.weights_version < 0:
+        return "no weights yet"
+    if status.policy_source in ("", "learner"):  # a learner's weights: learning is the normal case
+        return f"policy {weights_label(status.weights_version)}"
+    return f"policy {weights_label(status.weights_version)} from {status.policy_hash[:8]} learning"
+
+
 def robot_parts(robot_id: str, robot: Any, presence: str, wide: bool) -> list[Part]:
     """The robot's side: its mode, takeover rate and step count stay; version and rate go first."""
     status = robot.status
@@ -66,7 +77,7 @@ def robot_parts(robot_id: str, robot: Any, presence: str, wide: bool) -> list[Pa
         return [Part(0, f"{robot_id}: no status yet")]
     mode = (ROBOT_MODES_WIDE if wide else ROBOT_MODES).get(status.mode, status.mode)
     why = f" ({status.reason})" if status.reason and status.mode == "stopped" else ""
-    version = f"policy {weights_label(status.weights_version)}" if status.weights_version >= 0 else "no weights yet"
+    version = policy_text(status)
     warned = bool(status.warning)  # a warning the person must read goes before the step count and the link
     parts = [Part(0, f"{robot_id}: {mode}", why), Part(0, f"takeover {100 * status.takeover_rate:.0f}%"),
              Part(3 if warned else 0, f"step {status.steps}"), Part(6, version), Part(8, f"{status.tick_hz:.1f} Hz")]

@@ -93,7 +93,26 @@ CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
     "router: port in use": (["router", "--listen", "tcp/127.0.0.1:{busy}"], ("cannot listen on", "in use")),
     "router: garbage endpoint": (["router", "--listen", "laptop:7447"], ("'laptop:7447' is not a Zenoh endpoint",)),
     "router: missing config": (["router", "--config", "{tmp}/none.json5"], ("no such config file",)),
+    "actor: missing --weights": (["actor", "--weights", "{tmp}/none.weights"], ("--weights", "no such file")),
+    "actor: corrupt --weights": (["actor", "--weights", "{tmp}/bad.weights"], ("--weights", "not a policy.weights")),
+    "actor: --weights of another task": (["actor", "--task", "nav", "--weights", "{tmp}/follow.weights"],
+                                         ("--weights", "task follow", "--task follow")),
+    "actor: --weights of another shape": (["actor", "--weights", "{tmp}/wide.weights"], ("--weights", "refused")),
+    "actor: --weights an SB3 zip": (["actor", "--weights", "{tmp}/policy.zip"], ("--weights", "policy.weights")),
+    "actor: --frozen without --weights": (["actor", "--frozen"], ("--frozen", "--weights")),
 }
+
+
+def _write_weights_files(tmp: Path) -> None:
+    """A corrupt policy file, a valid follow policy, and one whose input has a shape no task gives."""
+    from pvp4real.common import policy_net
+    from pvp4real.common.protocol import Weights, encode
+
+    (tmp / "bad.weights").write_bytes(b"\x93 not msgpack of a policy")
+    for name, spec in (("follow", policy_net.mlp_spec(25)), ("wide", policy_net.mlp_spec(30))):
+        params = {k: v.numpy().copy() for k, v in policy_net.build_policy(spec).state_dict().items()}
+        msg = Weights(policy="default", version=1, spec=spec, spec_hash=policy_net.spec_hash(spec), params=params)
+        (tmp / f"{name}.weights").write_bytes(encode(msg))
 
 
 def _fill(text: str, values: dict[str, object]) -> str:
@@ -115,6 +134,8 @@ def test_user_error_is_one_line_exit_2(case: str, tmp_path: Path, request: pytes
     (tmp_path / "policy.zip").write_bytes(b"PK\x03\x04 this is not a model")
     (tmp_path / "nav-run").mkdir()
     (tmp_path / "nav-run" / "checkpoint.json").write_text(json.dumps({"task": "nav", "transitions": 10}))
+    if any(".weights" in a for a in argv):
+        _write_weights_files(tmp_path)
     assert_one_line_error([_fill(a, values) for a in argv], *(_fill(e, values) for e in expected))
 
 
