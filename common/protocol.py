@@ -207,8 +207,36 @@ class Trained(Message):
     updates: int = 0  # the learner's update count when the mark was made
 
 
+@dataclasses.dataclass
+class Scene(Message):
+    """An evaluation session asks the fake robot to start one trial's world: a sub-task's scenario and seed
+    (session → fake robot). `request` names the trial in the SceneEnd that answers it."""
+
+    MAX_BYTES: ClassVar[int] = 1024
+
+    request: str = ""
+    subtask: str = ""
+    trial: int = 0
+    world_seed: int = 0  # the seed the sub-task's world is made with (that of its first trial)
+    episode_seed: int = 0  # the seed of this trial's episode
+
+
+@dataclasses.dataclass
+class SceneEnd(Message):
+    """How the fake world ended a Scene's episode, by its own rules (fake robot → session)."""
+
+    MAX_BYTES: ClassVar[int] = 1024
+
+    request: str = ""
+    subtask: str = ""
+    outcome: str = ""  # the world's end reason: success, collision, lost, timeout, ...
+    score: float = 0.0  # the sub-task's score of the episode (nav static/dynamic: the share of hazards passed)
+    steps: int = 0  # control periods the episode lasted
+    episode: str = ""  # the actor's episode id
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    c.__name__: c for c in (Step, Takeover, Weights, Status, SimState, Trained)}
+    c.__name__: c for c in (Step, Takeover, Weights, Status, SimState, Trained, Scene, SceneEnd)}
 M = TypeVar("M", bound=Message)
 MODES = ("agent", "human", "stopped")
 

@@ -37,6 +37,16 @@ def sim_state(robot_id: str) -> str:
     return f"{robot(robot_id)}/sim/state"
 
 
+def sim_scene(robot_id: str) -> str:
+    """An evaluation session's Scene requests to a fake robot."""
+    return f"{robot(robot_id)}/sim/scene"
+
+
+def sim_scene_end(robot_id: str) -> str:
+    """The fake robot's SceneEnd answers: how each requested scene's episode ended."""
+    return f"{robot(robot_id)}/sim/scene_end"
+
+
 def robot_alive(robot_id: str, role: str) -> str:
     """Liveliness token of a process serving one robot (role: actor or teleop)."""
     if role not in ROLES and role != ANY:

@@ -2,6 +2,9 @@
 
     pvp4real eval --policy RUN_FOLDER|policy.weights|policy.zip|expert|random|straight [--task nav|follow]
                   [--embodiment coco|go2] [--trials 20] [--json FILE]
+    pvp4real eval --live --robot ID [--task follow] [--device gamepad] [--score person|world] [...]
+
+`--live` is a scored session on a robot running a frozen policy (`teleop/eval_live.py`; `--live --help`).
 
 A run folder of `pvp4real learner` / `pvp4real demo` evaluates its `policy.weights` (the file the actor runs),
 else its `policy.zip` (the SB3 model). The task comes from the run's `checkpoint.json`, or from the policy's
@@ -151,6 +154,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 
 def cli(argv: list[str]) -> int:
+    if "--live" in argv:  # a scored session on a robot: the laptop's teleop side, not the fake robot's table
+        from pvp4real.teleop.eval_live import cli as live
+
+        return live(argv)
     args = parse_args(argv)
     spec = args.policy or args.checkpoint
     try:

@@ -30,6 +30,9 @@ from pvp4real.common.protocol import Step
 
 MAX_OPEN_PER_ROBOT = 64
 MAX_FINISHED_PER_ROBOT = 10_000
+# end reasons that cut an episode rather than end it: the time limit, and a fake robot's switch to a requested
+# evaluation scene; the TD target bootstraps through them
+TRUNCATIONS = ("timeout", "reset")
 MAX_INDEX_JUMP = 3000  # ticks: 10 min stopped at 5 Hz; a longer real jump is still taken once confirmed
 
 
@@ -186,7 +189,7 @@ class Ingest:
         if obs is None or next_obs is None:
             return None
         self.stats.transitions += 1
-        timeout = step.done and step.terminal_reason == "timeout"
+        timeout = step.done and step.terminal_reason in TRUNCATIONS
         return Transition(obs, next_obs, prev.a_n, prev.a_h, prev.intervened, prev.takeover_start,
                           done=step.done and not timeout, timeout=timeout, episode=prev.episode,
                           index=prev.index, reason=step.terminal_reason if step.done else "", robot=step.robot)

@@ -20,6 +20,7 @@ import sys
 import termios
 import time
 import tty
+from collections.abc import Callable
 
 import numpy as np
 
@@ -65,6 +66,7 @@ class TerminalKeyboard(InputDevice):
         self.closed_input = False
         self.partial = ""
         self.saved_tty: list | None = None
+        self.on_press: Callable[[str], None] | None = None  # every key pressed (an evaluation's buttons)
 
     def connect(self) -> None:
         if os.isatty(self.fd):
@@ -101,6 +103,8 @@ class TerminalKeyboard(InputDevice):
 
     def press(self, key: str, now: float) -> None:
         """One key press or auto-repeat."""
+        if self.on_press is not None:
+            self.on_press(key)
         if key in ESTOP_KEYS:
             self.estop.press_estop()
         elif key in CLEAR_KEYS:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Hashable
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,6 +67,7 @@ class PadMapper:
         self.connected = False
         self.why = "no device yet"
         self.last_event = -math.inf
+        self.on_press: Callable[[Hashable], None] | None = None  # every button press (an evaluation's buttons)
 
     def plugged(self, detail: str = "") -> None:
         """The device is (again) there: its controls start from rest until it reports them."""
@@ -85,6 +86,8 @@ class PadMapper:
         was = self.buttons.get(control, False)
         self.buttons[control] = pressed
         if pressed and not was:
+            if self.on_press is not None:
+                self.on_press(control)
             if control == self.bindings.estop:
                 self.estop.press_estop()
             elif control == self.bindings.clear:

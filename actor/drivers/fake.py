@@ -6,6 +6,7 @@ applied between ticks is what the world executes. Like a real base it has a comm
 older than `[fake] command_timeout_s` (0.5 s) is not obeyed, the base stops by itself (a frozen actor
 or guard cannot leave it moving). `commands` is the register's log: the instant (monotonic) each command
 reached it; `applied` logs what each simulation step obeyed.
+An evaluation session may ask for a sub-task's world for the next episode (`actor/drivers/scenes.py`).
 Each tick it publishes `SimState` (privileged state, the policy's a_n and the expert's action) for the
 simulated human. The world steps once per tick whatever the wall clock: `ActorConfig.speedup` only
 shortens the loop's period, which is how the fake robot runs faster than real time.
@@ -23,6 +24,7 @@ import numpy as np
 
 from pvp4real.actor.commanders import CommandSpec
 from pvp4real.actor.driver import DriverUnavailableError, Frame, RobotDriver, VelocityLimits, register_driver
+from pvp4real.actor.drivers.scenes import RESET, Scenes
 from pvp4real.actor.motor import MotorRegister
 from pvp4real.common import topics, transport
 from pvp4real.common.config import ActorConfig
@@ -56,19 +58,23 @@ class FakeDriver(RobotDriver):
         self.register: MotorRegister | None = None
         self.timeouts = 0  # simulation steps the base stopped by its own command timeout
         self.applied: deque[tuple[float, float, float]] = deque(maxlen=COMMAND_LOG)  # (monotonic, lin, ang) obeyed
+        self.train_sim: Any = None  # the training world; `sim` is it, or a requested scene's world
+        self.scenes: Scenes | None = None
+        self._episode = ""  # the actor's id of the episode running (for SceneEnd)
 
     def connect(self) -> None:
         try:
             from pvp4real.common.sim import make_sim
         except ImportError as exc:  # the simulator is part of the package; this only guards a broken install
             raise DriverUnavailableError(f"fake driver: the simulator cannot be imported ({exc})") from None
-        self.sim = make_sim(self.cfg.task, embodiment=self.cfg.embodiment, seed=self.cfg.seed)
+        self.sim = self.train_sim = make_sim(self.cfg.task, embodiment=self.cfg.embodiment, seed=self.cfg.seed)
         self.limits = VelocityLimits(self.sim.profile.v_max, self.sim.profile.w_max)
         self.register = MotorRegister.create()
         log.info("motor register at %s", self.register.path)  # benchmarks and tests watch it live
         if self.session is not None:
             key = topics.sim_state(self.cfg.robot)
             self._publisher = transport.declare_publisher(self.session, key, transport.SIM_STATE)
+            self.scenes = Scenes(self.session, self.cfg.robot, self.cfg.task, self.cfg.embodiment)
 
     def velocity(self, action: np.ndarray) -> tuple[float, float]:
         return self.sim.profile.command(action)
@@ -106,13 +112,23 @@ class FakeDriver(RobotDriver):
         return dict(self.sim.step(action))
 
     def episode_outcome(self) -> str | None:
+        """The world's end reason; `reset` when a requested scene must start (the episode in progress is cut)."""
+        if self.sim.outcome is None and self.scenes is not None and self.scenes.poll():
+            return RESET
         return self.sim.outcome
 
     def start_episode(self) -> None:
-        self.sim.reset()
+        if self.scenes is not None:
+            self.scenes.finish(self.sim, self._episode)
+        if self.scenes is not None and self.scenes.pending is not None:
+            self.sim = self.scenes.start()
+        else:
+            self.sim = self.train_sim
+            self.sim.reset()
         self._fresh = True
 
     def on_policy_action(self, a_n: np.ndarray, episode: str, index: int) -> None:
+        self._episode = episode
         if self._publisher is None:
             return
         self._last_state = encode(self.sim_state(a_n, episode, index))
@@ -148,6 +164,9 @@ class FakeDriver(RobotDriver):
         if self._publisher is not None:
             self._publisher.undeclare()
             self._publisher = None
+        if self.scenes is not None:
+            self.scenes.close()
+            self.scenes = None
         if self.register is not None:
             self.register.close()
             self.register = None

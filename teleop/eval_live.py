@@ -1,0 +1,362 @@
+"""`pvp4real eval --live`: the paper's evaluation on a robot, scored trial by trial (docs/real-robot.md).
+
+The session is the robot's teleop: it holds the pad, sends the Takeovers (the deadman works as in
+`pvp4real teleop`) and reads the robot's Status. For each sub-task and trial: the person sets the scene while
+the session holds the robot stopped (an e-stop; holding the deadman drives it into place), presses *start*,
+the robot runs its frozen policy, and the person presses *success* or *failure*. A takeover or an e-stop
+during a trial ends it as a failure, recorded as such. After the last trial it prints the paper's table.
+
+`--score world` (fake robot only) runs the same session with nobody at the pad: each trial asks the fake
+robot for the sub-task's world with `pvp4real eval`'s seeds (a Scene) and is scored by how that world ended
+the episode (its SceneEnd), so the table compares with `pvp4real eval` of the same policy. A person-scored
+session sends the Scene too: a fake robot then sets the scene itself, a real one has nobody listening.
+
+Every scored trial is in `results.json` at once (`teleop/eval_results.py`); each start of the session
+records what it sent and received, and every trial, to a new `session-<n>.mcap` in the same folder.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import secrets
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Hashable
+from pathlib import Path
+
+import zenoh
+
+from pvp4real.common import topics, transport
+from pvp4real.common.config import EvalLiveConfig, UserError, parse_or_exit
+from pvp4real.common.protocol import DecodeError, Scene, SceneEnd, Status, decode, encode
+from pvp4real.common.recording import Recorder
+from pvp4real.common.sim.evaluate import eval_seed
+from pvp4real.teleop.client import ZenohSink, load_devices, run_client
+from pvp4real.teleop.device import DeviceInput, DeviceUnavailableError, InputDevice, make_device
+from pvp4real.teleop.eval_results import Results, Trial
+
+PAD_WAIT_S = 3.0  # a pad must report its state this soon after it is opened
+SLOW_START_S = 5.0  # after *start*, say why the robot does not drive yet once this has passed
+TRIAL_SCHEMA = {"type": "object", "properties": {"subtask": {"type": "string"}, "trial": {"type": "integer"},
+                                                 "outcome": {"type": "string"}, "reason": {"type": "string"}}}
+
+
+class SessionError(UserError):
+    """The session cannot run: no pad, no robot, a learning policy, a results folder of other settings."""
+
+
+def results_folder(cfg: EvalLiveConfig) -> Path:
+    return Path(cfg.results_dir or f"evals/{cfg.robot}-{cfg.task}")
+
+
+def next_record(folder: Path) -> Path:
+    """A new MCAP file per start: an interrupted session's record stays as it was left."""
+    n = 1 + sum(1 for _ in folder.glob("session-*.mcap"))
+    return folder / f"session-{n:03d}.mcap"
+
+
+class RobotLink:
+    """The robot's newest Status and the fake world's SceneEnd answers, from Zenoh callbacks; Scenes out."""
+
+    def __init__(self, session: zenoh.Session, robot: str, recorder: Recorder) -> None:
+        self.robot, self.recorder = robot, recorder
+        self.status: Status | None = None
+        self.status_at = -1e18  # monotonic receipt time of `status`
+        self.ends: dict[str, SceneEnd] = {}
+        self._subs = [session.declare_subscriber(topics.status(robot), self._on_status),
+                      session.declare_subscriber(topics.sim_scene_end(robot), self._on_end)]
+        self._scene_pub = transport.declare_publisher(session, topics.sim_scene(robot), transport.STATUS)
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        try:
+            status = decode(data, Status)
+        except DecodeError:
+            return
+        self.status, self.status_at = status, time.monotonic()
+        self.recorder.write(str(sample.key_expr), "Status", data)
+
+    def _on_end(self, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        try:
+            end = decode(data, SceneEnd)
+        except DecodeError:
+            return
+        self.ends[end.request] = end
+        self.recorder.write(str(sample.key_expr), "SceneEnd", data)
+
+    def send_scene(self, scene: Scene) -> None:
+        data = encode(scene)
+        self._scene_pub.put(data)
+        self.recorder.write(topics.sim_scene(self.robot), "Scene", data)
+
+    def wait_status(self, timeout: float, stop: threading.Event) -> Status:
+        deadline = time.monotonic() + timeout
+        while self.status is None and time.monotonic() < deadline and not stop.is_set():
+            time.sleep(0.05)
+        if self.status is None:
+            raise SessionError(f"no Status from robot {self.robot} within {timeout:.0f} s: start its actor (pvp4real "
+                               f"actor --robot {self.robot} --weights RUN --frozen) on the same network")
+        return self.status
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self._scene_pub.undeclare()
+
+
+@dataclasses.dataclass
+class Running:
+    """The trial in progress."""
+
+    subtask: str
+    trial: int
+    request: str
+    seed: int
+    started: float = 0.0  # monotonic, when the robot began to drive it
+    steps0: int = 0
+
+
+class Scorer:
+    """The trial protocol, stepped at every poll of the pad: what to send, when a trial starts and ends."""
+
+    def __init__(self, cfg: EvalLiveConfig, results: Results, link: RobotLink, recorder: Recorder,
+                 say: Callable[[str], None], done: threading.Event) -> None:
+        self.cfg, self.results, self.link, self.recorder, self.say = cfg, results, link, recorder, say
+        self.world = cfg.score == "world"
+        self.phase = "arming" if self.world else "setup"
+        self.presses: collections.deque[str] = collections.deque()
+        self.running: Running | None = None
+        self.released_at = time.monotonic()
+        self.prompted: tuple[str, int] | None = None
+        self.slow_said = False
+        self.done = done  # set once every trial is scored (the session's stop)
+        self._session_id = secrets.token_hex(3)
+
+    def press(self, what: str) -> None:
+        self.presses.append(what)
+
+    def step(self, state: DeviceInput, now: float) -> DeviceInput:
+        """Advances the protocol on the pad's state; returns the state to send (held stopped between trials)."""
+        presses = [self.presses.popleft() for _ in range(len(self.presses))]
+        if self.phase == "setup":
+            self._setup(state, presses, now)
+        elif self.phase == "arming":
+            self._arming(state, now)
+        elif self.phase == "running":
+            self._running(state, presses, now)
+        if self.phase in ("setup", "done") and not state.engaged:
+            return dataclasses.replace(state, estop=True)  # the robot waits while the scene is set
+        return state
+
+    # ------------------------------------------------------------------ phases
+    def _setup(self, state: DeviceInput, presses: list[str], now: float) -> None:
+        upcoming = self._upcoming()
+        if upcoming is None:
+            return
+        if self.prompted != upcoming:
+            self.prompted = upcoming
+            self.say(f"{upcoming[0]} trial {upcoming[1] + 1}/{self.cfg.trials}: set the scene, then press start "
+                     f"({self._names()})")
+        held = self.link.status is not None and self.link.status.mode == "stopped"
+        if "start" in presses and not (state.engaged or state.estop or not held):
+            self.phase, self.released_at, self.slow_said = "arming", now, False
+        elif "start" in presses:
+            self.say("start ignored: let go of the deadman, clear the e-stop and wait for the robot to stop")
+
+    def _arming(self, state: DeviceInput, now: float) -> None:
+        upcoming = self._upcoming()
+        if upcoming is None:
+            return
+        status = self.link.status
+        if state.engaged and not self.world:
+            self.phase = "setup"  # the person drives again: the scene is not set yet
+            return
+        if status is not None and status.mode == "agent" and self.link.status_at > self.released_at:
+            self._begin(*upcoming, now, status)
+        elif now - self.released_at > SLOW_START_S and not self.slow_said:
+            self.slow_said = True
+            why = f"{status.mode}: {status.reason}" if status is not None else "no Status"
+            self.say(f"the robot does not drive its policy yet ({why})")
+
+    def _begin(self, subtask: str, trial: int, now: float, status: Status) -> None:
+        seed = eval_seed(self.cfg.task, subtask, trial)
+        request = f"{self._session_id}-{subtask}-{trial}"
+        self.running = Running(subtask, trial, request, seed, now, status.steps)
+        self.link.send_scene(Scene(robot=self.cfg.robot, t=time.monotonic(), seq=len(self.results.trials) + 1,
+                                   request=request, subtask=subtask, trial=trial,
+                                   world_seed=eval_seed(self.cfg.task, subtask, 0), episode_seed=seed))
+        self.phase = "running"
+        if not self.world:
+            self.say(f"{subtask} trial {trial + 1}: running; press success or failure ({self._names()})")
+
+    def _running(self, state: DeviceInput, presses: list[str], now: float) -> None:
+        if state.engaged and not self.world:
+            self._score("failure", "takeover", 0.0, now, takeovers=1)
+        elif state.estop and not self.world:
+            self._score("failure", "e-stop", 0.0, now)
+        elif not self.world and presses:
+            verdicts = [p for p in presses if p in ("success", "failure")]
+            if verdicts:
+                self._score(verdicts[0], verdicts[0], float(verdicts[0] == "success"), now)
+        elif self.world and self.running is not None and self.running.request in self.link.ends:
+            end = self.link.ends[self.running.request]
+            self._score("success" if end.outcome == "success" else "failure", end.outcome, end.score, now,
+                        steps=end.steps)
+
+    def _score(self, outcome: str, reason: str, score: float, now: float, takeovers: int = 0,
+               steps: int | None = None) -> None:
+        run, status = self.running, self.link.status
+        assert run is not None
+        if steps is None:
+            steps = max(0, (status.steps if status is not None else run.steps0) - run.steps0)
+        trial = Trial(run.subtask, run.trial, outcome, reason, score, takeovers, round(now - run.started, 3), steps,
+                      run.seed, self.results.policy.get("hash", ""))
+        self.results.add(trial)
+        self.recorder.write_json("pvp4real/eval/trial", "pvp4real.Trial", TRIAL_SCHEMA, dataclasses.asdict(trial))
+        self.say(f"{run.subtask} trial {run.trial + 1}: {outcome} ({reason}, {trial.duration_s:.1f} s, {steps} steps)")
+        self.running = None
+        self.phase = "arming" if self.world else "setup"
+        if self._upcoming() is None:
+            self.phase = "done"
+            self.done.set()
+
+    def _upcoming(self) -> tuple[str, int] | None:
+        upcoming = self.results.next_trial()
+        if upcoming is None:
+            self.phase = "done"
+            self.done.set()
+        return upcoming
+
+    def _names(self) -> str:
+        c = self.cfg.controls
+        if self.cfg.device == "keyboard":
+            return f"keys {c.key_start} / {c.key_success} / {c.key_failure}"
+        if self.cfg.device == "joystick":
+            return f"buttons {c.joystick_start} / {c.joystick_success} / {c.joystick_failure}"
+        return f"{c.gamepad_start} / {c.gamepad_success} / {c.gamepad_failure}"
+
+
+class ScoringDevice(InputDevice):
+    """The pad as the teleop client sees it, with the protocol in between: the trial buttons go to the Scorer,
+    and between trials the robot is held stopped. With world scoring there is no pad: nobody takes over."""
+
+    name = "eval"
+
+    def __init__(self, pad: InputDevice | None, scorer: Scorer, controls: dict[Hashable, str]) -> None:
+        self.pad, self.scorer, self.controls = pad, scorer, controls
+
+    def hook(self) -> None:
+        target = getattr(self.pad, "mapper", self.pad)
+        if target is not None:
+            target.on_press = self._pressed
+
+    def _pressed(self, control: Hashable) -> None:
+        if control in self.controls:
+            self.scorer.press(self.controls[control])
+
+    def connect(self) -> None:
+        """The pad was opened by `open_pad`."""
+
+    def poll(self, timeout: float) -> DeviceInput:
+        if self.pad is None:
+            time.sleep(max(0.0, timeout))
+            state = DeviceInput(connected=True, detail="world scoring: no pad")
+        else:
+            state = self.pad.poll(timeout)
+        return self.scorer.step(state, time.monotonic())
+
+    def close(self) -> None:
+        if self.pad is not None:
+            self.pad.close()
+
+
+def controls_of(cfg: EvalLiveConfig) -> dict[Hashable, str]:
+    c = cfg.controls
+    names = {"gamepad": (c.gamepad_start, c.gamepad_success, c.gamepad_failure),
+             "joystick": (c.joystick_start, c.joystick_success, c.joystick_failure),
+             "keyboard": (c.key_start, c.key_success, c.key_failure)}.get(cfg.device, ())
+    return dict(zip(names, ("start", "success", "failure"), strict=False))
+
+
+def open_pad(cfg: EvalLiveConfig, stop: threading.Event) -> InputDevice | None:
+    """The person's pad, opened and reporting; SessionError (one line) when there is none."""
+    if cfg.score == "world":
+        return None
+    try:
+        pad = make_device(cfg)
+        pad.connect()
+    except DeviceUnavailableError as exc:
+        raise SessionError(f"no teleop pad for a live session: {exc}") from None
+    deadline = time.monotonic() + PAD_WAIT_S
+    state = pad.poll(0.05)
+    while not state.connected and time.monotonic() < deadline and not stop.is_set():
+        state = pad.poll(0.05)
+    if not state.connected:
+        pad.close()
+        raise SessionError(f"no teleop pad for a live session: {cfg.device}: {state.detail or 'not connected'} "
+                           f"(plug one in, or --device joystick|keyboard)")
+    return pad
+
+
+def run(cfg: EvalLiveConfig, session: zenoh.Session, stop: threading.Event,
+        say: Callable[[str], None] = print) -> Results:
+    """One session until every trial is scored or `stop`; the results so far in any case."""
+    folder = results_folder(cfg)
+    folder.mkdir(parents=True, exist_ok=True)
+    results = Results(cfg, folder)
+    pad = open_pad(cfg, stop)
+    with Recorder(next_record(folder)) as recorder:
+        link = RobotLink(session, cfg.robot, recorder)
+        try:
+            _check_robot(results, link.wait_status(cfg.wait_actor_s, stop), cfg)
+            if results.resumed:
+                say(f"resuming {results.path}: {results.resumed} trials scored")
+            scorer = Scorer(cfg, results, link, recorder, say, stop)
+            device = ScoringDevice(pad, scorer, controls_of(cfg))
+            device.hook()
+            _serve(cfg, session, device, stop, recorder)
+        finally:
+            link.close()
+    results.save()
+    return results
+
+
+def _check_robot(results: Results, status: Status, cfg: EvalLiveConfig) -> None:
+    if not status.frozen:
+        raise SessionError(f"robot {cfg.robot} drives a learning policy: restart its actor with --weights RUN "
+                           "--frozen, so every trial scores one policy")
+    results.check_policy(status.policy_source, status.policy_hash)
+
+
+def _serve(cfg: EvalLiveConfig, session: zenoh.Session, device: ScoringDevice, stop: threading.Event,
+           recorder: Recorder) -> None:
+    """The teleop client with the scoring device, until the last trial is scored or `stop` (Ctrl-C)."""
+    client_cfg = dataclasses.replace(cfg, record="", dry_run=False)
+    run_client(client_cfg, session, device, stop, sink=ZenohSink(session, cfg.robot, recorder))
+
+
+def main(cfg: EvalLiveConfig) -> int:
+    load_devices()
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with transport.open_session(cfg) as session:
+            results = run(cfg, session, stop, say=lambda line: print(line, flush=True))
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+    print(results.table())
+    print(f"wrote {results.path}")
+    if results.next_trial() is not None:
+        print(f"interrupted: {len(results.trials)} trials scored; the same command resumes", file=sys.stderr)
+    return 0
+
+
+def cli(argv: list[str]) -> int:
+    cfg = parse_or_exit(EvalLiveConfig, argv, prog="pvp4real eval")
+    return main(cfg)
+
