@@ -100,6 +100,10 @@ CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
     "actor: --weights of another shape": (["actor", "--weights", "{tmp}/wide.weights"], ("--weights", "refused")),
     "actor: --weights an SB3 zip": (["actor", "--weights", "{tmp}/policy.zip"], ("--weights", "policy.weights")),
     "actor: --frozen without --weights": (["actor", "--frozen"], ("--frozen", "--weights")),
+    "eval --live without a pad": (["eval", "--live", "--robot", "r0", "--device", "joystick", "--joystick.path",
+                                   "{tmp}/js9"], ("no teleop pad", "js9")),
+    "eval --live, a sub-task of another task": (["eval", "--live", "--task", "nav", "--subtasks", "left_curve"],
+                                                ("--subtasks", "'left_curve'", "nav")),
 }
 
 
