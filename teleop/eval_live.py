@@ -40,6 +40,7 @@ from pvp4real.teleop.eval_results import Results, Trial
 
 PAD_WAIT_S = 3.0  # a pad must report its state this soon after it is opened
 SLOW_START_S = 5.0  # after *start*, say why the robot does not drive yet once this has passed
+SCENE_TIMEOUT_S = 30.0  # world scoring: a robot that starts no new episode this long after a Scene is no fake one
 TRIAL_SCHEMA = {"type": "object", "properties": {"subtask": {"type": "string"}, "trial": {"type": "integer"},
                                                  "outcome": {"type": "string"}, "reason": {"type": "string"}}}
 
@@ -118,6 +119,7 @@ class Running:
     seed: int
     started: float = 0.0  # monotonic, when the robot began to drive it
     steps0: int = 0
+    episode0: str = ""  # the robot's episode when the trial began (a fake robot starts a new one for its Scene)
 
 
 class Scorer:
@@ -148,8 +150,9 @@ class Scorer:
             self._arming(state, now)
         elif self.phase == "running":
             self._running(state, presses, now)
-        if self.phase in ("setup", "done") and not state.engaged:
-            return dataclasses.replace(state, estop=True)  # the robot waits while the scene is set
+        between = self.phase in ("setup", "done") and not state.engaged
+        if between or not (self.world or state.connected):  # the scene is being set, or the pad is gone
+            return dataclasses.replace(state, estop=True)
         return state
 
     # ------------------------------------------------------------------ phases
@@ -161,11 +164,23 @@ class Scorer:
             self.prompted = upcoming
             self.say(f"{upcoming[0]} trial {upcoming[1] + 1}/{self.cfg.trials}: set the scene, then press start "
                      f"({self._names()})")
-        held = self.link.status is not None and self.link.status.mode == "stopped"
-        if "start" in presses and not (state.engaged or state.estop or not held):
+        if "start" not in presses:
+            return
+        why = self._not_ready(state)
+        if why:
+            self.say(f"start ignored: {why}")
+        else:
             self.phase, self.released_at, self.slow_said = "arming", now, False
-        elif "start" in presses:
-            self.say("start ignored: let go of the deadman, clear the e-stop and wait for the robot to stop")
+
+    def _not_ready(self, state: DeviceInput) -> str:
+        """Why a trial cannot start now ("" when it can)."""
+        status = self.link.status
+        if state.engaged or state.estop or status is None or status.mode != "stopped":
+            return "let go of the deadman, clear the e-stop and wait for the robot to stop"
+        if not status.frozen or status.policy_hash != self.results.policy.get("hash"):
+            return (f"the robot no longer runs the frozen policy {self.results.policy.get('hash')} (now "
+                    f"{status.policy_hash or 'random'}, {'frozen' if status.frozen else 'learning'})")
+        return ""
 
     def _arming(self, state: DeviceInput, now: float) -> None:
         upcoming = self._upcoming()
@@ -185,7 +200,7 @@ class Scorer:
     def _begin(self, subtask: str, trial: int, now: float, status: Status) -> None:
         seed = eval_seed(self.cfg.task, subtask, trial)
         request = f"{self._session_id}-{subtask}-{trial}"
-        self.running = Running(subtask, trial, request, seed, now, status.steps)
+        self.running = Running(subtask, trial, request, seed, now, status.steps, status.episode)
         self.link.send_scene(Scene(robot=self.cfg.robot, t=time.monotonic(), seq=len(self.results.trials) + 1,
                                    request=request, subtask=subtask, trial=trial,
                                    world_seed=eval_seed(self.cfg.task, subtask, 0), episode_seed=seed))
@@ -194,18 +209,29 @@ class Scorer:
             self.say(f"{subtask} trial {trial + 1}: running; press success or failure ({self._names()})")
 
     def _running(self, state: DeviceInput, presses: list[str], now: float) -> None:
-        if state.engaged and not self.world:
+        if self.world:
+            self._world_end(now)
+        elif not state.connected:
+            self._score("failure", "pad lost", 0.0, now)
+        elif state.engaged:
             self._score("failure", "takeover", 0.0, now, takeovers=1)
-        elif state.estop and not self.world:
+        elif state.estop:
             self._score("failure", "e-stop", 0.0, now)
-        elif not self.world and presses:
+        else:
             verdicts = [p for p in presses if p in ("success", "failure")]
             if verdicts:
                 self._score(verdicts[0], verdicts[0], float(verdicts[0] == "success"), now)
-        elif self.world and self.running is not None and self.running.request in self.link.ends:
-            end = self.link.ends[self.running.request]
+
+    def _world_end(self, now: float) -> None:
+        run, status = self.running, self.link.status
+        assert run is not None
+        end = self.link.ends.get(run.request)
+        if end is not None:
             self._score("success" if end.outcome == "success" else "failure", end.outcome, end.score, now,
                         steps=end.steps)
+        elif now - run.started > SCENE_TIMEOUT_S and status is not None and status.episode == run.episode0:
+            raise SessionError(f"robot {self.cfg.robot} started no scene in {SCENE_TIMEOUT_S:.0f} s: --score world "
+                               "needs a fake robot (--driver fake); a real one is scored by a person")
 
     def _score(self, outcome: str, reason: str, score: float, now: float, takeovers: int = 0,
                steps: int | None = None) -> None:
