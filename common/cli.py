@@ -27,7 +27,8 @@ SUMMARIES = {  # one line each for `pvp4real --help` (a plug-in's falls back to 
     "learner": "train PVP4Real from the robots' steps and publish weights (run folder: runs/<time>-<task>)",
     "teleop": "take over a robot from a gamepad, joystick, keyboard or the simulated human",
     "demo": "learner + fake robot + simulated human on this machine, then the paper's table",
-    "eval": "the paper's sub-task table of a saved policy (run folder, policy.weights or policy.zip)",
+    "eval": "the paper's sub-task table of a saved policy (run folder, policy.weights or policy.zip); --live: "
+            "scored trials on a robot",
     "sim-render": "a PNG of one fake-robot episode: the world, the trajectory and the camera's views",
     "router": "a Zenoh router for a fleet (robots and laptop connect to it)",
     "bench": "run one benchmark: bench NAME [--json FILE] (bench --help lists them)",

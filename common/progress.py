@@ -97,6 +97,8 @@ def actor_line(status: Any, report: Mapping[str, Any], learner_alive: bool | Non
     mode = f"{status.mode} ({status.reason})" if (status.mode == "stopped" or paused) and status.reason else status.mode
     version = f"weights v{status.weights_version}" if status.weights_version >= 0 else "weights: initial (random)"
     age = f", new {weights_age_s:.0f} s ago" if weights_age_s is not None and status.weights_version >= 0 else ""
+    if status.frozen:  # a saved policy kept whatever arrives: its file's hash says which
+        version, age = f"weights frozen {status.policy_hash}", ""
     parts = [f"step {status.steps}{per_s(steps_per_s)}", mode, f"takeover {pct(status.takeover_rate)}",
              version + age, alive_text("learner", learner_alive), alive_text("teleop", teleop_alive)]
     if report.get("spool_pending"):

@@ -140,6 +140,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--json", type=Path, default=None, help="also write the table's figures to this file")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random policy")
     parser.add_argument("--device", default="cpu", help="torch device for a loaded SB3 model")
+    parser.add_argument("--live", action="store_true",
+                        help="instead: scored trials of a robot's frozen policy, with the pad (--live --help)")
     args = parser.parse_args(argv)
     if (args.policy is None) == (args.checkpoint is None):
         parser.error("give exactly one of --policy and --checkpoint")
