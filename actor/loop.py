@@ -345,7 +345,7 @@ class Actor:
                      tick_hz=self.cfg.rate_hz * self.cfg.speedup,
                      tick_p99_ms=float(np.percentile(ticks, 99)) if ticks else 0.0,
                      steps=self.stats.steps, episode=self._episode, spooled=len(self.sender.spool),
-                     policy_source=self.policy.source[-200:], policy_hash=self.policy.policy_hash,
+                     policy_source=_tail(self.policy.source, 200), policy_hash=self.policy.policy_hash,
                      frozen=self.policy.frozen)
         data = encode(msg)
         self.status_pub.put(data)
@@ -463,6 +463,11 @@ class Actor:
             with contextlib.suppress(GuardLostError):
                 self.guard_report = self.guard.report()
         return self.guard_report
+
+
+def _tail(text: str, limit: int) -> str:
+    """The end of `text` in at most `limit` bytes of UTF-8 (a path's last folders say the most)."""
+    return text.encode()[-limit:].decode(errors="ignore")
 
 
 def _realtime(priority: int, what: str) -> None:
