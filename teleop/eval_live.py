@@ -209,18 +209,24 @@ class Scorer:
             self.say(f"{subtask} trial {trial + 1}: running; press success or failure ({self._names()})")
 
     def _running(self, state: DeviceInput, presses: list[str], now: float) -> None:
-        if self.world:
+        if self._taken_over(state):
+            self._score("failure", "takeover", 0.0, now, takeovers=1)
+        elif self.world:
             self._world_end(now)
         elif not state.connected:
             self._score("failure", "pad lost", 0.0, now)
-        elif state.engaged:
-            self._score("failure", "takeover", 0.0, now, takeovers=1)
         elif state.estop:
             self._score("failure", "e-stop", 0.0, now)
         else:
             verdicts = [p for p in presses if p in ("success", "failure")]
             if verdicts:
                 self._score(verdicts[0], verdicts[0], float(verdicts[0] == "success"), now)
+
+    def _taken_over(self, state: DeviceInput) -> bool:
+        """The person holds the deadman, or the robot says a person drives it (another teleop, too)."""
+        run, status = self.running, self.link.status
+        human = status is not None and status.mode == "human" and run is not None and self.link.status_at > run.started
+        return (state.engaged and not self.world) or human
 
     def _world_end(self, now: float) -> None:
         run, status = self.running, self.link.status
