@@ -132,3 +132,16 @@ def test_teleop_and_actor_with_different_ids_say_so(tmp_path: Path) -> None:
     finally:
         codes = interrupt(teleop), interrupt(actor)
     assert codes == (0, 0) and "Traceback" not in teleop_log.read_text() + actor_log.read_text()
+
+
+def test_the_line_says_which_policy_drives_a_frozen_saved_one_or_a_learning_one() -> None:
+    now = 50.0
+    state = DeviceInput()
+    sent = takeover_of(state, TeleopConfig(robot="r0"), 0)
+    frozen = view_with_status(now, mode="agent", frozen=True, policy_hash="7a443a61b521bb00",
+                              policy_source="runs/a/policy.weights")
+    assert "policy frozen 7a443a61" in render(state, sent, frozen, now, 160, "r0")
+    saved = view_with_status(now, mode="agent", policy_hash="7a443a61b521bb00", policy_source="runs/a/policy.weights")
+    assert "from 7a443a61 learning" in render(state, sent, saved, now, 160, "r0")
+    learner = view_with_status(now, mode="agent", policy_source="learner")
+    assert "policy v12" in render(state, sent, learner, now, 160, "r0")
