@@ -174,6 +174,9 @@ class Status(Message):
     owner: str = ""  # the teleop in control ("" when none)
     warning: str = ""  # what a person must know (insecure link, ignored teleop, refused weights), "" when none
     weights_refused: int = 0  # Weights refused so far (older version, bad spec, bad arrays)
+    policy_source: str = ""  # what drives: "" (random initial), "learner", or the saved policy's file (--weights)
+    policy_hash: str = ""  # sha256 (16 hex) of the encoded Weights in use: a policy.weights file's own bytes
+    frozen: bool = False  # the saved policy stays whatever the network offers (--frozen)
 
 
 @dataclasses.dataclass
@@ -206,8 +209,36 @@ class Trained(Message):
     updates: int = 0  # the learner's update count when the mark was made
 
 
+@dataclasses.dataclass
+class Scene(Message):
+    """An evaluation session asks the fake robot to start one trial's world: a sub-task's scenario and seed
+    (session → fake robot). `request` names the trial in the SceneEnd that answers it."""
+
+    MAX_BYTES: ClassVar[int] = 1024
+
+    request: str = ""
+    subtask: str = ""
+    trial: int = 0
+    world_seed: int = 0  # the seed the sub-task's world is made with (that of its first trial)
+    episode_seed: int = 0  # the seed of this trial's episode
+
+
+@dataclasses.dataclass
+class SceneEnd(Message):
+    """How the fake world ended a Scene's episode, by its own rules (fake robot → session)."""
+
+    MAX_BYTES: ClassVar[int] = 1024
+
+    request: str = ""
+    subtask: str = ""
+    outcome: str = ""  # the world's end reason: success, collision, lost, timeout, ...
+    score: float = 0.0  # the sub-task's score of the episode (nav static/dynamic: the share of hazards passed)
+    steps: int = 0  # control periods the episode lasted
+    episode: str = ""  # the actor's episode id
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    c.__name__: c for c in (Step, Takeover, Weights, Status, SimState, Trained)}
+    c.__name__: c for c in (Step, Takeover, Weights, Status, SimState, Trained, Scene, SceneEnd)}
 M = TypeVar("M", bound=Message)
 MODES = ("agent", "human", "stopped")
 

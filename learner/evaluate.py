@@ -2,6 +2,9 @@
 
     pvp4real eval --policy RUN_FOLDER|policy.weights|policy.zip|expert|random|straight [--task nav|follow]
                   [--embodiment coco|go2] [--trials 20] [--json FILE]
+    pvp4real eval --live --robot ID [--task follow] [--device gamepad] [--score person|world] [...]
+
+`--live` is a scored session on a robot running a frozen policy (`teleop/eval_live.py`; `--live --help`).
 
 A run folder of `pvp4real learner` / `pvp4real demo` evaluates its `policy.weights` (the file the actor runs),
 else its `policy.zip` (the SB3 model). The task comes from the run's `checkpoint.json`, or from the policy's
@@ -137,6 +140,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--json", type=Path, default=None, help="also write the table's figures to this file")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random policy")
     parser.add_argument("--device", default="cpu", help="torch device for a loaded SB3 model")
+    parser.add_argument("--live", action="store_true",
+                        help="instead: scored trials of a robot's frozen policy, with the pad (--live --help)")
     args = parser.parse_args(argv)
     if (args.policy is None) == (args.checkpoint is None):
         parser.error("give exactly one of --policy and --checkpoint")
@@ -151,6 +156,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 
 def cli(argv: list[str]) -> int:
+    if "--live" in argv:  # a scored session on a robot: the laptop's teleop side, not the fake robot's table
+        from pvp4real.teleop.eval_live import cli as live
+
+        return live(argv)
     args = parse_args(argv)
     spec = args.policy or args.checkpoint
     try:
