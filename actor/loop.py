@@ -350,8 +350,14 @@ class Actor:
 
     def _warning(self) -> str:
         """What a person must know, most urgent first: the guard's (ignored teleop), refused weights, an open link."""
-        parts = (self.guard.snapshot.get("warning", ""), self.policy.warning(), self._open_link)
+        parts = (self.guard.snapshot.get("warning", ""), self.policy.warning(), self._spool_warning(), self._open_link)
         return "; ".join(p for p in parts if p)
+
+    def _spool_warning(self) -> str:
+        spool = self.sender.spool
+        full = "spool disk full: never-sent Steps dropped" if spool.disk_full else ""
+        damaged = f"spool: {spool.damaged} damaged records quarantined" if spool.damaged else ""
+        return "; ".join(p for p in (full, damaged) if p)
 
     def _on_mode(self, mode: str, reason: str) -> None:
         """The guard changed mode (the guard-reader thread): Status at once, so the teleop shows why."""
@@ -421,6 +427,9 @@ class Actor:
             "spool_delivered": self.sender.spool.delivered, "spool_dropped": self.sender.spool.dropped,
             "spool_pending": len(self.sender.spool), "spool_dropped_human": self.sender.spool.dropped_human,
             "spool_replayed": self.sender.spool.replayed, "durable_watermark": self.sender.watermark,
+            "spool_damaged": self.sender.spool.damaged, "spool_damaged_bytes": self.sender.spool.damaged_bytes,
+            "spool_lost_sent": self.sender.spool.lost_sent, "lost_notices": self.sender.lost_notices,
+            "spool_disk_full": self.sender.spool.disk_full,
             "episodes": [vars(e) for e in self.stats.episodes],
             "bad_messages": bad, "takeovers": takeovers, "guard_pid": self.guard.pid,
             "takeovers_per_teleop": guard.get("takeovers_per_teleop", {}),

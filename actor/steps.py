@@ -12,6 +12,12 @@ are in flight, or a learner (re)appears (the publisher matches, or the learner's
 while it matches), the in-flight Steps are
 sent again from the oldest; the learner drops the ones it already has. On a learner's appearance the
 sender also asks it for its watermark (a query on the durable key).
+
+A Step in flight whose spool record turned out damaged (`Entry.lost`) goes out as a lost notice on
+`topics.lost(robot)` (`Message(robot, t, seq)`) in its place: the learner moves its watermark past that seq
+(recording that it did), so one damaged record costs that Step and nothing after it. Failures of a pass
+(a full disk, a closing session) are logged once, then counted with a summary line every few seconds
+(`common.ratelog`); every Step stays in the spool meanwhile.
 """
 
 from __future__ import annotations
@@ -25,14 +31,15 @@ from typing import Any
 
 import msgpack
 
-from pvp4real.actor.spool import Entry, Spool
-from pvp4real.common import topics
-from pvp4real.common.protocol import DecodeError, Message, decode
+from pvp4real.actor.spool import MAX_INFLIGHT, DamagedRecordError, Entry, Spool
+from pvp4real.common import topics, transport
+from pvp4real.common.protocol import DecodeError, Message, decode, encode
+from pvp4real.common.ratelog import RateLimitedLog
 
 log = logging.getLogger("pvp4real.actor")
 IDLE_WAIT_S = 0.05
 RESEND_AFTER_S = 1.0
-WINDOW = 128  # Steps in flight at most: the learner's per-robot queue holds more (learner.delivery)
+WINDOW = MAX_INFLIGHT  # Steps in flight at most: the learner's per-robot queue holds more (learner.delivery)
 QUERY_TIMEOUT_S = 1.0
 SEND_BATCH = 32  # Steps sent per pass before the sender looks at new Steps and acknowledgements again
 
@@ -59,6 +66,8 @@ class StepSender:
         self.spooled = 0  # Steps that waited in the spool because no learner matched when they were made
         self.resent = 0  # transmissions again of Steps in flight (learner returned or silent)
         self.bad_watermarks = 0
+        self.lost_notices = 0  # lost notices sent (a damaged record's seq, each transmission)
+        self.log = RateLimitedLog(log)
         self.watermark = -1  # the newest watermark heard for this robot (-1: none yet)
         self._queue: queue.SimpleQueue[tuple[bytes, bool] | None] = queue.SimpleQueue()
         self._wake = threading.Event()
@@ -68,6 +77,8 @@ class StepSender:
         self._last_progress = time.monotonic()
         self._closing = False
         self._sub = session.declare_subscriber(self.durable_key, self._on_watermark) if session is not None else None
+        self._lost_pub = transport.declare_publisher(session, topics.lost(robot), transport.STEP) \
+            if session is not None else None
         self._thread = threading.Thread(target=self._run, name="step-sender", daemon=True)
         self._thread.start()
 
@@ -93,8 +104,8 @@ class StepSender:
             try:
                 if not self._pass():
                     return
-            except Exception:  # a full disk, a closing session: log, keep every Step, try again
-                log.exception("step sender: pass failed; Steps stay in the spool")
+            except Exception as exc:  # a full disk, a closing session: log, keep every Step, try again
+                self.log.exception(exc, "step sender: pass failed; Steps stay in the spool")
                 time.sleep(IDLE_WAIT_S)
 
     def _pass(self) -> bool:
@@ -120,7 +131,8 @@ class StepSender:
                 return True
             if item is None:
                 return False
-            self.spool.append(*item)
+            if not self.spool.append(*item):
+                continue  # no room on a full disk: dropped and counted by the spool
             if self.on_stored is not None:  # after the spool: a Step in the actor's record is never lost
                 self.on_stored(item[0])
             if not self._was_matching:
@@ -141,7 +153,8 @@ class StepSender:
                 raise DecodeError(f"robot: a watermark for {msg.robot!r} on {self.durable_key}")
         except DecodeError as exc:
             self.bad_watermarks += 1
-            log.warning("dropped a malformed durable watermark (%d so far): %s", self.bad_watermarks, exc)
+            self.log.warning("bad-watermark", "dropped a malformed durable watermark (%d so far): %s",
+                             self.bad_watermarks, exc)
             return
         if msg.seq != self.watermark:
             self._last_progress = time.monotonic()
@@ -174,8 +187,19 @@ class StepSender:
             entry = self._next_entry()
             if entry is None:
                 return
-            self.publisher.put(with_seq(self.spool.read(entry), entry.seq))
+            self._send(entry)
             self._cursor += 1
+
+    def _send(self, entry: Entry) -> None:
+        if not entry.lost:
+            try:
+                self.publisher.put(with_seq(self.spool.read(entry), entry.seq))
+                return
+            except DamagedRecordError:  # quarantined by the spool: its seq is now a lost entry
+                entry = self.spool.inflight[self._cursor]
+        if self._lost_pub is not None:
+            self._lost_pub.put(encode(Message(robot=self.robot, t=time.monotonic(), seq=entry.seq)))
+            self.lost_notices += 1
 
     def _next_entry(self) -> Entry | None:
         if self._cursor < len(self.spool.inflight):
@@ -200,6 +224,8 @@ class StepSender:
         self._queue.put(None)
         self._wake.set()
         self._thread.join(flush_timeout_s)
-        if self._sub is not None:
-            self._sub.undeclare()
+        for entity in (self._sub, self._lost_pub):
+            if entity is not None:
+                entity.undeclare()
+        self.log.flush()
         self.spool.close()

@@ -25,6 +25,11 @@ def step(robot_id: str) -> str:
     return f"{robot(robot_id)}/step"
 
 
+def lost(robot_id: str) -> str:
+    """The actor's lost notices: `Message(robot, t, seq)` for a sent Step whose spool record was damaged."""
+    return f"{robot(robot_id)}/lost"
+
+
 def takeover(robot_id: str) -> str:
     return f"{robot(robot_id)}/takeover"
 

@@ -52,6 +52,7 @@ import zenoh
 from pvp4real.common import topics, transport
 from pvp4real.common.config import LearnerConfig, parse_or_exit, resolve_device, to_toml
 from pvp4real.common.protocol import WEIGHTS_COUNTER_BITS, DecodeError, Message, Step, Trained, Weights, decode, encode
+from pvp4real.common.ratelog import RateLimitedLog
 from pvp4real.common.recording import Recorder, read_records, record_step_for_foxglove
 from pvp4real.learner import checkpoint
 from pvp4real.learner.delivery import RobotInbox, Watermarks
@@ -119,6 +120,8 @@ class LearnerService:
         self.bad = 0
         self.task_mismatch: dict[str, int] = {}  # robot -> Steps dropped for carrying the other task's content
         self.errors = 0  # unexpected exceptions caught in a loop (logged with their traceback)
+        self.rlog = RateLimitedLog(log)
+        self.lost_at_actor: dict[str, int] = {}  # robot -> seqs its actor lost to a damaged spool record
         self.queries_dropped = 0
         self.updates = 0
         self.fed = 0  # transitions in the buffers
@@ -208,6 +211,7 @@ class LearnerService:
     def _declare(self) -> None:
         cfg, s = self.cfg, self.session
         self.step_sub = s.declare_subscriber(topics.step(topics.ANY), self._on_step)
+        self.lost_sub = s.declare_subscriber(topics.lost(topics.ANY), self._on_step)  # same inbox: same order
         self.weights_pub = transport.declare_publisher(s, topics.weights(cfg.policy), transport.WEIGHTS)
         self.queryable = s.declare_queryable(topics.weights(cfg.policy), lambda q: self._on_query("weights", q))
         self.durable_queryable = s.declare_queryable(topics.durable(cfg.policy, topics.ANY),
@@ -244,6 +248,7 @@ class LearnerService:
     def _finish(self, threads: list[threading.Thread]) -> None:
         """No more Steps; ingest what is queued, make the updates they are owed, publish and checkpoint."""
         self.step_sub.undeclare()
+        self.lost_sub.undeclare()
         self.inbox.close()
         threads[0].join()
         with self.work:
@@ -272,9 +277,9 @@ class LearnerService:
         """Runs one unit of a loop's work; an unexpected exception is logged with its traceback and counted."""
         try:
             fn(*args)
-        except Exception:
+        except Exception as exc:
             self.errors += 1
-            log.exception("%s failed (%d errors so far); going on", what, self.errors)
+            self.rlog.exception(exc, "%s failed (%d errors so far); going on", what, self.errors)
 
     # ------------------------------------------------------------------ drain thread
     def _drain_loop(self) -> None:
@@ -320,6 +325,9 @@ class LearnerService:
         return step
 
     def _take(self, robot: str, key: str, data: bytes, arrived: float) -> None:
+        if key.endswith("/lost"):
+            self._take_lost(robot, key, data)
+            return
         step = self._decoded(robot, key, data)
         if step is None:
             return
@@ -348,6 +356,31 @@ class LearnerService:
         transition = self.ingest.add(step)
         self._note_step(step, transition is not None)
         self._note_taken(robot, step.seq, transition)
+
+    def _take_lost(self, robot: str, key: str, data: bytes) -> None:
+        """The actor lost the Step numbered `seq` (its spool record was damaged): the watermark moves past it,
+        durably (a `Durable` record), so the Steps after it are taken. Only as the next seq, like a Step."""
+        try:
+            msg = decode(data, Message)
+            if msg.robot != robot:
+                raise DecodeError(f"robot: {msg.robot!r} published on {key}")
+        except DecodeError as exc:
+            self._bad_message(key, exc)
+            return
+        mark = self.marks.get(robot)
+        if mark is not None and msg.seq != mark + 1:
+            if msg.seq > mark + 1:
+                self.marks.ahead[robot] = self.marks.ahead.get(robot, 0) + 1
+            return
+        self.recorder.write(topics.durable(self.cfg.policy, robot), "Durable",
+                            encode(Message(robot=robot, t=time.monotonic(), seq=msg.seq)))
+        self.marks.advance(robot, msg.seq)
+        self.lost_at_actor[robot] = self.lost_at_actor.get(robot, 0) + 1
+        self.rlog.warning(("lost", robot), "robot %s lost the Step numbered %d to a damaged spool record "
+                          "(%d so far, counted in lost_at_actor); delivery goes on", robot, msg.seq,
+                          self.lost_at_actor[robot])
+        self._marks_due()
+        self._note_taken(robot, msg.seq, None)
 
     def _note_taken(self, robot: str, seq: int, transition: Transition | None) -> None:
         """A Step of `robot` was taken (`seq` its watermark now): its transition (if any) goes to training,
@@ -387,8 +420,7 @@ class LearnerService:
 
     def _bad_message(self, key: str, exc: Exception) -> None:
         self.bad += 1
-        if self.bad <= 10 or self.bad % 100 == 0:
-            log.warning("dropped a malformed Step on %s (%d so far): %s", key, self.bad, exc)
+        self.rlog.warning(("malformed", key), "dropped a malformed Step on %s (%d so far): %s", key, self.bad, exc)
 
     # ------------------------------------------------------------------ training thread
     def _owed(self) -> int:
@@ -600,6 +632,7 @@ class LearnerService:
                 "queued": self.inbox.qsize(), "ready": len(self.ready), "queue_dropped": dict(self.inbox.dropped),
                 "watermarks": self.marks.snapshot(), "ahead": dict(self.marks.ahead),
                 "seq_resets": dict(self.marks.resets), "queries_dropped": self.queries_dropped,
+                "lost_at_actor": dict(self.lost_at_actor),
                 "takeover_rate_recent": float(np.mean(recent)) if recent else 0.0,
                 "takeover_history": _windowed(self.takeovers, 100), "resumed_from": self.resumed_from,
                 "recorded": self.recorder.count, "labels": self.labels.report(),
