@@ -719,6 +719,8 @@ class TeleopConfig(NetConfig):
     device: Literal["gamepad", "joystick", "keyboard", "simulated"] = option(
         "keyboard", "input device (simulated: the paper's simulated human, for the fake robot)")
     rate_hz: float = option(20.0, "Takeover messages per second (>= 20 while running)")
+    takeover_deadline_s: float = option(0.3, "a device reading older than this is never sent engaged (the "
+                                        "actor's --takeover-deadline-s)")
     dry_run: bool = option(False, "print what would be sent instead of publishing it")
     sigma_steer: float = option(0.14, "simulated human: expert's std on steering (normalised)")
     sigma_throttle: float = option(0.46, "simulated human: expert's std on throttle (normalised)")
@@ -732,6 +734,8 @@ class TeleopConfig(NetConfig):
         super().validate()
         if self.rate_hz < 20:
             raise ConfigError(f"rate_hz: the actor's deadline needs >= 20 Hz, got {self.rate_hz}")
+        if self.takeover_deadline_s <= 0:
+            raise ConfigError(f"takeover_deadline_s: must be > 0, got {self.takeover_deadline_s}")
         if self.teleop_id and (len(self.teleop_id) > 64 or any(c in self.teleop_id for c in "/*$?#@ ")):
             raise ConfigError(f"teleop_id: at most 64 characters, without '/', '*', '$', '?', '#', '@' or spaces, "
                               f"got {self.teleop_id!r}")

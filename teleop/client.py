@@ -6,11 +6,18 @@ freshness deadline holds while the person keeps the deadman down. A device that 
 reports `connected=False`, which is always sent as `engaged=False`: never a stale engage. On exit one
 last released Takeover goes out before the liveliness token is withdrawn.
 
+`Takeover.t` is when the device state was read (`DeviceInput.read_at`), not when the message is composed
+or sent: a teleop paused between reading and sending (a scheduler stall, SIGSTOP, a slow read) sends the
+old reading with its old time, and the guard's sender clock finds it as old as it is. Just before the put,
+a reading older than `cfg.takeover_deadline_s` is sent released instead (its old time kept: the guard
+counts it stale and the robot stops), counted in `ClientStats.stale_readings`.
+
 In-process use (tests, the demo): `run_client(cfg, session, device, stop_event)`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import math
 import os
@@ -134,6 +141,7 @@ class ClientStats:
 
     sent: int = 0
     changes: int = 0
+    stale_readings: int = 0  # engaged readings older than the deadline when sent, sent released
     last: Takeover | None = None
 
 
@@ -148,7 +156,7 @@ def takeover_of(state: DeviceInput, cfg: TeleopConfig, seq: int, teleop: str = "
     engaged = bool(state.engaged and state.connected and not state.estop)
     action = np.nan_to_num(np.asarray(state.action, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
     a_h = np.clip(action, -1.0, 1.0).astype(np.float32) if engaged else np.zeros(2, np.float32)
-    return Takeover(robot=cfg.robot, t=time.monotonic(), seq=seq, engaged=engaged, a_h=a_h,
+    return Takeover(robot=cfg.robot, t=state.read_at, seq=seq, engaged=engaged, a_h=a_h,
                     device=cfg.device, estop=bool(state.estop), teleop=teleop or cfg.teleop_id,
                     sim_seq=int(state.sim_seq))
 
@@ -195,6 +203,9 @@ class Client:
             self.display.update(self.state, self.stats.last, self.robot, now)
 
     def publish(self, msg: Takeover, changed: bool) -> None:
+        if msg.engaged and time.monotonic() - msg.t > self.cfg.takeover_deadline_s:
+            msg = dataclasses.replace(msg, engaged=False, a_h=np.zeros(2, np.float32))
+            self.stats.stale_readings += 1
         self.sink.send(msg, changed)
         self.stats.sent += 1
         self.stats.changes += int(changed)

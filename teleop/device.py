@@ -7,6 +7,7 @@ published at once, not at the next resend) or when `timeout` passes.
 
 from __future__ import annotations
 
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,6 +32,7 @@ class DeviceInput:
     connected: bool = True
     detail: str = ""  # for the display: raw stick values, why disconnected, ...
     sim_seq: int = -1  # the SimState seq this state answers (the simulated human); -1 from a person's device
+    read_at: float = field(default_factory=time.monotonic)  # when the device was read (this process's monotonic clock)
 
 
 class InputDevice(ABC):
@@ -46,7 +48,8 @@ class InputDevice(ABC):
     def poll(self, timeout: float) -> DeviceInput:
         """Waits up to `timeout` s for an input event, then returns the current state.
 
-        A device that is unplugged or silent reports `connected=False` and `engaged=False`."""
+        `read_at` is when the device was last read (its events drained, its state confirmed): the Takeover's
+        `t`. A device that is unplugged or silent reports `connected=False` and `engaged=False`."""
 
     def close(self) -> None:  # noqa: B027 - most devices hold nothing to release
         """Releases the device."""

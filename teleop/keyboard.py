@@ -116,9 +116,10 @@ class TerminalKeyboard(InputDevice):
         lin, ang = DRIVE_KEYS.get(self.key, (0, 0))
         action = np.array([lin * self.cfg.linear, ang * self.cfg.angular], np.float32)
         if self.closed_input:
-            return DeviceInput(False, action, self.estop.latched, connected=False, detail="keyboard input closed")
+            return DeviceInput(False, action, self.estop.latched, connected=False, detail="keyboard input closed",
+                               read_at=now)
         detail = "e-stop latched: c clears" if self.estop.latched else f"key {self.key!r}"
-        return DeviceInput(bool(self.key), action, self.estop.latched, connected=True, detail=detail)
+        return DeviceInput(bool(self.key), action, self.estop.latched, connected=True, detail=detail, read_at=now)
 
     def close(self) -> None:
         if self.saved_tty is not None:

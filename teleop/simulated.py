@@ -11,6 +11,7 @@ one) only refreshes the "heard" time: no second decision, the answer stays the o
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -67,9 +68,11 @@ class SimulatedHumanDevice(InputDevice):
                 self._event.clear()
             if data is not None:
                 self._decide(data)
-        if time.monotonic() - self._last_at > SILENT_S:
+        now = time.monotonic()
+        if now - self._last_at > SILENT_S:
             self._state = DeviceInput(connected=False, detail="no SimState", sim_seq=self._decided_seq or 0)
-        return self._state
+        # read now: the decision holds while SimStates keep coming, and silence was checked just above
+        return dataclasses.replace(self._state, read_at=now)
 
     def _decide(self, data: bytes) -> None:
         try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import queue
 import threading
 import time
@@ -42,7 +43,7 @@ class ScriptedDevice(InputDevice):
     def poll(self, timeout: float) -> DeviceInput:
         with contextlib.suppress(queue.Empty):
             self.state = self.inbox.get(timeout=timeout)
-        return self.state
+        return dataclasses.replace(self.state, read_at=time.monotonic())  # the person holds it: read now
 
     def close(self) -> None:
         self.closed.set()

@@ -236,3 +236,28 @@ def test_a_device_that_cannot_start_leaves_no_token_and_the_command_says_why(ses
                           "--joystick.path", cfg.joystick.path, "--dry-run"], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 2 and "cannot open" in out.stderr
+
+
+class _OldReadings(ScriptedDevice):
+    """A device whose readings are already 1 s old when the client gets them (a read stuck that long)."""
+
+    def poll(self, timeout: float):
+        import dataclasses
+
+        state = super().poll(timeout)
+        return dataclasses.replace(state, read_at=state.read_at - 1.0)
+
+
+def test_takeover_t_is_the_reading_time_and_an_old_reading_is_never_sent_engaged(sessions, hub) -> None:
+    listener = sessions(listen=[hub])
+    inbox = TakeoverInbox(listener)
+    device = _OldReadings()
+    client = ClientThread(teleop_cfg(), sessions(connect=[hub]), device)
+    assert device.connected.wait(WAIT_S)
+    device.push(engaged=True, action=(0.5, 0.5))
+    arrived, msg = inbox.messages.get(timeout=WAIT_S)
+    for _ in range(10):
+        arrived, msg = inbox.messages.get(timeout=WAIT_S)
+        assert not msg.engaged and arrived - msg.t >= 1.0  # released, stamped with the old reading's time
+    stats = client.stop()
+    assert stats.stale_readings >= 10

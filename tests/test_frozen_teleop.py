@@ -1,0 +1,101 @@
+"""A teleop frozen between reading its device and sending (SIGSTOP, as a scheduler stall or a slow read does)
+never drives the robot with the old reading, with real processes: `pvp4real actor` (fake robot, its guard),
+the real teleop client in its own process (`tests.frozen_teleop`), and the motor register watched live.
+
+Each trial engages, then freezes the teleop right after a reading with an action it never sends fresh, for
+longer than the deadline, and resumes it. Half the trials freeze before the client composes the Takeover
+(the client itself then sends it released), half inside the sink after the client's check (it goes out
+engaged, stamped with its reading time, and the guard finds it stale). The register must never hold that
+action."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from pvp4real.actor.bench_safety import Rig, spawn, wait_for
+from tests.teleop_helpers import TakeoverInbox
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
+TRIALS = int(os.environ.get("FROZEN_TRIALS", "100"))  # the acceptance asks for 100
+V_MAX, W_MAX = 1.5, 1.2  # the coco profile
+FROZEN_S = 0.45  # past the 0.3 s deadline, within the 1 s liveliness lease
+
+
+def _stopped(pid: int) -> bool:
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "T"
+
+
+def _frozen_reads(log: Path) -> list[float]:
+    return [float(line.split()[1]) for line in log.read_text().splitlines() if line.startswith("frozen ")]
+
+
+def _drove(rig: Rig, a_h: tuple[float, float], since: float) -> bool:
+    return any(t >= since and abs(lin - a_h[0] * V_MAX) < 1e-4 and abs(ang - a_h[1] * W_MAX) < 1e-4
+               for t, lin, ang in rig.register.log(3000))
+
+
+def test_no_engaged_takeover_from_a_stale_reading_reaches_the_robot(tmp_path: Path, sessions) -> None:
+    rig = Rig(tmp_path)
+    rig.person.kill()  # the rig's scripted person: this test's teleop is the real client
+    rig.person.wait(10)
+    log = tmp_path / "frozen.out"
+    teleop = spawn(["-m", "tests.frozen_teleop", rig.hub, "frozen-0"], log, stdin=subprocess.PIPE)
+    inbox = TakeoverInbox(sessions(connect=[rig.hub]), robot="robot0")
+    stale_engaged, out_engaged = 0, 0
+    try:
+        wait_for(lambda: "ready" in log.read_text(), 60, "the teleop")
+        for k in range(TRIALS):
+            drove, engaged = _trial(rig, teleop, inbox, log, k)
+            stale_engaged += drove
+            out_engaged += engaged
+    finally:
+        inbox.close()
+        _say(teleop, None)
+        stats = rig.close()
+    print(f"{TRIALS} frozen-teleop trials: {stale_engaged} stale engaged reached the robot; {out_engaged} went out "
+          f"engaged (frozen after the client's check), guard stale {stats['takeovers'].get('stale', 0)}")
+    assert stale_engaged == 0
+    assert out_engaged == TRIALS // 2  # the sink freezes: sent engaged with the old reading time, refused
+    assert stats["takeovers"].get("stale", 0) >= TRIALS // 2
+
+
+def _trial(rig: Rig, teleop: subprocess.Popen, inbox: TakeoverInbox, log: Path, k: int) -> tuple[bool, bool]:
+    """One trial: (the robot drove the frozen reading's action, the frozen reading went out engaged)."""
+    a_h = (round(0.3 + 0.004 * k, 3), -0.5)  # this trial's frozen action: never read fresh after
+    start = time.monotonic()
+    _say(teleop, "engage 0.6 0.2")
+    wait_for(lambda: rig.moving_as(0.6 * V_MAX, start), 60, "the robot to follow the teleop")
+    _say(teleop, f"{'freeze-read' if k % 2 == 0 else 'freeze-send'} {a_h[0]} {a_h[1]}")
+    wait_for(lambda: _stopped(teleop.pid), 30, "the teleop to freeze")
+    read_at = wait_for(lambda: len(_frozen_reads(log)) > k and _frozen_reads(log)[k], 10, "the reading time")
+    time.sleep(max(0.0, read_at + FROZEN_S - time.monotonic()))
+    resumed = time.monotonic()
+    os.kill(teleop.pid, signal.SIGCONT)
+    msg = inbox.wait_for(lambda m: abs(m.t - read_at) < 1e-6 or _is(m, a_h), 30)  # the frozen reading went out
+    wait_for(lambda: rig.register.read()[0] > resumed + 0.15, 30, "the guard's next commands")
+    drove = _drove(rig, a_h, start)
+    _say(teleop, "release")
+    return drove, bool(msg.engaged)
+
+
+def _is(msg: object, a_h: tuple[float, float]) -> bool:
+    return bool(msg.engaged) and abs(msg.a_h[0] - a_h[0]) < 1e-6 and abs(msg.a_h[1] - a_h[1]) < 1e-6
+
+
+def _say(proc: subprocess.Popen, line: str | None) -> None:
+    if line is None:
+        proc.send_signal(signal.SIGCONT)
+        proc.terminate()
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        return
+    proc.stdin.write((line + "\n").encode())
+    proc.stdin.flush()
