@@ -626,8 +626,8 @@ class LearnerConfig(NetConfig):
         if self.resume and meta.is_file():
             try:
                 task = json.loads(meta.read_text()).get("task")
-            except (OSError, ValueError) as exc:
-                raise ConfigError(f"resume: cannot read {meta}: {exc}") from None
+            except (OSError, ValueError):  # a damaged set: the learner quarantines it and resumes from the previous
+                task = None
             if task not in (None, self.task):
                 raise ConfigError(f"resume: {self.run_dir} is a run of task {task!r}, not {self.task!r}: add --task "
                                   f"{task}, or give a new --run-dir")

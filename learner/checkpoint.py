@@ -12,21 +12,42 @@ is complete. The two newest sets are kept; older ones and stray `.tmp` folders g
 In the run folder, `policy.zip`, `policy.weights` and `checkpoint.json` are symlinks through `current`
 (made once), so `pvp4real eval --policy <run>/policy.zip` and the other readers always see the current set.
 A run folder of the older flat layout (real files there, no `current`) still loads.
+
+Damage: `checkpoint.json` holds the SHA-256 of the set's other two files and a checksum of itself
+(`sha256` of its other fields). A set that fails a check (a file missing, garbled or cut) is not loaded:
+`find_set` takes the newest set that passes, newest first from the one `current` names. On `--resume`
+(`load_meta(run, quarantined=[])`) a damaged set is moved to `quarantine/` in the run folder (never
+deleted), logged once with what it costs (the updates made since the previous set; transitions are
+rebuilt from the records anyway), counted, and `current` is pointed at the set used. Sets written before
+checksums existed load unchecked.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import os
 import shutil
+import time
 from pathlib import Path
 from typing import Any
 
 from pvp4real.common.files import fsync_path, write_atomic, write_bytes_atomic, write_json_atomic
 from pvp4real.common.protocol import Weights, decode, encode
 
-__all__ = ["current_set", "load_meta", "load_policy_weights", "save", "write_atomic", "write_bytes_atomic",
-           "write_json_atomic"]
+__all__ = [
+    "DamagedSetError",
+    "current_set",
+    "find_set",
+    "load_meta",
+    "load_policy_weights",
+    "save",
+    "verify",
+    "write_atomic",
+    "write_bytes_atomic",
+    "write_json_atomic",
+]
 
 MODEL = "policy.zip"
 META = "checkpoint.json"
@@ -34,6 +55,12 @@ POLICY = "policy.weights"
 SETS = "checkpoints"
 CURRENT = "current"
 KEEP = 2
+QUARANTINE = "quarantine"
+log = logging.getLogger("pvp4real.learner")
+
+
+class DamagedSetError(ValueError):
+    """A checkpoint set fails its checksums (the message says which file)."""
 
 
 def _write_file(path: Path, write: Any) -> None:
@@ -61,7 +88,8 @@ def save(run_dir: Path, model: Any, weights: Weights, meta: dict[str, Any]) -> P
     tmp.mkdir()
     _write_file(tmp / MODEL, model.save)
     _write_file(tmp / POLICY, lambda f: f.write(encode(weights)))
-    _write_file(tmp / META, lambda f: f.write(json.dumps({**meta, "set": number}, indent=1).encode()))
+    body = {**meta, "set": number, "files": {name: _sha256(tmp / name) for name in (MODEL, POLICY)}}
+    _write_file(tmp / META, lambda f: f.write(json.dumps({**body, "sha256": _digest(body)}, indent=1).encode()))
     fsync_path(tmp)
     os.replace(tmp, final)
     fsync_path(sets)
@@ -91,23 +119,102 @@ def _prune(sets: Path, keep_from: int) -> None:
             shutil.rmtree(p, ignore_errors=True)
 
 
-def current_set(run_dir: Path) -> Path | None:
-    """The folder of the complete set `current` names (or the run folder itself in the flat layout)."""
-    pointer = run_dir / CURRENT
-    folder = pointer.resolve() if pointer.is_symlink() else run_dir
-    if (folder / META).is_file() and (folder / MODEL).is_file() and (folder / POLICY).is_file():
-        return folder
-    if folder == run_dir and (run_dir / META).is_file() and (run_dir / MODEL).is_file():
-        return run_dir  # flat layout without policy.weights
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _digest(body: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+def verify(folder: Path) -> dict[str, Any]:
+    """The set's `checkpoint.json`, once every checksum passes; DamagedSetError naming what fails."""
+    try:
+        meta = json.loads((folder / META).read_text())
+    except (OSError, ValueError) as exc:
+        raise DamagedSetError(f"{META}: {exc}") from None
+    if not isinstance(meta, dict):
+        raise DamagedSetError(f"{META}: not an object")
+    if "sha256" not in meta:  # written before checksums: the files must at least be there
+        needed = (MODEL, POLICY) if folder.parent.name == SETS else (MODEL,)  # the flat layout may lack weights
+        missing = [n for n in needed if not (folder / n).is_file()]
+        if missing:
+            raise DamagedSetError(f"{', '.join(missing)} missing")
+        return meta
+    body = {k: v for k, v in meta.items() if k != "sha256"}
+    if _digest(body) != meta["sha256"]:
+        raise DamagedSetError(f"{META}: fails its checksum")
+    for name, want in dict(body.get("files", {})).items():
+        try:
+            got = _sha256(folder / name)
+        except OSError as exc:
+            raise DamagedSetError(f"{name}: {exc.strerror}") from None
+        if got != want:
+            raise DamagedSetError(f"{name}: fails its checksum")
+    return meta
+
+
+def _candidates(run_dir: Path) -> list[Path]:
+    """The set `current` names first, then every other complete set, newest first (or the flat layout)."""
+    pointer, sets = run_dir / CURRENT, run_dir / SETS
+    first = [pointer.resolve()] if pointer.is_symlink() else []
+    others = [sets / p.name for p in sorted(sets.iterdir(), reverse=True)
+              if p.name.isdigit()] if sets.is_dir() else []
+    flat = [run_dir] if not first and (run_dir / META).is_file() and not (run_dir / META).is_symlink() else []
+    return [*first, *(p for p in others if p not in first), *flat]
+
+
+def find_set(run_dir: Path, quarantined: list[str] | None = None) -> tuple[Path, dict[str, Any]] | None:
+    """(folder, counters) of the newest set that passes its checks. With a `quarantined` list, the damaged
+    sets met on the way are moved to `<run>/quarantine/` (their names appended) and `current` is pointed at
+    the set returned."""
+    quarantine = quarantined is not None
+    for folder in _candidates(run_dir):
+        if not folder.is_dir():
+            continue
+        try:
+            meta = verify(folder)
+        except DamagedSetError as exc:
+            if quarantined is not None:
+                _quarantine_set(run_dir, folder, str(exc))
+                quarantined.append(folder.name)
+            continue
+        if quarantine and folder != run_dir and (run_dir / CURRENT).resolve() != folder:
+            _point(run_dir / CURRENT, f"{SETS}/{folder.name}")
+        return folder, meta
     return None
 
 
-def load_meta(run_dir: Path) -> dict[str, Any] | None:
-    """The counters of the current set, with `"dir"`: the set's folder (load the model from there)."""
-    folder = current_set(run_dir)
-    if folder is None:
+def _quarantine_set(run_dir: Path, folder: Path, why: str) -> None:
+    if folder == run_dir:
+        log.warning("checkpoint in %s is damaged (%s); not loaded", run_dir, why)
+        return
+    target = run_dir / QUARANTINE / f"checkpoint-{folder.name}-{int(time.time())}"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(folder, target)
+    log.warning("checkpoint set %s is damaged (%s): moved to %s; resuming from the previous set (the updates "
+                "made since it are lost; transitions are rebuilt from the records); the quarantined set may be "
+                "inspected, then deleted", folder.name, why, target)
+
+
+def current_set(run_dir: Path) -> Path | None:
+    """The folder of the newest complete set that passes its checks (or the run folder in the flat layout)."""
+    found = find_set(run_dir)
+    return found[0] if found is not None else None
+
+
+def load_meta(run_dir: Path, quarantined: list[str] | None = None) -> dict[str, Any] | None:
+    """The counters of the newest intact set, with `"dir"`: the set's folder (load the model from there);
+    `quarantined`: see `find_set`."""
+    found = find_set(run_dir, quarantined)
+    if found is None:
         return None
-    return {**json.loads((folder / META).read_text()), "dir": str(folder)}
+    folder, meta = found
+    return {**meta, "dir": str(folder)}
 
 
 def load_policy_weights(path: str | Path) -> Weights:

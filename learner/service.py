@@ -122,6 +122,8 @@ class LearnerService:
         self.errors = 0  # unexpected exceptions caught in a loop (logged with their traceback)
         self.rlog = RateLimitedLog(log)
         self.lost_at_actor: dict[str, int] = {}  # robot -> seqs its actor lost to a damaged spool record
+        # what --resume found damaged and quarantined: checkpoint set names, record regions, epoch.json
+        self.damaged: dict[str, Any] = {"checkpoint_sets": [], "records": 0, "record_bytes": 0, "epoch": 0}
         self.queries_dropped = 0
         self.updates = 0
         self.fed = 0  # transitions in the buffers
@@ -159,7 +161,7 @@ class LearnerService:
 
     # ------------------------------------------------------------------ setup
     def _load_or_create(self) -> tuple[int, Any]:
-        meta = checkpoint.load_meta(self.run_dir) if self.cfg.resume else None
+        meta = checkpoint.load_meta(self.run_dir, self.damaged["checkpoint_sets"]) if self.cfg.resume else None
         stored_epoch = -1
         if meta is None:
             if self.cfg.resume:
@@ -632,7 +634,7 @@ class LearnerService:
                 "queued": self.inbox.qsize(), "ready": len(self.ready), "queue_dropped": dict(self.inbox.dropped),
                 "watermarks": self.marks.snapshot(), "ahead": dict(self.marks.ahead),
                 "seq_resets": dict(self.marks.resets), "queries_dropped": self.queries_dropped,
-                "lost_at_actor": dict(self.lost_at_actor),
+                "lost_at_actor": dict(self.lost_at_actor), "damaged": self.damaged,
                 "takeover_rate_recent": float(np.mean(recent)) if recent else 0.0,
                 "takeover_history": _windowed(self.takeovers, 100), "resumed_from": self.resumed_from,
                 "recorded": self.recorder.count, "labels": self.labels.report(),
