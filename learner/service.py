@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import json
 import logging
 import queue
 import re
@@ -51,6 +50,7 @@ import zenoh
 
 from pvp4real.common import topics, transport
 from pvp4real.common.config import LearnerConfig, parse_or_exit, resolve_device, to_toml
+from pvp4real.common.files import quarantine, read_json_checked, write_json_checked
 from pvp4real.common.protocol import WEIGHTS_COUNTER_BITS, DecodeError, Message, Step, Trained, Weights, decode, encode
 from pvp4real.common.ratelog import RateLimitedLog
 from pvp4real.common.recording import Recorder, read_records, record_step_for_foxglove
@@ -176,13 +176,28 @@ class LearnerService:
             self.resumed_from = meta
         if self.cfg.resume:
             self._replay_records(model)
-            stored_epoch = max(stored_epoch, _read_epoch(self.run_dir))
+            stored_epoch = max(stored_epoch, self._read_epoch())
         return stored_epoch, model
 
     def _start_epoch(self, stored_epoch: int) -> None:
         """This run's weights epoch: above every epoch this run folder used, written before any publication."""
         self.epoch, self.counter = weights_epoch(time.time(), stored_epoch), 0
-        checkpoint.write_json_atomic(self.run_dir / EPOCH, {"epoch": self.epoch})
+        write_json_checked(self.run_dir / EPOCH, {"epoch": self.epoch})
+
+    def _read_epoch(self) -> int:
+        """The epoch in `epoch.json`; -1 if there is none. A damaged one is quarantined and costs nothing: the
+        epoch then comes from the checkpoint set and the wall clock (versions still go up)."""
+        path = self.run_dir / EPOCH
+        try:
+            return int(read_json_checked(path)["epoch"])
+        except OSError:
+            return -1
+        except (ValueError, KeyError, TypeError) as exc:
+            self.damaged["epoch"] += 1
+            where = quarantine(path, self.run_dir / checkpoint.QUARANTINE)
+            log.warning("--resume: %s is damaged (%s): moved to %s; the epoch comes from the checkpoint set and "
+                        "the clock (weights versions still only go up)", EPOCH, exc, where)
+            return -1
 
     def _replay_records(self, model: Any) -> None:
         """Rebuilds the buffers and the watermarks from every Step recorded in this run folder."""
@@ -515,7 +530,7 @@ class LearnerService:
     def _next_version(self) -> int:
         if self.counter >= (1 << COUNTER_BITS) - 1:  # the counter is spent: next epoch (still above all before)
             self.epoch, self.counter = self.epoch + 1, 0
-            checkpoint.write_json_atomic(self.run_dir / EPOCH, {"epoch": self.epoch})
+            write_json_checked(self.run_dir / EPOCH, {"epoch": self.epoch})
         self.counter += 1
         return weights_version(self.epoch, self.counter)
 
@@ -659,11 +674,6 @@ def weights_version(epoch: int, counter: int) -> int:
     return (epoch << COUNTER_BITS) + counter
 
 
-def _read_epoch(run_dir: Path) -> int:
-    try:
-        return int(json.loads((run_dir / EPOCH).read_text())["epoch"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return -1
 
 
 def _windowed(flags: list[bool], window: int) -> list[float]:
