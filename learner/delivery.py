@@ -132,6 +132,12 @@ class Watermarks:
                 self._marks[robot] = seq
                 self.changed.add(robot)
 
+    def forget(self) -> None:
+        """Every robot's next Step is taken as its first again (records lost to damage: the marks may be low)."""
+        with self._lock:
+            self._marks.clear()
+            self.changed.clear()
+
     def take_changed(self) -> dict[str, int]:
         with self._lock:
             changed = {r: self._marks[r] for r in self.changed}

@@ -53,7 +53,7 @@ from pvp4real.common.config import LearnerConfig, parse_or_exit, resolve_device,
 from pvp4real.common.files import quarantine, read_json_checked, write_json_checked
 from pvp4real.common.protocol import WEIGHTS_COUNTER_BITS, DecodeError, Message, Step, Trained, Weights, decode, encode
 from pvp4real.common.ratelog import RateLimitedLog
-from pvp4real.common.recording import Recorder, read_records, record_step_for_foxglove
+from pvp4real.common.recording import Damage, Recorder, read_records, record_step_for_foxglove
 from pvp4real.learner import checkpoint
 from pvp4real.learner.delivery import RobotInbox, Watermarks
 from pvp4real.learner.ingest import Ingest, Transition, frame_of, task_mismatch
@@ -202,7 +202,8 @@ class LearnerService:
     def _replay_records(self, model: Any) -> None:
         """Rebuilds the buffers and the watermarks from every Step recorded in this run folder."""
         count = 0
-        for rec in read_records(record_files(self.run_dir)):
+        damage = Damage(quarantine=self.run_dir / checkpoint.QUARANTINE)
+        for rec in read_records(record_files(self.run_dir), damage=damage):
             if rec.schema == "Durable":
                 with contextlib.suppress(DecodeError):
                     mark = decode(rec.data, Message)
@@ -224,6 +225,17 @@ class LearnerService:
         self.marks.take_changed()
         self._last_checkpoint_at = self.made = self.fed
         log.info("resume: replayed %d recorded Steps into %d transitions", count, self.fed)
+        if damage.regions:
+            self._after_damaged_records(damage)
+
+    def _after_damaged_records(self, damage: Damage) -> None:
+        """Damaged records cost their Steps (never trained on); the watermarks they held are unknown, so each
+        robot's next Step is taken as its next: no actor waits on a seq only the damaged bytes knew."""
+        self.damaged["records"], self.damaged["record_bytes"] = damage.regions, damage.bytes
+        self.marks.forget()
+        log.warning("--resume: %d damaged regions of the records (%d bytes) skipped, copied to %s: their Steps are "
+                    "lost to the buffers; watermarks are relearned from the robots' next Steps",
+                    damage.regions, damage.bytes, self.run_dir / checkpoint.QUARANTINE)
 
     def _declare(self) -> None:
         cfg, s = self.cfg, self.session
