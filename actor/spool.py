@@ -28,9 +28,11 @@ every start, so nothing about it needs to be written).
 Bound: live bytes ≤ `max_bytes` and live records ≤ `max_records`. Past it, the oldest never-sent
 novice-only Step goes first, then the oldest never-sent human Step (both counted); Steps sent but not yet
 acknowledged are never dropped (at most `MAX_INFLIGHT` of them). Disk use stays under 2 × `max_bytes` plus
-one segment (segments holding dropped records are compacted). A full disk applies the same order: an
-append that finds no space drops never-sent Steps oldest novice first until a segment can be deleted, then
-tries again; with nothing left to drop the new Step itself is dropped (counted the same way).
+two segments (segments holding dropped records are compacted; `reserve` holds one segment's worth). A full
+disk (or a read-only folder) applies the same order: an append that finds no room gives up the reserve,
+drops never-sent Steps (oldest novice first, human last) until a segment's worth lies dead, deletes or
+compacts those segments, takes the reserve again and tries once more; if that fails too, the new Step
+itself is dropped (counted the same way). Once there is room, appends simply work again.
 """
 
 from __future__ import annotations
@@ -62,6 +64,7 @@ _COUNTER = struct.Struct("<qI")
 HUMAN, EVICTED, DAMAGED = 1, 2, 4
 UNSENT = -1
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
+RESERVE = "reserve"  # one segment's worth of disk, given up on a full disk to compact
 
 
 def default_spool_dir(robot: str) -> Path:
@@ -72,6 +75,10 @@ def default_spool_dir(robot: str) -> Path:
 
 class SpoolLockedError(RuntimeError):
     """Another actor holds this spool folder."""
+
+
+class SpoolUnwritableError(RuntimeError):
+    """The spool folder cannot be written at all when the spool opens (read-only, or a full disk)."""
 
 
 class DamagedRecordError(RuntimeError):
@@ -116,8 +123,14 @@ class Spool:
     def __init__(self, folder: str | Path, max_bytes: int, segment_bytes: int = SEGMENT_BYTES,
                  max_records: int = MAX_RECORDS) -> None:
         self.folder = Path(folder)
-        self.folder.mkdir(parents=True, exist_ok=True)
-        self._lock_file = _lock(self.folder)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            self._lock_file = _lock(self.folder)
+        except OSError as exc:
+            if exc.errno not in DISK_FULL:
+                raise
+            raise SpoolUnwritableError(f"spool {self.folder}: {exc.strerror}: the actor keeps every Step there "
+                                       "until a learner has it; give --spool-dir on a writable disk") from None
         self.max_bytes, self.segment_bytes, self.max_records = max_bytes, segment_bytes, max_records
         self.dropped = 0  # never-sent novice Steps dropped by the bound (or a full disk)
         self.dropped_human = 0  # never-sent human Steps dropped by the bound (after every novice one)
@@ -138,6 +151,7 @@ class Spool:
         self._acked_fd = os.open(self.folder / "acked", os.O_RDWR | os.O_CREAT, 0o644)
         self._seq_fd = os.open(self.folder / "seq", os.O_RDWR | os.O_CREAT, 0o644)
         self._load()
+        self._take_reserve()
 
     # ------------------------------------------------------------------ state
     def __len__(self) -> int:
@@ -167,9 +181,11 @@ class Spool:
             if not self._retry_append(data, human):
                 self._count_drop(human)
                 return False
-        if self.disk_full:
-            self.disk_full = False
-            log.warning("spool %s: writable again; Steps are stored again", self.folder)
+        else:
+            if self.disk_full:
+                self.disk_full = False
+                self.log.warning(("spool-writable", self.folder), "spool %s: writable again; Steps are stored again",
+                                 self.folder)
         self._enforce_bound()
         return True
 
@@ -207,14 +223,42 @@ class Spool:
                          "there is space", self.folder, os.strerror(exc.errno or 0))
 
     def _make_room(self) -> bool:
-        """Drops never-sent Steps in the bound's order until a segment file goes; False if none can."""
-        before = len(self._segments)
-        while self.unsent:
+        """Drops never-sent Steps in the bound's order until a segment's worth lies dead, then frees it: dead
+        segments are deleted, the others compacted (the reserve, given up first, makes room for that)."""
+        dropped = self.dropped + self.dropped_human
+        self._release_reserve()
+        while self.unsent and self._dead_bytes() < self.segment_bytes:
             self._drop_oldest_unsent()
-            self._delete_dead_segments(newest_too=True)
-            if len(self._segments) < before:
-                return True
-        return False
+        self._delete_dead_segments(newest_too=True)
+        newest = max(self._segments, default=-1)
+        for number in sorted(self._segments, key=lambda n: -self._segments[n].dead):
+            if number != newest and self._segments[number].dead and not self._try_compact(number):
+                break
+        self._take_reserve()
+        return self.dropped + self.dropped_human > dropped
+
+    def _dead_bytes(self) -> int:
+        newest = max(self._segments, default=-1)
+        return sum(seg.dead for n, seg in self._segments.items() if n != newest)
+
+    def _release_reserve(self) -> None:
+        with contextlib.suppress(OSError):
+            (self.folder / RESERVE).unlink()
+
+    def _take_reserve(self) -> None:
+        """Keeps one segment's worth of disk for the compactions a full disk needs (none if it cannot)."""
+        path = self.folder / RESERVE
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
+        except OSError:
+            return
+        try:
+            os.posix_fallocate(fd, 0, self.segment_bytes)
+        except OSError:
+            os.close(fd)
+            path.unlink(missing_ok=True)
+            return
+        os.close(fd)
 
     def _count_drop(self, human: bool) -> None:
         if human:
@@ -321,8 +365,10 @@ class Spool:
         """Rewrites the segment with the most dropped bytes with its live records only (atomic rename)."""
         number = max((n for n in self._segments if n != max(self._segments)), key=lambda n: self._segments[n].dead,
                      default=None)
-        if number is None or self._segments[number].dead == 0:
-            return
+        if number is not None and self._segments[number].dead:
+            self._try_compact(number)
+
+    def _try_compact(self, number: int) -> bool:
         tmp = self.folder / f"{number}.spool.tmp"
         try:
             self._rewrite(number, tmp)
@@ -330,6 +376,8 @@ class Spool:
             tmp.unlink(missing_ok=True)
             self.log.warning(("spool-compact", exc.errno), "spool %s: cannot compact a segment (%s)", self.folder,
                              exc.strerror)
+            return False
+        return True
 
     def _rewrite(self, number: int, tmp: Path) -> None:
         entries = [e for e in (*self.inflight, *self._novice, *self._human) if e.segment == number]

@@ -17,6 +17,8 @@ uncounted. Files of older versions (no CRCs) are read as before: the first damag
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import logging
 import mmap
@@ -28,7 +30,7 @@ import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
@@ -56,13 +58,52 @@ class Record:
     log_time_ns: int
 
 
+class _AppendFile:
+    """The file under the MCAP writer: each write lands whole or not at all (a full disk cuts it back)."""
+
+    def __init__(self, path: Path) -> None:
+        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self.pos = 0
+
+    def write(self, data: bytes) -> int:
+        view, start = memoryview(data), self.pos
+        try:
+            while view:
+                n = os.pwrite(self.fd, view, self.pos)
+                if n == 0:
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                self.pos += n
+                view = view[n:]
+        except OSError:
+            self.pos = start
+            with contextlib.suppress(OSError):
+                os.ftruncate(self.fd, start)  # no half record: the file stays readable to its end
+            raise
+        return len(data)
+
+    def tell(self) -> int:
+        return self.pos
+
+    def flush(self) -> None:
+        pass
+
+    def fileno(self) -> int:
+        return self.fd
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
 class Recorder:
-    """Appends messages to one MCAP file; thread-safe; use as a context manager (the footer is written on close)."""
+    """Appends messages to one MCAP file; thread-safe; use as a context manager (the footer is written on close).
+
+    A write that fails (a full disk, a read-only folder) raises and leaves the file as it was before it, so
+    writing can go on once there is space; a channel whose registration failed is registered again."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._file: Any = _AppendFile(self.path)
         self._writer = Writer(self._file, use_chunking=False, compression=CompressionType.NONE)
         self._writer.start(profile="", library=LIBRARY)
         self._schemas: dict[str, int] = {}
@@ -84,10 +125,15 @@ class Recorder:
         with self._lock:
             if self._closed:
                 return
-            channel = self._channel(key, schema)
-            data = bytes(data)
-            self._writer.add_message(channel, log_time=stamp, data=data, publish_time=stamp, sequence=zlib.crc32(data))
-            self._file.flush()
+            known = (set(self._channels), set(self._schemas))
+            try:
+                channel = self._channel(key, schema)
+                data = bytes(data)
+                self._writer.add_message(channel, log_time=stamp, data=data, publish_time=stamp,
+                                         sequence=zlib.crc32(data))
+            except OSError:
+                self._forget_new(*known)
+                raise
             self.count += 1
 
     def write_json(self, key: str, schema: str, json_schema: dict, obj: dict, log_time_ns: int | None = None) -> None:
@@ -96,16 +142,28 @@ class Recorder:
         with self._lock:
             if self._closed:
                 return
-            if key not in self._channels:
-                if schema not in self._schemas:
-                    self._schemas[schema] = self._writer.register_schema(
-                        schema, "jsonschema", json.dumps(json_schema).encode())
-                self._channels[key] = self._writer.register_channel(key, "json", self._schemas[schema])
-            data = json.dumps(obj).encode()
-            self._writer.add_message(self._channels[key], log_time=stamp, data=data, publish_time=stamp,
-                                     sequence=zlib.crc32(data))
-            self._file.flush()
+            known = (set(self._channels), set(self._schemas))
+            try:
+                if key not in self._channels:
+                    if schema not in self._schemas:
+                        self._schemas[schema] = self._writer.register_schema(
+                            schema, "jsonschema", json.dumps(json_schema).encode())
+                    self._channels[key] = self._writer.register_channel(key, "json", self._schemas[schema])
+                data = json.dumps(obj).encode()
+                self._writer.add_message(self._channels[key], log_time=stamp, data=data, publish_time=stamp,
+                                         sequence=zlib.crc32(data))
+            except OSError:
+                self._forget_new(*known)
+                raise
             self.count += 1
+
+    def _forget_new(self, channels: set[str], schemas: set[str]) -> None:
+        """A failed write lost the registrations it carried (the writer sends them with the message): register
+        them again next time."""
+        for key in set(self._channels) - channels:
+            del self._channels[key]
+        for name in set(self._schemas) - schemas:
+            del self._schemas[name]
 
     def sync(self) -> None:
         """Makes every message written so far durable on disk (fsync), not only handed to the OS."""
@@ -119,8 +177,12 @@ class Recorder:
             if self._closed:
                 return
             self._closed = True
-            self._writer.finish()
-            self._file.close()
+            try:
+                self._writer.finish()
+            except OSError:  # no room for the footer: the messages stay readable without it
+                pass
+            finally:
+                self._file.close()
 
     def __enter__(self) -> Recorder:
         return self

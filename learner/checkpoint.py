@@ -86,11 +86,11 @@ def save(run_dir: Path, model: Any, weights: Weights, meta: dict[str, Any]) -> P
     number = max(_set_numbers(sets), default=0) + 1
     tmp, final = sets / f".{number:06d}.tmp", sets / f"{number:06d}"
     tmp.mkdir()
-    _write_file(tmp / MODEL, model.save)
-    _write_file(tmp / POLICY, lambda f: f.write(encode(weights)))
-    body = {**meta, "set": number, "files": {name: _sha256(tmp / name) for name in (MODEL, POLICY)}}
-    _write_file(tmp / META, lambda f: f.write(json.dumps({**body, "sha256": _digest(body)}, indent=1).encode()))
-    fsync_path(tmp)
+    try:
+        _write_set(tmp, model, weights, {**meta, "set": number})
+    except OSError:  # a full disk: the half-written set goes at once, not at the next save
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     os.replace(tmp, final)
     fsync_path(sets)
     _point(run_dir / CURRENT, f"{SETS}/{final.name}")
@@ -100,6 +100,14 @@ def save(run_dir: Path, model: Any, weights: Weights, meta: dict[str, Any]) -> P
             _point(link, f"{CURRENT}/{name}")
     _prune(sets, keep_from=number - KEEP + 1)
     return final
+
+
+def _write_set(tmp: Path, model: Any, weights: Weights, meta: dict[str, Any]) -> None:
+    _write_file(tmp / MODEL, model.save)
+    _write_file(tmp / POLICY, lambda f: f.write(encode(weights)))
+    body = {**meta, "files": {name: _sha256(tmp / name) for name in (MODEL, POLICY)}}
+    _write_file(tmp / META, lambda f: f.write(json.dumps({**body, "sha256": _digest(body)}, indent=1).encode()))
+    fsync_path(tmp)
 
 
 def _point(link: Path, target: str) -> None:

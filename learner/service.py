@@ -50,6 +50,7 @@ import zenoh
 
 from pvp4real.common import topics, transport
 from pvp4real.common.config import LearnerConfig, parse_or_exit, resolve_device, to_toml
+from pvp4real.common.diskstate import DiskState
 from pvp4real.common.files import quarantine, read_json_checked, write_json_checked
 from pvp4real.common.protocol import WEIGHTS_COUNTER_BITS, DecodeError, Message, Step, Trained, Weights, decode, encode
 from pvp4real.common.ratelog import RateLimitedLog
@@ -121,6 +122,8 @@ class LearnerService:
         self.task_mismatch: dict[str, int] = {}  # robot -> Steps dropped for carrying the other task's content
         self.errors = 0  # unexpected exceptions caught in a loop (logged with their traceback)
         self.rlog = RateLimitedLog(log)
+        self.disk = DiskState(log, run_dir, "Steps are not acknowledged, so the robots keep them in their spools; "
+                              "no checkpoint or stats until then")
         self.lost_at_actor: dict[str, int] = {}  # robot -> seqs its actor lost to a damaged spool record
         # what --resume found damaged and quarantined: checkpoint set names, record regions, epoch.json
         self.damaged: dict[str, Any] = {"checkpoint_sets": [], "records": 0, "record_bytes": 0, "epoch": 0}
@@ -291,7 +294,7 @@ class LearnerService:
         self._queue_weights()  # the final weights, then the weights thread may go
         self._stop_weights.set()
         threads[2].join(10.0)
-        self.save_checkpoint()
+        self._guarded("the last checkpoint", self.save_checkpoint)
         self.write_stats()
 
     def close(self) -> None:
@@ -307,6 +310,8 @@ class LearnerService:
         try:
             fn(*args)
         except Exception as exc:
+            if self.disk.failed(exc):  # said once; the Step stays unacknowledged and is sent again
+                return
             self.errors += 1
             self.rlog.exception(exc, "%s failed (%d errors so far); going on", what, self.errors)
 
@@ -378,7 +383,12 @@ class LearnerService:
             step = as_novice(step)
             data = encode(step)  # recorded as stored, so --resume replays the novice step
         self.recorder.write(key, "Step", data)
-        record_step_for_foxglove(self.recorder, key, data)
+        self.disk.ok()
+        try:
+            record_step_for_foxglove(self.recorder, key, data)
+        except OSError as exc:  # the Step is recorded: only its Foxglove views are missing
+            if not self.disk.failed(exc):
+                raise
         self.marks.advance(robot, step.seq)
         self.durable_log.append((robot, step.seq, arrived, time.monotonic()))
         self._marks_due()  # before ingest: the robot hears of it without waiting for the frame work
@@ -473,7 +483,7 @@ class LearnerService:
             self._train_paced()
         else:
             self._train_free()
-        if self.fed - self._last_checkpoint_at >= self.cfg.checkpoint_every_steps:
+        if self.fed - self._last_checkpoint_at >= self.cfg.checkpoint_every_steps and self.disk.due():
             self.save_checkpoint()
 
     def _train_paced(self) -> None:
@@ -637,6 +647,7 @@ class LearnerService:
                     "version": weights.version, "epoch": self.epoch, "counter": self.counter,
                     "task": self.cfg.task, "variant": self.cfg.variant, "time": time.time()}
             checkpoint.save(self.run_dir, self.model, weights, meta)
+        self.disk.ok()
         self._last_checkpoint_at = meta["transitions"]
 
     def settings_text(self) -> str:
@@ -662,6 +673,7 @@ class LearnerService:
                 "watermarks": self.marks.snapshot(), "ahead": dict(self.marks.ahead),
                 "seq_resets": dict(self.marks.resets), "queries_dropped": self.queries_dropped,
                 "lost_at_actor": dict(self.lost_at_actor), "damaged": self.damaged,
+                "disk_trouble": self.disk.trouble, "disk_errors": self.disk.errors,
                 "takeover_rate_recent": float(np.mean(recent)) if recent else 0.0,
                 "takeover_history": _windowed(self.takeovers, 100), "resumed_from": self.resumed_from,
                 "recorded": self.recorder.count, "labels": self.labels.report(),
@@ -671,7 +683,12 @@ class LearnerService:
                                 "arrived": [e[2] for e in log_], "durable": [e[3] for e in log_]}}
 
     def write_stats(self) -> None:
-        checkpoint.write_json_atomic(self.run_dir / STATS, self.report())
+        """`stats.json`, rewritten every second; on a full disk or read-only folder, skipped (the state says so)."""
+        try:
+            checkpoint.write_json_atomic(self.run_dir / STATS, self.report())
+        except OSError as exc:
+            if not self.disk.failed(exc):
+                raise
 
 
 def weights_epoch(now_s: float, stored_epoch: int) -> int:
