@@ -377,6 +377,8 @@ class LearnerService:
             self._marks_due()
             self._note_taken(robot, step.seq, None)
             return
+        if self.disk.trouble and not self.disk.due():
+            return  # one probe a second while the run folder cannot be written: the robot sends it again
         if verdict == "reset":
             log.warning("robot %s numbers its Steps from %d again (its spool was lost?)", robot, step.seq)
         if not self.labels.verify(step):  # a human label no Takeover received here backs: a novice step

@@ -30,10 +30,11 @@ def test_a_full_run_folder_stops_acknowledgements_until_space_returns(hub: str, 
             wait_for(lambda: len(recorded_steps(run_dir)) >= 20, 120, "a first delivery")
             ballast = fill(fs)
             wait_for(lambda: "cannot write" in log.read_text(), 60, "the learner to say its folder is full")
+            # unacknowledged Steps pile up in the spool (a small Step may still fit in the last page of the
+            # record file: tmpfs allocates whole pages, so no exact count of what was recorded is asserted here)
             held = status.wait(lambda s: s.spooled >= 40, 90, "Steps kept in the spool while the disk is full")
-            recorded = len(recorded_steps(run_dir))
-            status.wait(lambda s: s.steps >= held.steps + 20, 60, "more Steps while the disk is full")
-            assert len(recorded_steps(run_dir)) == recorded  # nothing recorded, nothing acknowledged
+            status.wait(lambda s: s.steps >= held.steps + 20 and s.spooled >= held.spooled + 15, 60,
+                        "more Steps kept while the disk is full")
             ballast.unlink()
             status.wait(lambda s: s.spooled <= 3, 90, "the spool drained once there is space")
             assert learner.poll() is None  # no restart
