@@ -475,7 +475,7 @@ class Spool:
         self._quarantine(number, offset, raw, seq if seq > self.acked else UNSENT)
         if len(raw) >= HEADER_SIZE and offset + len(raw) < os.fstat(seg.fd).st_size:
             tomb = _head(len(raw) - HEADER_SIZE, 0) + _slot(UNSENT, EVICTED | DAMAGED)
-            os.pwrite(seg.fd, tomb, offset)  # read as a dropped record from now on: quarantined once
+            os.pwrite(seg.fd, tomb, offset)  # read as a dropped record at every later start: quarantined once
             seg.dead += len(raw)
         else:  # the tail: cut off (nothing after it is whole)
             os.ftruncate(seg.fd, offset)

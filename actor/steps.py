@@ -195,7 +195,7 @@ class StepSender:
             try:
                 self.publisher.put(with_seq(self.spool.read(entry), entry.seq))
                 return
-            except DamagedRecordError:  # quarantined by the spool: its seq is now a lost entry
+            except DamagedRecordError:  # quarantined by the spool: its seq became a lost entry
                 entry = self.spool.inflight[self._cursor]
         if self._lost_pub is not None:
             self._lost_pub.put(encode(Message(robot=self.robot, t=time.monotonic(), seq=entry.seq)))

@@ -32,7 +32,7 @@ class DiskState:
         self._lock = threading.Lock()
 
     def failed(self, exc: BaseException) -> bool:
-        """True if `exc` is disk trouble (now the state); False for anything else."""
+        """True if `exc` is disk trouble (the state is then on); False for anything else."""
         if not isinstance(exc, OSError) or exc.errno not in TROUBLE:
             return False
         with self._lock:

@@ -11,8 +11,8 @@ library `LIBRARY`). `read_records` checks it; a record that fails (or bytes that
 a length garbled) is skipped to the next intact record (the one right after it when its length is intact,
 else the next message whose CRC holds), counted in `Damage`, its bytes copied to the quarantine folder
 when one is given, and logged once. Cost: the damaged messages, plus the messages of a channel whose
-registration lay in the damaged bytes. A cut tail (a writer killed mid-record) ends the file, as before,
-uncounted. Files of older versions (no CRCs) are read as before: the first damage ends them.
+registration lay in the damaged bytes. A cut tail (a writer killed mid-record) ends the file, uncounted.
+Files of older versions (no CRCs) are read up to their first damage, which ends them.
 """
 
 from __future__ import annotations

@@ -71,7 +71,7 @@ class SimulatedHumanDevice(InputDevice):
         now = time.monotonic()
         if now - self._last_at > SILENT_S:
             self._state = DeviceInput(connected=False, detail="no SimState", sim_seq=self._decided_seq or 0)
-        # read now: the decision holds while SimStates keep coming, and silence was checked just above
+        # read at this poll: the decision holds while SimStates keep coming, and silence was checked just above
         return dataclasses.replace(self._state, read_at=now)
 
     def _decide(self, data: bytes) -> None:
