@@ -96,6 +96,8 @@ class Actor:
         self.bad = BadMessages(log)
         self.policy = PolicyHolder(cfg.task, cfg.seed)
         self.pipeline = ObservationPipeline(cfg.task)
+        # first: a spool that cannot be opened (in use, read-only) stops the start before any process exists
+        self._spool = Spool(cfg.spool_dir or default_spool_dir(cfg.robot), cfg.spool_max_mb << 20)
         self.guard = GuardClient(self._guard_config(guard_connect), on_mode=self._on_mode)
         self.guard_report: dict[str, Any] = {}
         self.recorder = Recorder(cfg.record) if cfg.record else None
@@ -126,9 +128,8 @@ class Actor:
         self.weights_sub = s.declare_subscriber(topics.weights(cfg.policy), self.weights_box)
         self.learner_watch = transport.LivelinessWatch(s, topics.learner_alive(cfg.policy))
         self.token = transport.declare_token(s, topics.robot_alive(cfg.robot, "actor"))
-        spool = Spool(cfg.spool_dir or default_spool_dir(cfg.robot), cfg.spool_max_mb << 20)
         record = self._record_step if self.recorder is not None else None
-        self.sender = StepSender(self.step_pub, spool, s, cfg.policy, cfg.robot, on_stored=record,
+        self.sender = StepSender(self.step_pub, self._spool, s, cfg.policy, cfg.robot, on_stored=record,
                                  learner_alive=lambda: bool(self.learner_watch.alive()))
 
     def _guard_config(self, guard_connect: list[str] | None) -> GuardConfig:

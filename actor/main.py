@@ -37,6 +37,7 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None, live: bool = Fal
     from pvp4real.actor.guard import GuardLostError
     from pvp4real.actor.loop import Actor
     from pvp4real.actor.pace import PaceError
+    from pvp4real.actor.spool import SpoolLockedError, SpoolUnwritableError
     from pvp4real.common.transport import open_session
 
     torch.set_num_threads(1)  # one core for inference: the loop must not fight the other processes
@@ -59,7 +60,13 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None, live: bool = Fal
             print(f"pvp4real actor: {exc}", file=sys.stderr)
             reach.close()
             return 2
-        actor = Actor(cfg, session, driver)
+        try:
+            actor = Actor(cfg, session, driver)
+        except (SpoolLockedError, SpoolUnwritableError) as exc:
+            print(f"pvp4real actor: {exc}", file=sys.stderr)
+            driver.close()
+            reach.close()
+            return 2
         reach.ignore(lambda: actor.guard.zid)
         progress = ActorProgress(session, cfg, actor, log).start() if live else None
         try:

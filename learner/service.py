@@ -36,10 +36,13 @@ from __future__ import annotations
 import collections
 import contextlib
 import logging
+import os
 import queue
 import re
 import shutil
 import signal
+import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -744,6 +747,11 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None, live: bool = F
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg.task)
+    problem = unwritable(run_dir)
+    if problem:
+        print(f"pvp4real learner: cannot write the run folder {run_dir} ({problem}): give --run-dir on a writable "
+              "disk", file=sys.stderr)
+        return 2
     created = not run_dir.exists()
     with transport.open_session(cfg) as session:
         try:
@@ -762,6 +770,20 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None, live: bool = F
             if progress is not None:
                 progress.close()
     return 0
+
+
+def unwritable(folder: Path) -> str:
+    """Why nothing can be written in `folder` (or where it would be made), "" if something can."""
+    place = folder
+    while not place.exists() and place != place.parent:
+        place = place.parent
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".pvp4real-probe-", dir=place)
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    os.close(fd)
+    os.unlink(probe)
+    return ""
 
 
 def cli(argv: list[str]) -> int:

@@ -6,6 +6,7 @@ Repeated failures log a bounded number of lines."""
 from __future__ import annotations
 
 import logging
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,7 @@ from pvp4real.actor.spool import Spool, SpoolUnwritableError
 from pvp4real.common import ratelog
 from pvp4real.common.recording import Recorder, read_records
 from tests.disk_helpers import fill, remount, small_tmpfs
+from tests.system_helpers import CLI
 
 
 def test_a_full_spool_disk_drops_in_the_stated_order_and_recovers(tmp_path: Path,
@@ -86,3 +88,31 @@ def test_a_failure_repeating_for_60_s_writes_a_few_lines(monkeypatch: pytest.Mon
     lines = [r for r in caplog.records if r.name == "pvp4real.test"]
     assert len(lines) <= 14 and "again" in lines[-1].getMessage()
     assert limited.count(key) == 60_000
+
+
+def test_a_learner_on_a_read_only_run_folder_says_so_in_one_line(tmp_path: Path) -> None:
+    with small_tmpfs(tmp_path / "fs", 1) as fs:
+        remount(fs, "ro")
+        try:
+            run = subprocess.run([*CLI, "learner", "--task", "follow", "--run-dir", str(fs / "run"), "--device", "cpu"],
+                                 capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+        finally:
+            remount(fs, "rw")
+    lines = [line for line in (run.stdout + run.stderr).splitlines() if line.strip()]
+    assert run.returncode == 2 and len(lines) == 1 and "Read-only file system" in lines[0], lines
+    assert not (fs / "run").exists()
+
+
+def test_an_actor_on_a_read_only_spool_folder_says_so_in_one_line(tmp_path: Path) -> None:
+    with small_tmpfs(tmp_path / "fs", 1) as fs:
+        (fs / "spool").mkdir()
+        remount(fs, "ro")
+        try:
+            run = subprocess.run([*CLI, "actor", "--driver", "fake", "--max-steps", "3", "--unattended",
+                                  "--spool-dir", str(fs / "spool")], capture_output=True, text=True, timeout=120,
+                                 stdin=subprocess.DEVNULL)
+        finally:
+            remount(fs, "rw")
+    errors = [line for line in run.stderr.splitlines() if line.startswith("pvp4real actor:")]
+    assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr[-2000:]
+    assert len(errors) == 1 and "Read-only file system" in errors[0] and "--spool-dir" in errors[0]
