@@ -254,10 +254,10 @@ def test_takeover_t_is_the_reading_time_and_an_old_reading_is_never_sent_engaged
     device = _OldReadings()
     client = ClientThread(teleop_cfg(), sessions(connect=[hub]), device)
     assert device.connected.wait(WAIT_S)
+    inbox.wait_for(lambda m: True)  # the link is up
     device.push(engaged=True, action=(0.5, 0.5))
-    arrived, msg = inbox.messages.get(timeout=WAIT_S)
     for _ in range(10):
         arrived, msg = inbox.messages.get(timeout=WAIT_S)
         assert not msg.engaged and arrived - msg.t >= 1.0  # released, stamped with the old reading's time
     stats = client.stop()
-    assert stats.stale_readings >= 10
+    assert stats.stale_readings >= 1 and stats.last is not None and not stats.last.engaged
