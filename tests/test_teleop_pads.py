@@ -253,3 +253,41 @@ def test_the_linux_joystick_comes_back_when_the_pad_does(sessions, hub, tmp_path
     finally:
         client.stop()
         pad.unplug()
+
+
+@pytest.mark.parametrize("kind", ["joystick", "gamepad", "keyboard"])
+def test_each_device_stamps_the_moment_it_was_read(kind: str, tmp_path) -> None:
+    """`DeviceInput.read_at` (then `Takeover.t`) is taken when the device is read, inside `poll`."""
+    from pvp4real.teleop.keyboard import TerminalKeyboard
+
+    if kind == "keyboard":
+        r, w = os.pipe()
+        device, press = TerminalKeyboard(TeleopConfig(robot="r0"), fd=r), lambda: os.write(w, b"w")
+    else:
+        pad = PADS[kind](tmp_path, GamepadConfig())
+        device, press = pad.device, lambda: (pad.button("deadman", True) if kind == "joystick" else None)
+    device.connect()
+    try:
+        for _ in range(3):
+            press()
+            before = time.monotonic()
+            state = device.poll(0.05)
+            after = time.monotonic()
+            assert before <= state.read_at <= after
+            time.sleep(0.1)  # a reading kept by the device is never handed out again with its old stamp
+    finally:
+        device.close()
+
+
+def test_the_simulated_human_stamps_each_poll(sessions, hub) -> None:
+    from pvp4real.teleop.simulated import SimulatedHumanDevice
+
+    device = SimulatedHumanDevice(TeleopConfig(robot="r0", device="simulated"), sessions(listen=[hub]))
+    device.connect()
+    try:
+        for _ in range(3):
+            before = time.monotonic()
+            state = device.poll(0.02)
+            assert before <= state.read_at <= time.monotonic() and not state.connected
+    finally:
+        device.close()
