@@ -98,6 +98,8 @@ class Actor:
         if cfg.weights:  # before the guard starts: a file that cannot drive leaves nothing running
             self.policy.install_saved(read_weights_file(cfg.weights, cfg.task), cfg.frozen)
         self.pipeline = ObservationPipeline(cfg.task)
+        # first: a spool that cannot be opened (in use, read-only) stops the start before any process exists
+        self._spool = Spool(cfg.spool_dir or default_spool_dir(cfg.robot), cfg.spool_max_mb << 20)
         self.guard = GuardClient(self._guard_config(guard_connect), on_mode=self._on_mode)
         self.guard_report: dict[str, Any] = {}
         self.recorder = Recorder(cfg.record) if cfg.record else None
@@ -128,9 +130,8 @@ class Actor:
         self.weights_sub = s.declare_subscriber(topics.weights(cfg.policy), self.weights_box)
         self.learner_watch = transport.LivelinessWatch(s, topics.learner_alive(cfg.policy))
         self.token = transport.declare_token(s, topics.robot_alive(cfg.robot, "actor"))
-        spool = Spool(cfg.spool_dir or default_spool_dir(cfg.robot), cfg.spool_max_mb << 20)
         record = self._record_step if self.recorder is not None else None
-        self.sender = StepSender(self.step_pub, spool, s, cfg.policy, cfg.robot, on_stored=record,
+        self.sender = StepSender(self.step_pub, self._spool, s, cfg.policy, cfg.robot, on_stored=record,
                                  learner_alive=lambda: bool(self.learner_watch.alive()))
 
     def _guard_config(self, guard_connect: list[str] | None) -> GuardConfig:
@@ -354,8 +355,14 @@ class Actor:
 
     def _warning(self) -> str:
         """What a person must know, most urgent first: the guard's (ignored teleop), refused weights, an open link."""
-        parts = (self.guard.snapshot.get("warning", ""), self.policy.warning(), self._open_link)
+        parts = (self.guard.snapshot.get("warning", ""), self.policy.warning(), self._spool_warning(), self._open_link)
         return "; ".join(p for p in parts if p)
+
+    def _spool_warning(self) -> str:
+        spool = self.sender.spool
+        full = "spool disk full: never-sent Steps dropped" if spool.disk_full else ""
+        damaged = f"spool: {spool.damaged} damaged records quarantined" if spool.damaged else ""
+        return "; ".join(p for p in (full, damaged) if p)
 
     def _on_mode(self, mode: str, reason: str) -> None:
         """The guard changed mode (the guard-reader thread): Status at once, so the teleop shows why."""
@@ -429,6 +436,9 @@ class Actor:
             "spool_delivered": self.sender.spool.delivered, "spool_dropped": self.sender.spool.dropped,
             "spool_pending": len(self.sender.spool), "spool_dropped_human": self.sender.spool.dropped_human,
             "spool_replayed": self.sender.spool.replayed, "durable_watermark": self.sender.watermark,
+            "spool_damaged": self.sender.spool.damaged, "spool_damaged_bytes": self.sender.spool.damaged_bytes,
+            "spool_lost_sent": self.sender.spool.lost_sent, "lost_notices": self.sender.lost_notices,
+            "spool_disk_full": self.sender.spool.disk_full,
             "episodes": [vars(e) for e in self.stats.episodes],
             "bad_messages": bad, "takeovers": takeovers, "guard_pid": self.guard.pid,
             "takeovers_per_teleop": guard.get("takeovers_per_teleop", {}),

@@ -37,6 +37,7 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None, live: bool = Fal
     from pvp4real.actor.guard import GuardLostError
     from pvp4real.actor.loop import Actor
     from pvp4real.actor.pace import PaceError
+    from pvp4real.actor.spool import SpoolLockedError, SpoolUnwritableError
     from pvp4real.actor.weights import read_weights_file
     from pvp4real.common.transport import open_session
 
@@ -62,7 +63,13 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None, live: bool = Fal
             print(f"pvp4real actor: {exc}", file=sys.stderr)
             reach.close()
             return 2
-        actor = Actor(cfg, session, driver)
+        try:
+            actor = Actor(cfg, session, driver)
+        except (SpoolLockedError, SpoolUnwritableError) as exc:
+            print(f"pvp4real actor: {exc}", file=sys.stderr)
+            driver.close()
+            reach.close()
+            return 2
         reach.ignore(lambda: actor.guard.zid)
         progress = ActorProgress(session, cfg, actor, log).start() if live else None
         try:

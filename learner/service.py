@@ -35,12 +35,14 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import json
 import logging
+import os
 import queue
 import re
 import shutil
 import signal
+import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -51,8 +53,11 @@ import zenoh
 
 from pvp4real.common import topics, transport
 from pvp4real.common.config import LearnerConfig, parse_or_exit, resolve_device, to_toml
+from pvp4real.common.diskstate import DiskState
+from pvp4real.common.files import quarantine, read_json_checked, write_json_checked
 from pvp4real.common.protocol import WEIGHTS_COUNTER_BITS, DecodeError, Message, Step, Trained, Weights, decode, encode
-from pvp4real.common.recording import Recorder, read_records, record_step_for_foxglove
+from pvp4real.common.ratelog import RateLimitedLog
+from pvp4real.common.recording import Damage, Recorder, read_records, record_step_for_foxglove
 from pvp4real.learner import checkpoint
 from pvp4real.learner.delivery import RobotInbox, Watermarks
 from pvp4real.learner.ingest import Ingest, Transition, frame_of, task_mismatch
@@ -119,6 +124,12 @@ class LearnerService:
         self.bad = 0
         self.task_mismatch: dict[str, int] = {}  # robot -> Steps dropped for carrying the other task's content
         self.errors = 0  # unexpected exceptions caught in a loop (logged with their traceback)
+        self.rlog = RateLimitedLog(log)
+        self.disk = DiskState(log, run_dir, "Steps are not acknowledged, so the robots keep them in their spools; "
+                              "no checkpoint or stats until then")
+        self.lost_at_actor: dict[str, int] = {}  # robot -> seqs its actor lost to a damaged spool record
+        # what --resume found damaged and quarantined: checkpoint set names, record regions, epoch.json
+        self.damaged: dict[str, Any] = {"checkpoint_sets": [], "records": 0, "record_bytes": 0, "epoch": 0}
         self.queries_dropped = 0
         self.updates = 0
         self.fed = 0  # transitions in the buffers
@@ -156,7 +167,7 @@ class LearnerService:
 
     # ------------------------------------------------------------------ setup
     def _load_or_create(self) -> tuple[int, Any]:
-        meta = checkpoint.load_meta(self.run_dir) if self.cfg.resume else None
+        meta = checkpoint.load_meta(self.run_dir, self.damaged["checkpoint_sets"]) if self.cfg.resume else None
         stored_epoch = -1
         if meta is None:
             if self.cfg.resume:
@@ -171,18 +182,34 @@ class LearnerService:
             self.resumed_from = meta
         if self.cfg.resume:
             self._replay_records(model)
-            stored_epoch = max(stored_epoch, _read_epoch(self.run_dir))
+            stored_epoch = max(stored_epoch, self._read_epoch())
         return stored_epoch, model
 
     def _start_epoch(self, stored_epoch: int) -> None:
         """This run's weights epoch: above every epoch this run folder used, written before any publication."""
         self.epoch, self.counter = weights_epoch(time.time(), stored_epoch), 0
-        checkpoint.write_json_atomic(self.run_dir / EPOCH, {"epoch": self.epoch})
+        write_json_checked(self.run_dir / EPOCH, {"epoch": self.epoch})
+
+    def _read_epoch(self) -> int:
+        """The epoch in `epoch.json`; -1 if there is none. A damaged one is quarantined and costs nothing: the
+        epoch then comes from the checkpoint set and the wall clock (versions still go up)."""
+        path = self.run_dir / EPOCH
+        try:
+            return int(read_json_checked(path)["epoch"])
+        except OSError:
+            return -1
+        except (ValueError, KeyError, TypeError) as exc:
+            self.damaged["epoch"] += 1
+            where = quarantine(path, self.run_dir / checkpoint.QUARANTINE)
+            log.warning("--resume: %s is damaged (%s): moved to %s; the epoch comes from the checkpoint set and "
+                        "the clock (weights versions still only go up)", EPOCH, exc, where)
+            return -1
 
     def _replay_records(self, model: Any) -> None:
         """Rebuilds the buffers and the watermarks from every Step recorded in this run folder."""
         count = 0
-        for rec in read_records(record_files(self.run_dir)):
+        damage = Damage(quarantine=self.run_dir / checkpoint.QUARANTINE)
+        for rec in read_records(record_files(self.run_dir), damage=damage):
             if rec.schema == "Durable":
                 with contextlib.suppress(DecodeError):
                     mark = decode(rec.data, Message)
@@ -204,10 +231,22 @@ class LearnerService:
         self.marks.take_changed()
         self._last_checkpoint_at = self.made = self.fed
         log.info("resume: replayed %d recorded Steps into %d transitions", count, self.fed)
+        if damage.regions:
+            self._after_damaged_records(damage)
+
+    def _after_damaged_records(self, damage: Damage) -> None:
+        """Damaged records cost their Steps (never trained on); the watermarks they held are unknown, so each
+        robot's next Step is taken as its next: no actor waits on a seq only the damaged bytes knew."""
+        self.damaged["records"], self.damaged["record_bytes"] = damage.regions, damage.bytes
+        self.marks.forget()
+        log.warning("--resume: %d damaged regions of the records (%d bytes) skipped, copied to %s: their Steps are "
+                    "lost to the buffers; watermarks are relearned from the robots' next Steps",
+                    damage.regions, damage.bytes, self.run_dir / checkpoint.QUARANTINE)
 
     def _declare(self) -> None:
         cfg, s = self.cfg, self.session
         self.step_sub = s.declare_subscriber(topics.step(topics.ANY), self._on_step)
+        self.lost_sub = s.declare_subscriber(topics.lost(topics.ANY), self._on_step)  # same inbox: same order
         self.weights_pub = transport.declare_publisher(s, topics.weights(cfg.policy), transport.WEIGHTS)
         self.queryable = s.declare_queryable(topics.weights(cfg.policy), lambda q: self._on_query("weights", q))
         self.durable_queryable = s.declare_queryable(topics.durable(cfg.policy, topics.ANY),
@@ -244,6 +283,7 @@ class LearnerService:
     def _finish(self, threads: list[threading.Thread]) -> None:
         """No more Steps; ingest what is queued, make the updates they are owed, publish and checkpoint."""
         self.step_sub.undeclare()
+        self.lost_sub.undeclare()
         self.inbox.close()
         threads[0].join()
         with self.work:
@@ -257,7 +297,7 @@ class LearnerService:
         self._queue_weights()  # the final weights, then the weights thread may go
         self._stop_weights.set()
         threads[2].join(10.0)
-        self.save_checkpoint()
+        self._guarded("the last checkpoint", self.save_checkpoint)
         self.write_stats()
 
     def close(self) -> None:
@@ -272,9 +312,11 @@ class LearnerService:
         """Runs one unit of a loop's work; an unexpected exception is logged with its traceback and counted."""
         try:
             fn(*args)
-        except Exception:
+        except Exception as exc:
+            if self.disk.failed(exc):  # said once; the Step stays unacknowledged and is sent again
+                return
             self.errors += 1
-            log.exception("%s failed (%d errors so far); going on", what, self.errors)
+            self.rlog.exception(exc, "%s failed (%d errors so far); going on", what, self.errors)
 
     # ------------------------------------------------------------------ drain thread
     def _drain_loop(self) -> None:
@@ -320,6 +362,9 @@ class LearnerService:
         return step
 
     def _take(self, robot: str, key: str, data: bytes, arrived: float) -> None:
+        if key.endswith("/lost"):
+            self._take_lost(robot, key, data)
+            return
         step = self._decoded(robot, key, data)
         if step is None:
             return
@@ -335,19 +380,51 @@ class LearnerService:
             self._marks_due()
             self._note_taken(robot, step.seq, None)
             return
+        if self.disk.trouble and not self.disk.due():
+            return  # one probe a second while the run folder cannot be written: the robot sends it again
         if verdict == "reset":
             log.warning("robot %s numbers its Steps from %d again (its spool was lost?)", robot, step.seq)
         if not self.labels.verify(step):  # a human label no Takeover received here backs: a novice step
             step = as_novice(step)
             data = encode(step)  # recorded as stored, so --resume replays the novice step
         self.recorder.write(key, "Step", data)
-        record_step_for_foxglove(self.recorder, key, data)
+        self.disk.ok()
+        try:
+            record_step_for_foxglove(self.recorder, key, data)
+        except OSError as exc:  # the Step is recorded: only its Foxglove views are missing
+            if not self.disk.failed(exc):
+                raise
         self.marks.advance(robot, step.seq)
         self.durable_log.append((robot, step.seq, arrived, time.monotonic()))
         self._marks_due()  # before ingest: the robot hears of it without waiting for the frame work
         transition = self.ingest.add(step)
         self._note_step(step, transition is not None)
         self._note_taken(robot, step.seq, transition)
+
+    def _take_lost(self, robot: str, key: str, data: bytes) -> None:
+        """The actor lost the Step numbered `seq` (its spool record was damaged): the watermark moves past it,
+        durably (a `Durable` record), so the Steps after it are taken. Only as the next seq, like a Step."""
+        try:
+            msg = decode(data, Message)
+            if msg.robot != robot:
+                raise DecodeError(f"robot: {msg.robot!r} published on {key}")
+        except DecodeError as exc:
+            self._bad_message(key, exc)
+            return
+        mark = self.marks.get(robot)
+        if mark is not None and msg.seq != mark + 1:
+            if msg.seq > mark + 1:
+                self.marks.ahead[robot] = self.marks.ahead.get(robot, 0) + 1
+            return
+        self.recorder.write(topics.durable(self.cfg.policy, robot), "Durable",
+                            encode(Message(robot=robot, t=time.monotonic(), seq=msg.seq)))
+        self.marks.advance(robot, msg.seq)
+        self.lost_at_actor[robot] = self.lost_at_actor.get(robot, 0) + 1
+        self.rlog.warning(("lost", robot), "robot %s lost the Step numbered %d to a damaged spool record "
+                          "(%d so far, counted in lost_at_actor); delivery goes on", robot, msg.seq,
+                          self.lost_at_actor[robot])
+        self._marks_due()
+        self._note_taken(robot, msg.seq, None)
 
     def _note_taken(self, robot: str, seq: int, transition: Transition | None) -> None:
         """A Step of `robot` was taken (`seq` its watermark now): its transition (if any) goes to training,
@@ -387,8 +464,7 @@ class LearnerService:
 
     def _bad_message(self, key: str, exc: Exception) -> None:
         self.bad += 1
-        if self.bad <= 10 or self.bad % 100 == 0:
-            log.warning("dropped a malformed Step on %s (%d so far): %s", key, self.bad, exc)
+        self.rlog.warning(("malformed", key), "dropped a malformed Step on %s (%d so far): %s", key, self.bad, exc)
 
     # ------------------------------------------------------------------ training thread
     def _owed(self) -> int:
@@ -412,7 +488,7 @@ class LearnerService:
             self._train_paced()
         else:
             self._train_free()
-        if self.fed - self._last_checkpoint_at >= self.cfg.checkpoint_every_steps:
+        if self.fed - self._last_checkpoint_at >= self.cfg.checkpoint_every_steps and self.disk.due():
             self.save_checkpoint()
 
     def _train_paced(self) -> None:
@@ -481,7 +557,7 @@ class LearnerService:
     def _next_version(self) -> int:
         if self.counter >= (1 << COUNTER_BITS) - 1:  # the counter is spent: next epoch (still above all before)
             self.epoch, self.counter = self.epoch + 1, 0
-            checkpoint.write_json_atomic(self.run_dir / EPOCH, {"epoch": self.epoch})
+            write_json_checked(self.run_dir / EPOCH, {"epoch": self.epoch})
         self.counter += 1
         return weights_version(self.epoch, self.counter)
 
@@ -576,6 +652,7 @@ class LearnerService:
                     "version": weights.version, "epoch": self.epoch, "counter": self.counter,
                     "task": self.cfg.task, "variant": self.cfg.variant, "time": time.time()}
             checkpoint.save(self.run_dir, self.model, weights, meta)
+        self.disk.ok()
         self._last_checkpoint_at = meta["transitions"]
 
     def settings_text(self) -> str:
@@ -600,6 +677,8 @@ class LearnerService:
                 "queued": self.inbox.qsize(), "ready": len(self.ready), "queue_dropped": dict(self.inbox.dropped),
                 "watermarks": self.marks.snapshot(), "ahead": dict(self.marks.ahead),
                 "seq_resets": dict(self.marks.resets), "queries_dropped": self.queries_dropped,
+                "lost_at_actor": dict(self.lost_at_actor), "damaged": self.damaged,
+                "disk_trouble": self.disk.trouble, "disk_errors": self.disk.errors,
                 "takeover_rate_recent": float(np.mean(recent)) if recent else 0.0,
                 "takeover_history": _windowed(self.takeovers, 100), "resumed_from": self.resumed_from,
                 "recorded": self.recorder.count, "labels": self.labels.report(),
@@ -609,7 +688,12 @@ class LearnerService:
                                 "arrived": [e[2] for e in log_], "durable": [e[3] for e in log_]}}
 
     def write_stats(self) -> None:
-        checkpoint.write_json_atomic(self.run_dir / STATS, self.report())
+        """`stats.json`, rewritten every second; on a full disk or read-only folder, skipped (the state says so)."""
+        try:
+            checkpoint.write_json_atomic(self.run_dir / STATS, self.report())
+        except OSError as exc:
+            if not self.disk.failed(exc):
+                raise
 
 
 def weights_epoch(now_s: float, stored_epoch: int) -> int:
@@ -624,11 +708,6 @@ def weights_version(epoch: int, counter: int) -> int:
     return (epoch << COUNTER_BITS) + counter
 
 
-def _read_epoch(run_dir: Path) -> int:
-    try:
-        return int(json.loads((run_dir / EPOCH).read_text())["epoch"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return -1
 
 
 def _windowed(flags: list[bool], window: int) -> list[float]:
@@ -668,6 +747,11 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None, live: bool = F
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg.task)
+    problem = unwritable(run_dir)
+    if problem:
+        print(f"pvp4real learner: cannot write the run folder {run_dir} ({problem}): give --run-dir on a writable "
+              "disk", file=sys.stderr)
+        return 2
     created = not run_dir.exists()
     with transport.open_session(cfg) as session:
         try:
@@ -686,6 +770,20 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None, live: bool = F
             if progress is not None:
                 progress.close()
     return 0
+
+
+def unwritable(folder: Path) -> str:
+    """Why nothing can be written in `folder` (or where it would be made), "" if something can."""
+    place = folder
+    while not place.exists() and place != place.parent:
+        place = place.parent
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".pvp4real-probe-", dir=place)
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    os.close(fd)
+    os.unlink(probe)
+    return ""
 
 
 def cli(argv: list[str]) -> int:
