@@ -35,6 +35,7 @@ from pvp4real.common.protocol import DecodeError, Step, Takeover, decode
 log = logging.getLogger("pvp4real.learner.labels")
 HORIZON_S = 20.0  # a Takeover backs Steps checked at most this long after it arrived (covers a drain backlog)
 MAX_PER_ROBOT = 1024  # Takeovers kept per robot (20 Hz x 20 s = 400 from one teleop, room for a second)
+PACED_WAIT_S = 2.0  # paced: how long an intervened Step waits for the learner's copy of the Takeover it names
 MAX_STEPS_PER_TAKEOVER = 16  # one Takeover drives <= ceil(deadline x tick rate) + 1 ticks: see below
 A_H_ATOL = 2 * float(np.finfo(np.float32).eps)  # |a_h| <= 1: two float32 ulps at 1
 # The actor applies one Takeover until the next arrives or its deadline (0.3 s) passes, so one Takeover backs at
@@ -72,6 +73,7 @@ class TakeoverLedger:
         self.horizon_s, self.max_per_robot, self.max_uses, self.clock = horizon_s, max_per_robot, max_uses, clock
         self.stats = LabelStats()
         self._lock = threading.Lock()
+        self._arrived = threading.Condition(self._lock)
         self._robots: dict[str, OrderedDict[tuple[str, int], Seen]] = {}
 
     def subscribe(self, session: Any) -> Any:
@@ -107,6 +109,20 @@ class TakeoverLedger:
             self.stats.takeovers += 1
             while seen and (len(seen) > self.max_per_robot or now - next(iter(seen.values())).at > self.horizon_s):
                 seen.popitem(last=False)
+            self._arrived.notify_all()
+
+    def wait_for(self, step: Step, timeout: float) -> bool:
+        """Until the Takeover an intervened Step names has arrived here, at most `timeout` s; True if it has.
+
+        A paced learner calls it before `verify`: the Takeover travels from the teleop apart from the Step (on
+        a starved machine its copy can come after the Step that names it), and a label refused only for
+        being early would make the same seed's run depend on the machine's load. Nothing is accepted that
+        `verify` would not accept; a Takeover that never comes delays that Step by `timeout`."""
+        if not step.intervened:
+            return True
+        key = (step.teleop, step.takeover_seq)
+        with self._arrived:
+            return self._arrived.wait_for(lambda: key in self._robots.get(step.robot, {}), timeout)
 
     def verify(self, step: Step) -> bool:
         """True when the Step claims no human action, or when a Takeover received here backs its claim."""

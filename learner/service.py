@@ -56,7 +56,7 @@ from pvp4real.common.recording import Recorder, read_records, record_step_for_fo
 from pvp4real.learner import checkpoint
 from pvp4real.learner.delivery import RobotInbox, Watermarks
 from pvp4real.learner.ingest import Ingest, Transition, frame_of, task_mismatch
-from pvp4real.learner.labels import TakeoverLedger, as_novice  # issue 12
+from pvp4real.learner.labels import PACED_WAIT_S, TakeoverLedger, as_novice  # issue 12
 from pvp4real.learner.pace import TrainedMarks  # issue 13: the paced clock
 from pvp4real.learner.robot_stats import RobotStats  # issue 14: per-robot figures of report()
 
@@ -337,6 +337,8 @@ class LearnerService:
             return
         if verdict == "reset":
             log.warning("robot %s numbers its Steps from %d again (its spool was lost?)", robot, step.seq)
+        if self.cfg.paced:
+            self.labels.wait_for(step, PACED_WAIT_S)  # its copy of the Takeover may come after the Step
         if not self.labels.verify(step):  # a human label no Takeover received here backs: a novice step
             step = as_novice(step)
             data = encode(step)  # recorded as stored, so --resume replays the novice step

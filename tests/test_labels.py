@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -95,6 +97,22 @@ def test_each_takeover_backs_a_bounded_number_of_steps(ledger: TakeoverLedger) -
 def test_a_takeover_older_than_the_horizon_backs_nothing(ledger: TakeoverLedger, clock: Clock) -> None:
     clock.now += labels.HORIZON_S + 0.01
     assert not ledger.verify(step())
+
+
+def test_a_step_that_came_before_its_takeover_waits_for_it_and_is_verified(clock: Clock) -> None:
+    led = TakeoverLedger(clock=clock)
+    late = threading.Timer(0.2, led.add, (topics.takeover("r1"), takeover(seq=7)))  # the teleop's copy, later
+    late.start()
+    assert led.wait_for(step(seq=7, index=1), timeout=30)
+    late.join()
+    assert led.verify(step(seq=7, index=1))
+
+
+def test_waiting_accepts_nothing_verify_would_refuse(ledger: TakeoverLedger) -> None:
+    assert ledger.wait_for(step(a_h=None, intervened=False, seq=-1), timeout=0)  # no claim: nothing to wait for
+    assert not ledger.wait_for(step(seq=6), timeout=0.05)  # never comes: the wait ends, the claim is refused
+    assert not ledger.verify(step(seq=6))
+    assert ledger.wait_for(step(a_h=-A_H), timeout=0) and not ledger.verify(step(a_h=-A_H))  # arrived, wrong a_h
 
 
 def test_the_ledger_is_bounded_per_robot(clock: Clock) -> None:
