@@ -361,6 +361,16 @@ class LearnerService:
             return None
         return step
 
+    def _labelled(self, step: Step, data: bytes) -> tuple[Step, bytes]:
+        """The Step as stored: a human label no Takeover received here backs becomes a novice step (recorded as
+        such, so --resume replays it the same)."""
+        if self.cfg.paced:
+            self.labels.wait_for(step, PACED_WAIT_S)  # its copy of the Takeover may come after the Step
+        if self.labels.verify(step):
+            return step, data
+        step = as_novice(step)
+        return step, encode(step)
+
     def _take(self, robot: str, key: str, data: bytes, arrived: float) -> None:
         if key.endswith("/lost"):
             self._take_lost(robot, key, data)
@@ -384,11 +394,7 @@ class LearnerService:
             return  # one probe a second while the run folder cannot be written: the robot sends it again
         if verdict == "reset":
             log.warning("robot %s numbers its Steps from %d again (its spool was lost?)", robot, step.seq)
-        if self.cfg.paced:
-            self.labels.wait_for(step, PACED_WAIT_S)  # its copy of the Takeover may come after the Step
-        if not self.labels.verify(step):  # a human label no Takeover received here backs: a novice step
-            step = as_novice(step)
-            data = encode(step)  # recorded as stored, so --resume replays the novice step
+        step, data = self._labelled(step, data)
         self.recorder.write(key, "Step", data)
         self.disk.ok()
         try:
