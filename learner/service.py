@@ -61,7 +61,7 @@ from pvp4real.common.recording import Damage, Recorder, read_records, record_ste
 from pvp4real.learner import checkpoint
 from pvp4real.learner.delivery import RobotInbox, Watermarks
 from pvp4real.learner.ingest import Ingest, Transition, frame_of, task_mismatch
-from pvp4real.learner.labels import PACED_WAIT_S, TakeoverLedger, as_novice  # issue 12
+from pvp4real.learner.labels import PACED_WAIT_S, TakeoverLedger, as_novice
 from pvp4real.learner.pace import TrainedMarks  # issue 13: the paced clock
 from pvp4real.learner.robot_stats import RobotStats  # issue 14: per-robot figures of report()
 
