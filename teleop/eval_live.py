@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import logging
 import secrets
 import signal
 import sys
@@ -31,13 +32,15 @@ import zenoh
 
 from pvp4real.common import topics, transport
 from pvp4real.common.config import EvalLiveConfig, UserError, parse_or_exit
-from pvp4real.common.protocol import DecodeError, Scene, SceneEnd, Status, decode, encode
+from pvp4real.common.protocol import DecodeError, M, Scene, SceneEnd, Status, decode, encode
+from pvp4real.common.ratelog import RateLimitedLog
 from pvp4real.common.recording import Recorder
 from pvp4real.common.sim.evaluate import eval_seed
 from pvp4real.teleop.client import ZenohSink, load_devices, run_client
 from pvp4real.teleop.device import DeviceInput, DeviceUnavailableError, InputDevice, make_device
 from pvp4real.teleop.eval_results import Results, Trial
 
+log = logging.getLogger("pvp4real.teleop")
 PAD_WAIT_S = 3.0  # a pad must report its state this soon after it is opened
 SLOW_START_S = 5.0  # after *start*, say why the robot does not drive yet once this has passed
 SCENE_TIMEOUT_S = 30.0  # world scoring: a robot that starts no new episode this long after a Scene is no fake one
@@ -64,6 +67,8 @@ class RobotLink:
 
     def __init__(self, session: zenoh.Session, robot: str, recorder: Recorder) -> None:
         self.robot, self.recorder = robot, recorder
+        self.bad = 0  # malformed Status and SceneEnd messages dropped
+        self._bad_log = RateLimitedLog(log)
         self.status: Status | None = None
         self.status_at = -1e18  # monotonic receipt time of `status`
         self.ends: dict[str, SceneEnd] = {}
@@ -71,23 +76,27 @@ class RobotLink:
                       session.declare_subscriber(topics.sim_scene_end(robot), self._on_end)]
         self._scene_pub = transport.declare_publisher(session, topics.sim_scene(robot), transport.STATUS)
 
-    def _on_status(self, sample: zenoh.Sample) -> None:
+    def _recorded(self, sample: zenoh.Sample, cls: type[M]) -> M | None:
+        """The sample decoded and recorded; a malformed one is dropped, counted in `bad` and logged (rate-limited)."""
         data = sample.payload.to_bytes()
         try:
-            status = decode(data, Status)
-        except DecodeError:
-            return
-        self.status, self.status_at = status, time.monotonic()
-        self.recorder.write(str(sample.key_expr), "Status", data)
+            msg = decode(data, cls)
+        except DecodeError as exc:
+            self.bad += 1
+            self._bad_log.warning(cls.__name__, "dropped a malformed %s (%d so far): %s", cls.__name__, self.bad, exc)
+            return None
+        self.recorder.write(str(sample.key_expr), cls.__name__, data)
+        return msg
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        status = self._recorded(sample, Status)
+        if status is not None:
+            self.status, self.status_at = status, time.monotonic()
 
     def _on_end(self, sample: zenoh.Sample) -> None:
-        data = sample.payload.to_bytes()
-        try:
-            end = decode(data, SceneEnd)
-        except DecodeError:
-            return
-        self.ends[end.request] = end
-        self.recorder.write(str(sample.key_expr), "SceneEnd", data)
+        end = self._recorded(sample, SceneEnd)
+        if end is not None:
+            self.ends[end.request] = end
 
     def send_scene(self, scene: Scene) -> None:
         data = encode(scene)

@@ -6,8 +6,13 @@ from pathlib import Path
 
 import pytest
 
+from pvp4real.common import topics
 from pvp4real.common.config import EvalLiveConfig, UserError
+from pvp4real.common.protocol import Status, encode
+from pvp4real.common.recording import Recorder
+from pvp4real.teleop.eval_live import RobotLink
 from pvp4real.teleop.eval_results import Results, Trial
+from tests.system_helpers import wait_for
 
 
 def cfg(**fields: object) -> EvalLiveConfig:
@@ -46,3 +51,18 @@ def test_resuming_with_other_settings_or_another_policy_is_refused(tmp_path: Pat
     (tmp_path / "results.json").write_text("{ not json")
     with pytest.raises(UserError, match="cannot resume"):
         Results(cfg(), tmp_path)
+
+
+def test_the_session_drops_a_malformed_status_counted_and_records_the_good_one(hub: str, sessions,
+                                                                               tmp_path: Path) -> None:
+    laptop, robot = sessions(listen=[hub]), sessions(connect=[hub])
+    recorder = Recorder(tmp_path / "session.mcap")
+    link = RobotLink(laptop, "r1", recorder)
+    pub = robot.declare_publisher(topics.status("r1"))
+    wait_for(lambda: pub.matching_status.matching, 10, "the session's subscription")
+    pub.put(b"\x93not a Status")
+    pub.put(encode(Status(robot="r1", t=1.0, seq=1)))
+    wait_for(lambda: link.status is not None, 10, "the good Status")
+    assert link.bad == 1 and link.status.seq == 1
+    link.close()
+    recorder.close()
