@@ -100,6 +100,7 @@ class Walker:
         """Where a step round the robot takes them: half forward, half aside, on the side away from the robot
         first; then straight aside; None when no such step keeps clear of the robot and inside the walls."""
         rx, ry = robot_xy[0] - self.x, robot_xy[1] - self.y
+        gap_before = math.hypot(rx, ry)
         away = -1.0 if (-uy * rx + ux * ry) > 0 else 1.0  # the normal (-uy, ux) points at the robot: go the other way
         for sign in (away, -away):
             nx_, ny_ = -uy * sign, ux * sign
@@ -108,7 +109,6 @@ class Walker:
                 norm = math.hypot(sx, sy)
                 cx, cy = self.x + sx / norm * step, self.y + sy / norm * step
                 inside = self.y_limits[0] <= cy <= self.y_limits[1] or abs(cy - self.y) < 1e-9
-                gap_before = math.hypot(rx, ry)
                 gap_after = math.hypot(robot_xy[0] - cx, robot_xy[1] - cy)
                 if inside and (gap_after >= keep_clear or gap_after > gap_before):
                     return cx, cy
@@ -123,10 +123,6 @@ class Walker:
             return False  # moving away
         in_front = rx * ux + ry * uy > 0.8 * gap_after
         return gap_after < keep_clear + (IN_FRONT_GAP_M if in_front else 0.0)
-
-    @property
-    def moving_laterally(self) -> bool:
-        return abs(self.vy) > 0.3
 
 
 def random_colours(rng: np.random.Generator) -> np.ndarray:
