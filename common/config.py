@@ -263,7 +263,7 @@ def _metavar(tp: Any) -> str:
 
 def _flag_help(f: dataclasses.Field, cfg: Any, tp: Any) -> str:
     default = getattr(cfg, f.name)
-    shown = ",".join(default) if isinstance(default, list) else default
+    shown = ",".join(map(str, default)) if isinstance(default, list) else default
     repeat = "; repeatable" if typing.get_origin(_is_optional(tp)[1]) is list else ""
     return f"{f.metadata.get('doc', '')} (default: {shown if shown != '' else 'empty'}{repeat})".replace("%", "%%")
 

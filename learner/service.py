@@ -1,4 +1,4 @@
-"""`pvp4real learner`: the training service (design §1, §3, §5, §7, §8).
+"""`pvp4real learner`: the training service (docs/how-it-works.md).
 
 Threads:
 - the Zenoh Step callback only puts the payload into its robot's bounded queue (`delivery.RobotInbox`);
@@ -8,8 +8,8 @@ Threads:
   hands them to training through a queue. It never waits for the model: training never paces ingest;
 - the training thread moves ready transitions into the buffers, runs updates whenever fewer than
   `utd_max` × transitions have been made, publishes weights at most every `publish_every_s` seconds when
-  they changed, and writes a checkpoint set every `checkpoint_every_steps` transitions. Paced (`--paced`, issue
-  13: lockstep with paced fake robots) it feeds one transition, then the updates it is owed, then the next,
+  they changed, and writes a checkpoint set every `checkpoint_every_steps` transitions. Paced (`--paced`:
+  lockstep with paced fake robots) it feeds one transition, then the updates it is owed, then the next,
   and once nothing is ready nor owed publishes weights at once and a Trained mark per robot
   (`learner/pace.py`: the highest Step seq all of whose transitions are trained, and that weights version);
 - the weights thread encodes and publishes (BLOCK, DATA_LOW) and answers queries: the newest weights on
@@ -62,8 +62,8 @@ from pvp4real.learner import checkpoint
 from pvp4real.learner.delivery import RobotInbox, Watermarks
 from pvp4real.learner.ingest import Ingest, Transition, frame_of, task_mismatch
 from pvp4real.learner.labels import PACED_WAIT_S, TakeoverLedger, as_novice
-from pvp4real.learner.pace import TrainedMarks  # issue 13: the paced clock
-from pvp4real.learner.robot_stats import RobotStats  # issue 14: per-robot figures of report()
+from pvp4real.learner.pace import TrainedMarks  # the paced clock
+from pvp4real.learner.robot_stats import RobotStats  # per-robot figures of report()
 
 log = logging.getLogger("pvp4real.learner")
 STATS = "stats.json"
@@ -97,16 +97,20 @@ def training_settings(cfg: LearnerConfig) -> Any:
     return choose(cfg.task, resolve_device(cfg.device), cfg.batch_size, cfg.cnn)
 
 
+def model_kwargs(cfg: LearnerConfig) -> dict[str, Any]:
+    """PVP4Real's keyword arguments from the learner's config (benchmarks build their models from it too)."""
+    settings = training_settings(cfg)
+    return {"variant": cfg.variant, "learning_rate": cfg.learning_rate, "buffer_size": cfg.buffer_size,
+            "batch_size": settings.batch_size, "tau": cfg.tau, "gamma": cfg.gamma, "proxy_value": cfg.proxy_value,
+            "bc_weight": cfg.bc_weight, "seed": cfg.seed, "device": cfg.device, "augment": cfg.augment,
+            "policy_kwargs": {"share_features_extractor": settings.share_features}}
+
+
 def make_model(cfg: LearnerConfig) -> Any:
     from pvp4real.common.obs import action_space, observation_space
     from pvp4real.learner import PVP4Real
 
-    settings = training_settings(cfg)
-    return PVP4Real.from_spaces(
-        observation_space(cfg.task), action_space(), variant=cfg.variant, learning_rate=cfg.learning_rate,
-        buffer_size=cfg.buffer_size, batch_size=settings.batch_size, tau=cfg.tau, gamma=cfg.gamma,
-        proxy_value=cfg.proxy_value, bc_weight=cfg.bc_weight, seed=cfg.seed, device=cfg.device,
-        augment=cfg.augment, policy_kwargs={"share_features_extractor": settings.share_features})
+    return PVP4Real.from_spaces(observation_space(cfg.task), action_space(), **model_kwargs(cfg))
 
 
 class LearnerService:
@@ -137,7 +141,7 @@ class LearnerService:
         self.published_version = -1
         self.resumed_from: dict[str, Any] | None = None
         self.takeovers: list[bool] = []
-        self.robot_stats = RobotStats()  # per robot: transitions, takeover rate, weights lag (issue 14)
+        self.robot_stats = RobotStats()  # per robot: transitions, takeover rate, weights lag
         self.durable_log: collections.deque[tuple[str, int, float, float]] = collections.deque(maxlen=DURABLE_LOG)
         self._last_publish = time.monotonic()
         self._last_checkpoint_at = 0
@@ -150,18 +154,18 @@ class LearnerService:
         self._published_at_updates = -1
         self._marks_sent_at = 0.0
         self._marks_repeated_at = 0.0
-        self.trained_marks = TrainedMarks()  # paced (issue 13): per robot, the highest Step seq all trained
+        self.trained_marks = TrainedMarks()  # paced: per robot, the highest Step seq all trained
         self.made = 0  # transitions built by the drain thread (all robots)
         self._queued_version = -1  # the version of the newest weights queued for publication
         self._trained_out: dict[str, Trained] = {}  # paced: marks to publish after their weights (weights thread)
         self._trained_last: dict[str, Trained] = {}  # paced: each robot's newest mark published (repeats, queries)
         self._trained_repeated_at = 0.0
         stored_epoch, self.model = self._load_or_create()
-        run_dir.mkdir(parents=True, exist_ok=True)  # only now: the model exists
+        run_dir.mkdir(parents=True, exist_ok=True)  # only once the model exists: a failed start leaves no folder
         self._start_epoch(stored_epoch)
         self.recorder = Recorder(run_dir / f"record-{len(record_files(run_dir))}.mcap")
         (run_dir / "learner.toml").write_text(to_toml(cfg))
-        self.labels = TakeoverLedger()  # the Takeovers that back human labels (issue 12)
+        self.labels = TakeoverLedger()  # the Takeovers that back human labels
         self._declare()
         self.view = _live_view(cfg, session, run_dir, lambda: self.published_version)
 
@@ -435,7 +439,7 @@ class LearnerService:
         self._note_taken(robot, msg.seq, None)
 
     def _note_taken(self, robot: str, seq: int, transition: Transition | None) -> None:
-        """A Step of `robot` was taken (`seq` its watermark now): its transition (if any) goes to training,
+        """A Step of `robot` was taken (`seq` its new watermark): its transition (if any) goes to training,
         and a paced learner notes what its Trained mark waits for (woken even with no transition: the mark moves)."""
         if transition is not None:
             self.ready.append(transition)
@@ -731,7 +735,7 @@ def _buffers(rb: Any) -> dict[str, Any]:
 
 
 def _live_view(cfg: LearnerConfig, session: Any, run_dir: Path, version: Any) -> Any:
-    """The Foxglove live view (issue 16) when `--view`: its own subscribers, never in the ingest path."""
+    """The Foxglove live view (docs/live-view.md) when `--view`: its own subscribers, never in the ingest path."""
     if not cfg.view:
         return None
     from pvp4real.learner.live_view import LiveView
