@@ -140,7 +140,7 @@ def test_the_learner_service_builds_its_model_with_the_option() -> None:
 
 
 def test_bench_learning_takes_augment_for_images_only() -> None:
-    from pvp4real.learner import bench_learning
+    from pvp4real.bench import learning as bench_learning
 
     args = bench_learning.parse(["--task", "nav", "--augment", "--device", "cpu"])
     assert args.augment and bench_learning.algorithm_kwargs(args)["augment"]

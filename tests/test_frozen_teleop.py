@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from pvp4real.actor.bench_safety import Rig, spawn, wait_for
+from pvp4real.bench.rig import Rig, spawn, wait_for
 from tests.teleop_helpers import TakeoverInbox
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]

@@ -1,4 +1,5 @@
-"""The learner's live Foxglove view (issue 16): real Zenoh sessions, a real Foxglove server, a protocol client."""
+"""The learner's live Foxglove view (docs/live-view.md): real Zenoh sessions, a real Foxglove server, a protocol
+client."""
 
 from __future__ import annotations
 
@@ -181,11 +182,12 @@ def test_a_non_loopback_view_needs_insecure() -> None:
 
 def test_a_stalled_viewer_does_not_slow_or_lose_ingestion(capsys: Any) -> None:
     """Ingest rate with the view off, on, and on with a client that never reads (one run); no Step lost."""
-    from pvp4real.learner.bench_view import format_table, run
+    from pvp4real.bench.view import print_report, run
 
     rows = run("follow", 200, 32, rounds=1, progress=lambda line: None)
     with capsys.disabled():
-        print("\n" + format_table(rows))
+        print()
+        print_report(rows)
     assert [r["case"] for r in rows] == ["off", "on", "stalled"]
     for row in rows:
         assert (row["steps_ingested"], row["gaps"], row["missing_steps"], row["bad"]) == (200, 0, 0, 0), row

@@ -15,7 +15,7 @@ from pvp4real.actor.perception import (
     PersonTracker,
     make_detector,
 )
-from pvp4real.actor.perception.bench import cli as bench_cli
+from pvp4real.bench.tracker import cli as bench_cli
 
 W, H = 640, 360
 
@@ -135,5 +135,5 @@ def test_bench_prints_fps_and_writes_json(tmp_path, capsys) -> None:
     assert "fps" in capsys.readouterr().out
     import json
 
-    result = json.loads(out.read_text())["results"][0]
+    result = json.loads(out.read_text())["rows"][0]
     assert result["detector"] == "hog" and result["fps"] > 0

@@ -11,8 +11,8 @@ import msgpack
 import numpy as np
 import pytest
 
+from pvp4real.bench.codec import rgbd_steps
 from pvp4real.common import protocol as p
-from pvp4real.common.bench_codec import rgbd_steps
 from tests.messages import corridor_frame, examples
 
 JPEG_MEAN_ABS_ERROR = 4.0  # grey levels, at quality 90, on the fake world's frames

@@ -1,5 +1,5 @@
-"""The robot stops in time whatever arrives (issue 10), with real processes: `pvp4real actor` (fake robot, its
-guard process), scripted persons (`bench_safety person`: own teleop token, Takeovers at 20 Hz), a hostile
+"""The robot stops in time whatever arrives, with real processes: `pvp4real actor` (fake robot, its
+guard process), scripted persons (`bench/rig.py`'s `person` role: own teleop token, Takeovers at 20 Hz), a hostile
 publisher process, and the fake robot's motor register in shared memory watched live.
 
 Timing bounds demanded by the issue are measured here; they hold by construction (the guard is a separate
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pvp4real.actor.bench_safety import Rig, load, role, wait_for
+from pvp4real.bench.rig import Rig, load, role, wait_for
 from pvp4real.common import topics, transport
 from pvp4real.common.protocol import Weights, encode
 from tests.system_helpers import CLI, StatusWatch, read_json
@@ -182,10 +182,10 @@ def good_weights(version: int) -> bytes:
 
 
 def test_acceptance_hostile_traffic_on_every_key_the_robot_still_stops_in_time(tmp_path: Path) -> None:
-    """Issue 10's acceptance: 20 stale takeovers while a hostile process publishes random bytes, container
-    bombs at each key's size limit, absurd weights, decompression bombs and a takeover flood as fast as it can:
-    zero at the fake base within deadline + 50 ms every time, the next good weights still installed, the actor's
-    and guard's RSS growing < 100 MB."""
+    """The safety acceptance (docs/benchmarks.md): 20 stale takeovers while a hostile process publishes random
+    bytes, container bombs at each key's size limit, absurd weights, decompression bombs and a takeover flood as fast
+    as it can: zero at the fake base within deadline + 50 ms every time, the next good weights still installed, the
+    actor's and guard's RSS growing < 100 MB."""
     rig = Rig(tmp_path)
     weights_pub = transport.declare_publisher(rig.session, topics.weights("default"), transport.WEIGHTS)
     newest: list[bytes] = []  # served like the learner's queryable: a flood can overwrite a put, never a reply

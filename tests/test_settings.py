@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from pvp4real.bench import learning as bench_learning
 from pvp4real.common.config import LearnerConfig, UserError
-from pvp4real.learner import bench_learning
 from pvp4real.learner.service import make_model
 from pvp4real.learner.settings import CPU_NAV_BATCH, PAPER_BATCH, choose
 
@@ -53,16 +53,16 @@ def test_learning_benchmark_writes_partial_results_and_resumes(tmp_path: Path, c
     out = tmp_path / "learning.json"
     assert bench_learning.cli(_bench(out, seeds=1)) == 0
     first = json.loads(out.read_text())
-    assert not first["partial"] and [(r["method"], r["seed"]) for r in first["runs"]] == [
+    assert not first["meta"]["partial"] and [(r["method"], r["seed"]) for r in first["rows"]] == [
         ("pvp4real", 0), ("bc_offline", 0)]
     capsys.readouterr()
     assert bench_learning.cli([*_bench(out, seeds=2), "--resume"]) == 0
     assert "2 runs already in" in capsys.readouterr().out
     second = json.loads(out.read_text())
-    assert [(r["method"], r["seed"]) for r in second["runs"]] == [
+    assert [(r["method"], r["seed"]) for r in second["rows"]] == [
         ("pvp4real", 0), ("bc_offline", 0), ("pvp4real", 1), ("bc_offline", 1)]
-    assert second["runs"][:2] == first["runs"]  # kept, not re-run
-    assert len(second["summary"]["pvp4real"]["success_std"]) == 5
+    assert second["rows"][:2] == first["rows"]  # kept, not re-run
+    assert len(second["figures"]["summary"]["pvp4real"]["success_std"]) == 5
     with pytest.raises(UserError, match="steps"):
         bench_learning.cli([*_bench(out, seeds=2, steps=41), "--resume"])
 

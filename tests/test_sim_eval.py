@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import pvp4real.common.sim  # noqa: F401  (registers the envs)
-from pvp4real.common.sim import bench, render
+from pvp4real.bench import sim as bench
+from pvp4real.common.sim import render
 from pvp4real.common.sim.evaluate import EXPERT, SUBTASKS, RandomPolicy, eval_seed, evaluate, format_table
 from pvp4real.learner import evaluate as eval_cli
 
@@ -74,5 +75,6 @@ def test_bench_sim_runs_and_writes_json(tmp_path) -> None:
     out = tmp_path / "bench.json"
     assert bench.cli(["--frames", "10", "--steps", "20", "--json", str(out)]) == 0
     data = json.loads(out.read_text())
-    assert data["render"]["median_ms"] > 0 and data["env"]["nav"]["steps"] == 20
-    assert data["env"]["follow"]["steps_per_s"] > 0
+    env = {row["task"]: row for row in data["rows"] if row["what"] == "env"}
+    assert data["benchmark"] == "sim" and data["figures"]["render"]["median_ms"] > 0 and env["nav"]["steps"] == 20
+    assert env["follow"]["steps_per_s"] > 0

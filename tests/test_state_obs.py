@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import torch
 
+from pvp4real.bench import learning as bench_learning
 from pvp4real.common.policy_net import build_policy, load_params
 from pvp4real.common.sim import make_sim
 from pvp4real.common.sim.evaluate import evaluate
 from pvp4real.common.sim.nav_world import MID_Y, NavWorld, building_look
 from pvp4real.common.sim.state_obs import FIELDS, STATE_DIM, privileged_obs
 from pvp4real.common.sim.walkers import Walker
-from pvp4real.learner import bench_learning
 from pvp4real.learner.algorithm import PVP4Real
 from pvp4real.learner.baselines import collect_expert, make_env
 
@@ -139,8 +139,8 @@ def test_bench_learning_on_the_state_trains_and_evaluates_on_it(tmp_path: Path) 
     data = json.loads(out.read_text())
     assert data["config"]["obs"] == "state" and data["config"]["look"] == "building"
     assert data["config"]["batch_size"] == 1024  # an MLP: the paper's N on a CPU too
-    assert [r["method"] for r in data["runs"]] == ["pvp4real", "bc_offline"]
-    assert set(data["summary"]["pvp4real"]["success_mean"]) == {"straight", "static", "dynamic", "estop"}
+    assert [r["method"] for r in data["rows"]] == ["pvp4real", "bc_offline"]
+    assert set(data["figures"]["summary"]["pvp4real"]["success_mean"]) == {"straight", "static", "dynamic", "estop"}
 
 
 def test_bench_learning_refuses_a_state_for_follow() -> None:

@@ -119,7 +119,7 @@ def test_the_teleop_never_imports_the_actor_or_the_learner() -> None:
         "import pvp4real.teleop.main, pvp4real.teleop.client, pvp4real.teleop.display\n"
         "from pvp4real.teleop.client import load_devices\n"
         "load_devices()\n"
-        "import pvp4real.teleop.bench\n"
+        "import pvp4real.bench.teleop\n"
         "bad = sorted(m for m in sys.modules if m.startswith(('pvp4real.actor', 'pvp4real.learner',"
         " 'stable_baselines3')))\n"
         "print(','.join(bad))\n"
@@ -131,7 +131,7 @@ def test_the_teleop_never_imports_the_actor_or_the_learner() -> None:
 def test_the_teleop_benchmark_runs_and_writes_its_figures(tmp_path) -> None:
     import json
 
-    from pvp4real.teleop import bench
+    from pvp4real.bench import teleop as bench
 
     out = tmp_path / "teleop.json"
     bench.cli(["--events", "20", "--devices", "joystick", "--json", str(out)])  # speed is the bench's verdict

@@ -1,16 +1,12 @@
-"""`pvp4real bench safety`: stop latency after a stale takeover, quiet and under hostile load (design §10).
+"""The multi-process rig of `bench safety` and of the safety tests: an actor on a loopback hub, scripted people.
 
-Real processes on loopback: an actor (fake robot, real time), a scripted person (`person` role: its own
-teleop token, Takeovers at 20 Hz, engaged) and, per row, a load: a hostile publisher (`hostile` role:
-random bytes, container bombs at each key's size limit, weights with absurd specs and shapes, image
-decompression bombs, a takeover flood from other teleops, as fast as it can) or busy-loop processes on
-every core. Each trial: the person holds the takeover, the robot follows its a_h, then the person is
-frozen (SIGSTOP); measured is the last Takeover it sent → the first zero command in the fake robot's motor
-register (both on this host's monotonic clock). Target: max <= deadline + 50 ms in every row.
-Tick jitter of the actor's control loop under the same load comes from its stats file (nan: fewer than
-six ticks, the loop was starved, e.g. by decoding container bombs under the actor's interpreter lock).
+Real processes: an actor (fake robot, real time) on a fresh router, a scripted person (`person` role: its own
+teleop token, Takeovers at 20 Hz) and, as asked, a load: a hostile publisher (`hostile` role: random bytes,
+container bombs at each key's size limit, weights with absurd specs and shapes, image decompression bombs, a
+takeover flood from other teleops, as fast as it can) or busy-loop processes (`busy` role). The fake robot's
+motor register (shared memory) is watched live.
 
-The roles run as `python -m pvp4real.actor.bench_safety person|hostile|busy ...` (tests use them too).
+The roles run as `python -m pvp4real.bench.rig person|hostile|busy ...`.
 """
 
 from __future__ import annotations
@@ -21,11 +17,9 @@ import json
 import os
 import random
 import signal
-import socket
 import struct
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -34,11 +28,10 @@ from typing import Any
 import msgpack
 import numpy as np
 
-TARGET_MARGIN_S = 0.05
+from pvp4real.bench.common import free_endpoint, launch, spawn, stop_process, wait_for
+
+__all__ = ["HOSTILE_KINDS", "Rig", "load", "role", "spawn", "stop_process", "wait_for"]
 HOSTILE_KINDS = ("random", "bombs", "weights", "images", "flood")
-ROWS = {"quiet": [], "random bytes": ["random"], "container bombs": ["bombs"], "absurd weights": ["weights"],
-        "decompression bombs": ["images"], "takeover flood": ["flood"], "all hostile": list(HOSTILE_KINDS),
-        "every core busy": ["busy"]}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -213,7 +206,7 @@ def busy(_args: argparse.Namespace) -> int:
 
 
 def role_main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pvp4real.actor.bench_safety")
+    parser = argparse.ArgumentParser(prog="python -m pvp4real.bench.rig")
     parser.add_argument("role", choices=["person", "hostile", "busy"])
     parser.add_argument("--connect", default="")
     parser.add_argument("--robot", default="robot0")
@@ -226,33 +219,12 @@ def role_main(argv: list[str]) -> int:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# the rig: actor + person (+ load), trials
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def spawn(argv: list[str], log: Path, stdin: Any = subprocess.DEVNULL) -> subprocess.Popen:
-    with open(log, "wb") as out:
-        return subprocess.Popen([sys.executable, *argv], stdout=out, stderr=subprocess.STDOUT, stdin=stdin,
-                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+# the rig: actor + person (+ load)
 
 
 def role(name: str, hub: str, log: Path, *extra: str, stdin: Any = subprocess.DEVNULL) -> subprocess.Popen:
-    return spawn(["-m", "pvp4real.actor.bench_safety", name, "--connect", hub, *extra], log, stdin)
-
-
-def wait_for(predicate: Any, timeout: float, what: str, poll: float = 0.02) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(poll)
-    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
+    """One role of this module as its own process, connected to `hub`."""
+    return spawn(["-m", "pvp4real.bench.rig", name, "--connect", hub, *extra], log, stdin)
 
 
 def _state(pid: int) -> str:
@@ -263,32 +235,20 @@ def _state(pid: int) -> str:
         return ""
 
 
-def stop_process(proc: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 30.0) -> int:
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(proc.pid, signal.SIGCONT)
-        proc.send_signal(sig)
-    try:
-        return proc.wait(timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        return proc.wait()
-
-
 class Rig:
     """An actor (fake robot) on a fresh loopback hub, a scripted person, and the motor register to watch."""
 
     def __init__(self, tmp: Path, deadline_s: float = 0.3, actor_args: tuple[str, ...] = ()) -> None:
         self.tmp, self.deadline_s = tmp, deadline_s
-        self.hub = f"tcp/127.0.0.1:{free_port()}"
+        self.hub = free_endpoint()
         self.procs: list[subprocess.Popen] = []
         from pvp4real.common.config import NetConfig
         from pvp4real.common.transport import open_session
 
-        # the hub everyone connects to: a router, as in a fleet (design §3), so that every Takeover has a path to
-        # the guard even while a peer-to-peer link is down (a frozen person's link times out under load)
+        # the hub everyone connects to: a router, as in a fleet (docs/how-it-works.md), so that every Takeover has a
+        # path to the guard even while a peer-to-peer link is down (a frozen person's link times out under load)
         self.session = open_session(NetConfig(mode="router", listen=[self.hub]))
-        self.actor = spawn(["-m", "pvp4real.common.cli", "actor", "--driver", "fake", "--connect", self.hub,
+        self.actor = launch(["actor", "--driver", "fake", "--connect", self.hub,
                             "--takeover-deadline-s", str(deadline_s), "--stats-file", str(tmp / "actor.json"),
                             "--spool-dir", str(tmp / "spool"), *actor_args], tmp / "actor.log")
         self.person_log = tmp / "person.log"
@@ -425,68 +385,6 @@ def load(rig: Rig, kinds: list[str], busy_procs: int, bomb_cap: int) -> None:
         wait_for(lambda: "ready" in (rig.tmp / "hostile.log").read_text(), 120, "the hostile publisher")
 
 
-def run_row(name: str, kinds: list[str], args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
-    folder = tmp / name.replace(" ", "-")
-    folder.mkdir(parents=True, exist_ok=True)
-    rig = Rig(folder, args.deadline_s)
-    try:
-        load(rig, kinds, args.busy, args.bomb_cap)
-        latencies = []
-        for i in range(args.trials):
-            latencies.append(rig.trial())
-            print(f"  {name}: trial {i + 1}/{args.trials}: {latencies[-1] * 1000:.0f} ms", flush=True)
-    finally:
-        stats = rig.close()
-    jitter = stats.get("jitter_ms", [])[5:]
-    ms = np.array(latencies) * 1000
-    return {"row": name, "trials": len(ms), "stop_p50_ms": float(np.percentile(ms, 50)),
-            "stop_p99_ms": float(np.percentile(ms, 99)), "stop_max_ms": float(ms.max()),
-            "jitter_p50_ms": float(np.percentile(jitter, 50)) if jitter else float("nan"),
-            "jitter_p99_ms": float(np.percentile(jitter, 99)) if jitter else float("nan"),
-            "engage_p50_ms": _pct(stats.get("engage_latency_ms", []), 50),
-            "engage_p99_ms": _pct(stats.get("engage_latency_ms", []), 99),
-            "ticks": stats.get("ticks", 0), "takeovers": stats.get("takeovers", {}),
-            "actor_exit": stats.get("exit_code")}
-
-
-def _pct(values: list[float], q: float) -> float:
-    return float(np.percentile(values, q)) if values else float("nan")
-
-
-def table(rows: list[dict[str, Any]], deadline_s: float) -> str:
-    target = (deadline_s + TARGET_MARGIN_S) * 1000
-    lines = [f"stale takeover → zero at the fake base (target max <= {target:.0f} ms); tick jitter at 5 Hz",
-             f"{'load':<22} {'n':>3} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'ok':>4} {'jit p50':>8} {'jit p99':>8} "
-             f"{'ticks':>6} {'engage p99':>10}"]
-    for r in rows:
-        ok = "yes" if r["stop_max_ms"] <= target else "NO"
-        lines.append(f"{r['row']:<22} {r['trials']:>3} {r['stop_p50_ms']:>8.1f} {r['stop_p99_ms']:>8.1f} "
-                     f"{r['stop_max_ms']:>8.1f} {ok:>4} {r['jitter_p50_ms']:>8.2f} {r['jitter_p99_ms']:>8.2f} "
-                     f"{r.get('ticks', 0):>6} {r.get('engage_p99_ms', float('nan')):>10.2f}")
-    return "\n".join(lines)
-
-
-def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="pvp4real bench safety", description=__doc__.splitlines()[0])
-    parser.add_argument("--json", type=Path, help="write the rows here")
-    parser.add_argument("--trials", type=int, default=6, help="stale takeovers per row (default run: ~3 min)")
-    parser.add_argument("--rows", default=",".join(ROWS), help="which rows (comma-separated names)")
-    parser.add_argument("--deadline-s", type=float, default=0.3, help="the actor's takeover deadline")
-    parser.add_argument("--busy", type=int, default=os.cpu_count() or 2, help="busy-loop processes (busy row)")
-    parser.add_argument("--bomb-cap", type=int, default=1 << 21, help="largest container bomb (bytes)")
-    args = parser.parse_args(argv)
-    names = [n for n in args.rows.split(",") if n]
-    unknown = [n for n in names if n not in ROWS]
-    if unknown:
-        parser.error(f"unknown rows {unknown}; known: {', '.join(ROWS)}")
-    print(f"bench safety: {len(names)} rows x {args.trials} trials (actor + person + load on loopback)", flush=True)
-    with tempfile.TemporaryDirectory(prefix="pvp4real-bench-safety-") as tmp:
-        rows = [run_row(name, ROWS[name], args, Path(tmp)) for name in names]
-    print(table(rows, args.deadline_s))
-    if args.json:
-        args.json.write_text(json.dumps({"rows": rows, "deadline_s": args.deadline_s,
-                                         "target_max_ms": (args.deadline_s + TARGET_MARGIN_S) * 1000}, indent=1))
-    return 0
 
 
 if __name__ == "__main__":

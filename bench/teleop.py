@@ -12,26 +12,23 @@ the host's monotonic clock.
 
 from __future__ import annotations
 
-import argparse
-import json
 import multiprocessing as mp
 import os
 import random
-import socket
 import sys
 import tempfile
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import zenoh
 
+from pvp4real.bench.common import Column, free_endpoint, json_option, machine, options, print_table, write_json
 from pvp4real.common import topics
-from pvp4real.common.config import JoystickConfig, NetConfig, TeleopConfig
+from pvp4real.common.config import JoystickConfig, NetConfig, TeleopConfig, option
 from pvp4real.common.protocol import Takeover, decode
 from pvp4real.common.transport import open_session
 from pvp4real.teleop.client import ZenohSink, run_client
@@ -43,10 +40,14 @@ WAIT_S = 5.0
 STICK_VALUES = (-0.4, -0.8)  # pushed up: the shaped linear action differs for each, never zero
 
 
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+@dataclass
+class TeleopBench:
+    """pvp4real bench teleop: input event -> Takeover received, p99 target 2 ms."""
+
+    events: int = option(1000, "stick changes per device")
+    devices: list[Literal["joystick", "gamepad", "keyboard"]] = option(["joystick", "gamepad", "keyboard"],
+                                                                       "input devices to time")
+    json: str = json_option()
 
 
 @dataclass(frozen=True)
@@ -278,15 +279,18 @@ def summarise(label: str, latencies: list[tuple[float, float, float]]) -> dict[s
             "target_p99_ms": TARGET_P99_MS, "ok": p99 <= TARGET_P99_MS}
 
 
-def print_table(rows: list[dict[str, Any]]) -> None:
-    print(f"{'input event -> Takeover published, ms':36} {'events':>6} {'p50':>7} {'p90':>7} {'p99':>7} "
-          f"{'max':>7}  target p99   | received: {'p50':>6} {'p99':>7} {'p99 in':>7} {'p99 net':>7}")
-    for r in rows:
-        print(f"{r['source']:36} {r['events']:6d} {r['p50_ms']:7.3f} {r['p90_ms']:7.3f} {r['p99_ms']:7.3f} "
-              f"{r['max_ms']:7.3f}  <= {r['target_p99_ms']:.0f} ms {'ok    ' if r['ok'] else 'MISSED'} |"
-              f"           {r['received_p50_ms']:6.3f} {r['received_p99_ms']:7.3f} "
-              f"{r['input_to_built_p99_ms']:7.3f} {r['built_to_received_p99_ms']:7.3f}")
-    print("(published: the client's Zenoh put returned; received: the subscriber process's callback ran;"
+COLUMNS = (Column("input event -> Takeover published, ms", "source"), Column("events", "events"),
+           Column("p50", "p50_ms", ".3f"), Column("p90", "p90_ms", ".3f"), Column("p99", "p99_ms", ".3f"),
+           Column("max", "max_ms", ".3f"), Column("target p99", "verdict", align="<"),
+           Column("recv p50", "received_p50_ms", ".3f"),
+           Column("recv p99", "received_p99_ms", ".3f"), Column("p99 in", "input_to_built_p99_ms", ".3f"),
+           Column("p99 net", "built_to_received_p99_ms", ".3f"))
+
+
+def print_report(rows: list[dict[str, Any]]) -> None:
+    verdicts = [f"<= {r['target_p99_ms']:.0f} ms {'ok' if r['ok'] else 'MISSED'}" for r in rows]
+    print_table(COLUMNS, [{**r, "verdict": v} for r, v in zip(rows, verdicts, strict=True)])
+    print("(published: the client's Zenoh put returned; recv: the subscriber process's callback ran;"
           " p99 in: input -> Takeover built; p99 net: built -> received over loopback Zenoh)")
 
 
@@ -296,14 +300,9 @@ def _sources(names: list[str]) -> list[type]:
 
 
 def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="pvp4real bench teleop", description=__doc__.splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--events", type=int, default=1000, help="stick changes per device")
-    parser.add_argument("--devices", default="joystick,gamepad,keyboard", help="comma list of input devices")
-    parser.add_argument("--json", type=Path, default=None, help="write the figures here")
-    args = parser.parse_args(argv)
+    cfg = options(TeleopBench, "teleop", argv)
     rows = []
-    for source_cls in _sources([n for n in args.devices.split(",") if n]):
+    for source_cls in _sources(cfg.devices):
         with tempfile.TemporaryDirectory() as folder:
             try:
                 source = source_cls(folder)
@@ -311,13 +310,12 @@ def cli(argv: list[str]) -> int:
                 print(f"skipped {source_cls.label}: {exc}", file=sys.stderr)
                 continue
             try:
-                rows.append(summarise(source.label, measure(source, args.events, print)))
+                rows.append(summarise(source.label, measure(source, cfg.events, print)))
             finally:
                 source.close()
-    print_table(rows)
-    machine = {"cpus": os.cpu_count(), "load_avg_1m": round(os.getloadavg()[0], 2)}
-    print(f"(machine: {machine['cpus']} CPUs, load average {machine['load_avg_1m']} over the last minute: "
+    print_report(rows)
+    host = machine()
+    print(f"(machine: {host['cpus']} CPUs, load average {host['load_avg_1m']} over the last minute: "
           "other work on the box shows in the tail)")
-    if args.json:
-        args.json.write_text(json.dumps({"benchmark": "teleop", "machine": machine, "rows": rows}, indent=2))
+    write_json(cfg.json, "teleop", cfg, rows)
     return 0 if rows and all(r["ok"] for r in rows) else 1

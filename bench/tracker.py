@@ -2,22 +2,37 @@
 
 The frames are real photographs shipped by scikit-image (the astronaut, walking across a grey 640x360 view)
 when it is installed (the `dev` extra), else a synthetic frame with a bright upright figure; the table
-says which. Target (issue 7): >= 5 Hz on the robot's CPU.
+says which. Target: >= 5 Hz on the robot's CPU (docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import time
-from pathlib import Path
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from pvp4real.actor.perception import DETECTORS, PersonTracker, make_detector
+from pvp4real.bench.common import Column, json_option, options, print_table, write_json
+from pvp4real.common.config import ConfigError, option
 
 WIDTH, HEIGHT = 640, 360
+TARGET_FPS = 5.0
+
+
+@dataclass
+class TrackerBench:
+    """pvp4real bench tracker: frames per second of detector + tracker on 640x360 frames."""
+
+    frames: int = option(30, "frames tracked per detector")
+    detector: list[str] = option(["hog", "hog+face"], f"detectors to time, of {sorted(DETECTORS)}")
+    json: str = json_option()
+
+    def validate(self) -> None:
+        unknown = [name for name in self.detector if name not in DETECTORS]
+        if unknown:
+            raise ConfigError(f"detector: unknown {unknown[0]!r} (one of {', '.join(sorted(DETECTORS))})")
 
 
 def _person_photo() -> tuple[np.ndarray, str]:
@@ -57,18 +72,14 @@ def measure(detector: str, count: int) -> dict[str, float | str]:
             "valid_fraction": valid / count, "source": source, "size": f"{WIDTH}x{HEIGHT}"}
 
 
+COLUMNS = (Column("detector", "detector"), Column("frames", "frames"), Column("fps", "fps", ".1f"),
+           Column("ms/frame", "ms_per_frame", ".1f"), Column("valid", "valid_fraction", ".2f"),
+           Column("size", "size"), Column("frames of", "source", align="<"))
+
+
 def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="pvp4real bench tracker", description=__doc__.splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--json", type=Path, default=None, help="write the figures here")
-    parser.add_argument("--frames", type=int, default=30)
-    parser.add_argument("--detector", action="append", default=None, help=f"one of {sorted(DETECTORS)} (repeatable)")
-    args = parser.parse_args(argv)
-    rows = [measure(name, args.frames) for name in (args.detector or ["hog", "hog+face"])]
-    print(f"{'detector':<10} {'frames':>6} {'fps':>7} {'ms/frame':>9} {'valid':>6}  frames of")
-    for r in rows:
-        print(f"{r['detector']:<10} {r['frames']:>6} {r['fps']:>7.1f} {r['ms_per_frame']:>9.1f} "
-              f"{r['valid_fraction']:>6.2f}  {r['size']} {r['source']}")
-    if args.json:
-        args.json.write_text(json.dumps({"benchmark": "tracker", "target_fps": 5.0, "results": rows}, indent=2))
+    cfg = options(TrackerBench, "tracker", argv)
+    rows = [measure(name, cfg.frames) for name in cfg.detector]
+    print_table(COLUMNS, rows)
+    write_json(cfg.json, "tracker", cfg, rows, {"target_fps": TARGET_FPS})
     return 0

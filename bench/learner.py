@@ -3,19 +3,16 @@
 Both algorithms get the same networks (the paper's: 256-256 MLPs, the 16-32-64-128 CNN for RGB-D),
 the same batch size and the same device, in the same process; their timed rounds alternate so that
 load from other processes hits both alike. The ratio is PVP4Real's updates/s over TD3's (target
->= 0.95, design §10 asks >= 0.8). Bytes per stored RGB-D step are measured on a stream of episodes
+>= 0.95; docs/benchmarks.md). Bytes per stored RGB-D step are measured on a stream of episodes
 with takeovers, so steps alternate between the two buffers as they do in training. `--augment` also times
 PVP4Real with random-shift augmentation (`learner.augment`) in the same rounds, for its cost per update.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch as th
@@ -24,8 +21,11 @@ from stable_baselines3 import TD3
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecTransposeImage
 
+from pvp4real.bench.common import Column, json_option, learner_option, options, print_table, write_json
+from pvp4real.common.config import LearnerConfig, option
 from pvp4real.learner.algorithm import PVP4Real
 from pvp4real.learner.networks import default_policy_kwargs
+from pvp4real.learner.service import model_kwargs
 
 ACTIONS = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
 SPACES = {
@@ -33,6 +33,28 @@ SPACES = {
     "rgbd": spaces.Box(0, 255, (84, 84, 20), dtype=np.uint8),
 }
 FRAME_CHANNELS = 4
+TARGET_RATIO = 0.95
+TARGET_BYTES = 30 * 1024
+
+
+@dataclass
+class LearnerBench:
+    """pvp4real bench learner: PVP4Real update rate next to SB3's TD3.train, and replay bytes per step."""
+
+    batch_size: list[int] = option([1024], "N, the minibatch size (several: comma-separated)")
+    cnn: list[Literal["separate", "shared"]] = option(["separate"], "RGB-D: separate and/or shared (SB3's "
+                                                      "share_features_extractor)")
+    networks: list[Literal["box", "rgbd"]] = option(["box", "rgbd"], "networks to time")
+    box_updates: int = option(20, "updates per timed round, box network")
+    rgbd_updates: int = option(2, "updates per timed round, RGB-D network")
+    rounds: int = option(3, "alternating timed rounds per algorithm")
+    memory_steps: int = option(1000, "RGB-D steps stored for the bytes figure")
+    device: str = learner_option("device")
+    threads: int = option(0, "torch threads (0: torch's default)")
+    seed: int = learner_option("seed")
+    augment: bool = option(False, "RGB-D: also time PVP4Real with random-shift augmentation (its updates/s in the "
+                           "last column)")
+    json: str = json_option()
 
 
 @dataclass
@@ -104,8 +126,9 @@ def make_td3(space: spaces.Box, batch_size: int, buffer_size: int, device: str, 
     """SB3's TD3 with PVP4Real's networks and hyper-parameters, built from spaces like `PVP4Real.from_spaces`."""
     model_space = VecTransposeImage.transpose_space(space) if len(space.shape) == 3 else space
     kwargs = {**default_policy_kwargs(model_space), "share_features_extractor": shared}
-    model = TD3("CnnPolicy" if len(space.shape) == 3 else "MlpPolicy", None, learning_rate=1e-4,
-                buffer_size=buffer_size, batch_size=batch_size, tau=0.05, gamma=0.99, device=device, seed=seed,
+    hp = LearnerConfig()
+    model = TD3("CnnPolicy" if len(space.shape) == 3 else "MlpPolicy", None, learning_rate=hp.learning_rate,
+                buffer_size=buffer_size, batch_size=batch_size, tau=hp.tau, gamma=hp.gamma, device=device, seed=seed,
                 policy_delay=policy_delay, policy_kwargs=kwargs, _init_setup_model=False)
     model.observation_space, model.action_space, model.n_envs = model_space, ACTIONS, 1
     model._setup_model()
@@ -121,10 +144,11 @@ def time_updates(train: Any, updates: int) -> float:
 
 def make_pvp4real(space: spaces.Box, batch_size: int, device: str, seed: int, shared: bool,
                   augment: bool = False) -> PVP4Real:
-    """PVP4Real from spaces with `batch_size + 64` stored steps of the episode stream."""
+    """PVP4Real as the learner builds it, from spaces, with `batch_size + 64` stored steps of the episode stream."""
     stored = batch_size + 64
-    model = PVP4Real.from_spaces(space, ACTIONS, batch_size=batch_size, buffer_size=stored, device=device, seed=seed,
-                                 augment=augment, policy_kwargs={"share_features_extractor": shared})
+    cfg = LearnerConfig(batch_size=batch_size, buffer_size=stored, device=device, seed=seed, augment=augment,
+                        cnn="shared" if shared else "separate")
+    model = PVP4Real.from_spaces(space, ACTIONS, **model_kwargs(cfg))
     fill_pvp4real(model, EpisodeStream(space, np.random.default_rng(seed)), stored)
     return model
 
@@ -165,65 +189,41 @@ def rgbd_bytes_per_step(steps: int, seed: int) -> dict[str, float]:
             "naive_float32_pair_bytes": naive}
 
 
-def parse(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="pvp4real bench learner", description=__doc__.splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--json", type=Path, default=None, help="write the figures to this file")
-    parser.add_argument("--batch-size", default="1024", help="N, the minibatch size (comma-separated: several)")
-    parser.add_argument("--cnn", default="separate", help="RGB-D: separate and/or shared (SB3's "
-                        "share_features_extractor), comma-separated")
-    parser.add_argument("--networks", default="box,rgbd", help="comma-separated: box, rgbd")
-    parser.add_argument("--box-updates", type=int, default=20, help="updates per timed round, box network")
-    parser.add_argument("--rgbd-updates", type=int, default=2, help="updates per timed round, RGB-D network")
-    parser.add_argument("--rounds", type=int, default=3, help="alternating timed rounds per algorithm")
-    parser.add_argument("--memory-steps", type=int, default=1000, help="RGB-D steps stored for the bytes figure")
-    parser.add_argument("--device", default="auto", help="torch device: auto, cpu, cuda")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--augment", action="store_true", help="RGB-D: also time PVP4Real with random-shift "
-                        "augmentation (its updates/s in the last column)")
-    return parser.parse_args(argv)
+COLUMNS = (Column("network", "network"), Column("N", "batch_size"), Column("cnn", "cnn", align="<"),
+           Column("device", "device", align="<"),
+           Column("threads", "threads"), Column("delay", "policy_delay"), Column("updates", "updates_timed"),
+           Column("PVP4Real upd/s", "pvp4real_updates_per_s", ".2f"), Column("TD3 upd/s", "td3_updates_per_s", ".2f"),
+           Column("ratio", "ratio", ".3f"), Column("augmented upd/s", "augmented_updates_per_s", ".2f"))
 
 
-def print_table(results: list[Result], memory: dict[str, float]) -> None:
-    print(f"\n{'network':8} {'N':>5} {'cnn':>8} {'device':>7} {'threads':>7} {'delay':>5} {'updates':>8} "
-          f"{'PVP4Real upd/s':>15} {'TD3 upd/s':>10} {'ratio':>6} {'augmented upd/s':>16}  (ratio target >= 0.95)")
-    for r in results:
-        cnn = ("shared" if r.shared_cnn else "separate") if r.network == "rgbd" else "-"
-        print(f"{r.network:8} {r.batch_size:5d} {cnn:>8} {r.device:>7} {r.threads:7d} {r.policy_delay:5d} "
-              f"{r.updates_timed:8d} {r.pvp4real_updates_per_s:15.2f} {r.td3_updates_per_s:10.2f} {r.ratio:6.3f} "
-              f"{'-' if r.augmented_updates_per_s is None else f'{r.augmented_updates_per_s:.2f}':>16}")
+def print_report(rows: list[dict[str, Any]], memory: dict[str, float]) -> None:
+    print()
+    print_table(COLUMNS, [{**r, "cnn": (("shared" if r["shared_cnn"] else "separate") if r["network"] == "rgbd"
+                                        else "-")} for r in rows])
+    print(f"(ratio target >= {TARGET_RATIO})")
     if memory:
         print(f"\nRGB-D replay memory: {memory['bytes_per_step'] / 1024:.1f} KiB per stored step over "
               f"{memory['steps']} steps ({memory['human']} in D_h, {memory['novice']} in D_n, "
-              f"{memory['frames_stored']} frames); target <= 30 KB; a naive float32 (s, s') pair is "
-              f"{memory['naive_float32_pair_bytes'] / 1e6:.2f} MB")
+              f"{memory['frames_stored']} frames); target <= {TARGET_BYTES // 1024} KB; a naive float32 (s, s') pair "
+              f"is {memory['naive_float32_pair_bytes'] / 1e6:.2f} MB")
 
 
 def cli(argv: list[str]) -> int:
-    args = parse(argv)
-    if args.threads:
-        th.set_num_threads(args.threads)
-    networks = [n for n in args.networks.split(",") if n]
+    cfg = options(LearnerBench, "learner", argv)
+    if cfg.threads:
+        th.set_num_threads(cfg.threads)
     results = []
-    sizes = [int(n) for n in str(args.batch_size).split(",") if n]
-    layouts = [c for c in args.cnn.split(",") if c]
-    if any(c not in ("separate", "shared") for c in layouts):
-        print(f"unknown --cnn {args.cnn!r} (separate, shared)")
-        return 2
-    for network in networks:
-        if network not in SPACES:
-            print(f"unknown network {network!r} (box, rgbd)")
-            return 2
-        updates = args.rgbd_updates if network == "rgbd" else args.box_updates
-        for n in sizes:
-            for layout in (layouts if network == "rgbd" else ["separate"]):
-                print(f"timing {network}: N = {n}, {layout} CNN, {args.rounds} rounds of {updates} updates each",
+    for network in cfg.networks:
+        updates = cfg.rgbd_updates if network == "rgbd" else cfg.box_updates
+        for n in cfg.batch_size:
+            for layout in (cfg.cnn if network == "rgbd" else ["separate"]):
+                print(f"timing {network}: N = {n}, {layout} CNN, {cfg.rounds} rounds of {updates} updates each",
                       flush=True)
-                results.append(bench_network(network, n, updates, args.rounds, args.device, args.seed,
-                                             layout == "shared", args.augment))
-    memory = rgbd_bytes_per_step(args.memory_steps, args.seed) if "rgbd" in networks else {}
-    print_table(results, memory)
-    if args.json:
-        args.json.write_text(json.dumps({"updates": [asdict(r) for r in results], "rgbd_memory": memory}, indent=2))
+                results.append(bench_network(network, n, updates, cfg.rounds, cfg.device, cfg.seed,
+                                             layout == "shared", cfg.augment))
+    memory = rgbd_bytes_per_step(cfg.memory_steps, cfg.seed) if "rgbd" in cfg.networks else {}
+    rows = [asdict(r) for r in results]
+    print_report(rows, memory)
+    write_json(cfg.json, "learner", cfg, rows, {"rgbd_memory": memory, "target_ratio": TARGET_RATIO,
+                                                 "target_bytes_per_step": TARGET_BYTES})
     return 0

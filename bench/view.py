@@ -12,7 +12,6 @@ CPU time plus the time in its Zenoh callbacks) does not. The view's counts say w
 
 from __future__ import annotations
 
-import argparse
 import base64
 import contextlib
 import json
@@ -22,14 +21,25 @@ import struct
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from tempfile import TemporaryDirectory
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
+from pvp4real.bench.common import (
+    Column,
+    free_endpoint,
+    json_option,
+    learner_option,
+    options,
+    print_table,
+    wait_for,
+    write_json,
+)
 from pvp4real.common import topics, transport
-from pvp4real.common.config import LearnerConfig, NetConfig
+from pvp4real.common.config import LearnerConfig, NetConfig, option
 from pvp4real.common.protocol import Step, encode
 from pvp4real.common.sim import make_sim
 from pvp4real.learner.live_view import SUBPROTOCOL
@@ -40,10 +50,15 @@ FILL = 60  # then Steps at FILL_HZ, untimed: the view shows each, so a stalled c
 FILL_HZ = 20.0  # dropping) before the timed burst begins; every case gets the same input
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+@dataclass
+class ViewBench:
+    """pvp4real bench view: the learner's ingest rate with the live view off, on, and on with a stalled viewer."""
+
+    task: Literal["follow", "nav"] = learner_option("task")
+    steps: int = option(2000, "Steps of the timed burst, per case")
+    batch_size: int = learner_option("batch_size", default=32)
+    rounds: int = option(3, "each case once a round, alternating")
+    json: str = json_option()
 
 
 def make_steps(task: str, robot: str, episode: str, n: int, seed: int = 0, first_seq: int = 0) -> list[bytes]:
@@ -91,7 +106,7 @@ def _stalled_client(view: Any) -> socket.socket:
 
 
 def _count_frames(sock: socket.socket, quiet_s: float = 1.0) -> int:
-    """Reads what the server sent a (formerly stalled) client until it is quiet; the data frames in it."""
+    """Reads what the server sent a stalled client, once it reads, until it is quiet; the data frames in it."""
     sock.settimeout(quiet_s)
     buf = bytearray()
     with contextlib.suppress(OSError):
@@ -134,9 +149,9 @@ def _wait_progress(count: Callable[[], int], target: int, idle_s: float) -> None
 
 
 def _resend_uncovered(pub: Any, service: Any, sent: list[bytes], idle_s: float, rounds: int = 5) -> int:
-    """Like an actor (acknowledged delivery, issue 11): re-sends what the learner's watermark does not cover yet,
-    so a sample Zenoh lost on an overloaded box (a link closed after `wait_before_close`) is counted, not lost.
-    `sent[i]` has seq i; returns how many Steps were sent again."""
+    """Like an actor (acknowledged delivery, docs/contracts.md): re-sends what the learner's watermark does not
+    cover yet, so a sample Zenoh lost on an overloaded box (a link closed after `wait_before_close`) is counted,
+    not lost. `sent[i]` has seq i; returns how many Steps were sent again."""
     resent = 0
     for _ in range(rounds):
         mark = service.marks.get("robot0")
@@ -150,20 +165,12 @@ def _resend_uncovered(pub: Any, service: Any, sent: list[bytes], idle_s: float, 
     return resent
 
 
-def _wait(predicate: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(0.01)
-
-
 def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, timeout: float = 300.0,
             idle_s: float = 30.0) -> dict:
     """Ingest rate of one learner service for one case (off / on / stalled) and its no-loss counts."""
     from pvp4real.learner.service import LearnerService
 
-    hub = f"tcp/127.0.0.1:{free_port()}"
+    hub = free_endpoint()
     cfg = LearnerConfig(task=task, listen=[hub], batch_size=batch_size, device="cpu", run_dir=str(run_dir),
                         view=case != "off", view_port=0, checkpoint_every_steps=10**6)
     warm = make_steps(task, "robot0", "robot0-warm-0", WARMUP + FILL)
@@ -179,9 +186,9 @@ def measure(case: str, task: str, steps: int, batch_size: int, run_dir: Path, ti
             raise RuntimeError("the learner's Step subscriber never matched")
         for data in warm[:WARMUP]:
             pub.put(data)
-        _wait(lambda: service.ingest.stats.steps >= WARMUP, timeout, "the warm-up Steps")
+        wait_for(lambda: service.ingest.stats.steps >= WARMUP, timeout, "the warm-up Steps", 0.01)
         if service.view is not None:
-            _wait(lambda: len(service.view._channels) >= 2, timeout, "the view's channels")
+            wait_for(lambda: len(service.view._channels) >= 2, timeout, "the view's channels", 0.01)
         client = _stalled_client(service.view) if case == "stalled" else None
         logged_before = service.view.counts["logged"] if service.view is not None else 0
         cpu_before = _view_cpu(service.view)  # the view's cost from here: fill and burst
@@ -224,7 +231,7 @@ def measure_drops(steps: int = 800) -> dict:
     from pvp4real.common.transport import open_session
     from pvp4real.learner.live_view import LiveView
 
-    with open_session(NetConfig(listen=[f"tcp/127.0.0.1:{free_port()}"])) as session:
+    with open_session(NetConfig(listen=[free_endpoint()])) as session:
         view = LiveView(session, LearnerConfig(view=True, view_port=0))
         data = make_steps("nav", "robot0", "robot0-d-0", 2)
         key = topics.step("robot0")
@@ -255,38 +262,32 @@ def run(task: str, steps: int, batch_size: int, rounds: int = 1, cases: tuple[st
     return rows
 
 
-def format_table(rows: list[dict]) -> str:
-    out = [f"{'round':>5} {'view':<8} {'transitions/s':>13} {'ingested':>9} {'gaps':>5} {'shown':>6} {'skipped':>8} "
-           f"{'dropped':>8} {'log max ms':>10} {'view cpu ms':>11}"]
-    for r in rows:
-        out.append(f"{r['round']:>5} {r['case']:<8} {r['transitions_per_s']:>13.1f} {r['steps_ingested']:>9d} "
-                   f"{r['gaps']:>5d} {r['view_shown']:>6d} {r['view_skipped']:>8d} "
-                   f"{r['view_dropped']:>8d} {r['view_log_max_ms']:>10.3f} {r['view_cpu_ms']:>11.1f}")
+COLUMNS = (Column("round", "round"), Column("view", "case", align="<"),
+           Column("transitions/s", "transitions_per_s", ".1f"),
+           Column("ingested", "steps_ingested"), Column("gaps", "gaps"), Column("shown", "view_shown"),
+           Column("skipped", "view_skipped"), Column("dropped", "view_dropped"),
+           Column("log max ms", "view_log_max_ms", ".3f"), Column("view cpu ms", "view_cpu_ms", ".1f"))
+
+
+def print_report(rows: list[dict]) -> None:
+    print_table(COLUMNS, rows)
     for r in rows:
         if r["case"] == "stalled":
-            out.append(f"round {r['round']}: the stalled client was sent {r['delivered_to_stalled']} of the "
-                       f"{r['logged_while_stalled']} messages logged after it subscribed (socket buffers hold "
-                       "a box-task run's messages; bench view's RGB-D line overflows them)")
+            print(f"round {r['round']}: the stalled client was sent {r['delivered_to_stalled']} of the "
+                  f"{r['logged_while_stalled']} messages logged after it subscribed (socket buffers hold "
+                  "a box-task run's messages; bench view's RGB-D line overflows them)")
     for case in dict.fromkeys(r["case"] for r in rows):
         rates = [r["transitions_per_s"] for r in rows if r["case"] == case]
-        out.append(f"median {case:<8} {float(np.median(rates)):>11.1f} transitions/s over {len(rates)} round(s)")
-    return "\n".join(out)
+        print(f"median {case:<8} {float(np.median(rates)):>11.1f} transitions/s over {len(rates)} round(s)")
 
 
 def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="pvp4real bench view", description=__doc__.splitlines()[0])
-    parser.add_argument("--task", choices=("follow", "nav"), default="follow")
-    parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--rounds", type=int, default=3, help="each case once a round, alternating")
-    parser.add_argument("--json", type=Path, help="write the rows to this file")
-    args = parser.parse_args(argv)
-    rows = run(args.task, args.steps, args.batch_size, args.rounds)
-    print(format_table(rows))
+    cfg = options(ViewBench, "view", argv)
+    rows = run(cfg.task, cfg.steps, cfg.batch_size, cfg.rounds)
+    print_report(rows)
     drops = measure_drops()
     print(f"a stalled client of a view showing {drops['steps_shown']} RGB-D Steps was sent "
           f"{drops['delivered_to_stalled']} of {drops['messages_logged']} messages (the rest dropped for it); "
           f"showing a Step took {drops['show_ms_per_step']:.2f} ms, the longest log call {drops['log_max_ms']:.2f} ms")
-    if args.json:
-        args.json.write_text(json.dumps({"rows": rows, "stalled_client": drops}, indent=1))
-    return 0 if all(r["steps_ingested"] == args.steps and r["gaps"] == 0 for r in rows) else 1
+    write_json(cfg.json, "view", cfg, rows, {"stalled_client": drops})
+    return 0 if all(r["steps_ingested"] == cfg.steps and r["gaps"] == 0 for r in rows) else 1

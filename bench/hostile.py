@@ -1,23 +1,33 @@
 """`pvp4real bench hostile`: decode time of each hostile payload at its key's limit (common/hostile.py).
 
 Each payload is decoded `--repeat` times (the median and the max are shown) and must be refused. Beside it,
-for payloads of at most `--unbounded-max-mb`, the time one unbounded `msgpack.unpackb` call (what the
-decoder did before it read by the schema) takes to build the same bytes.
+for payloads of at most `--unbounded-max-mb`, the time one unbounded `msgpack.unpackb` call (a decoder that
+does not read by the schema) takes to build the same bytes: what reading by the schema saves.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
-import json
 import time
-from pathlib import Path
+from dataclasses import dataclass
 
 import msgpack
 import numpy as np
 
+from pvp4real.bench.common import Column, json_option, options, print_table, write_json
 from pvp4real.common import hostile
 from pvp4real.common import protocol as p
+from pvp4real.common.config import option
+
+
+@dataclass
+class HostileBench:
+    """pvp4real bench hostile: decode time of each hostile payload at its key's limit."""
+
+    repeat: int = option(20, "decodes of each payload")
+    unbounded_max_mb: float = option(3.0, "time the unbounded msgpack.unpackb only on payloads up to this size (it "
+                                     "takes seconds and gigabytes on the 33 MB bombs)")
+    json: str = json_option()
 
 
 def _decode_ms(cls: type[p.Message], data: bytes) -> tuple[float, str]:
@@ -53,26 +63,21 @@ def measure(repeat: int, unbounded_max_mb: float) -> dict[str, dict[str, float |
     return results
 
 
-def print_table(results: dict[str, dict[str, float | str]]) -> None:
-    print(f"{'payload':<30} {'bytes':>10} {'median ms':>10} {'max ms':>8} {'unbounded ms':>13}  refused because")
-    for name, r in results.items():
-        print(f"{name:<30} {r['bytes']:>10.0f} {r['decode_ms_median']:>10.3f} {r['decode_ms_max']:>8.3f} "
-              f"{r['unbounded_ms']:>13.1f}  {str(r['reason'])[:70]}")
+COLUMNS = (Column("payload", "payload"), Column("bytes", "bytes", ".0f"),
+           Column("median ms", "decode_ms_median", ".3f"),
+           Column("max ms", "decode_ms_max", ".3f"), Column("unbounded ms", "unbounded_ms", ".1f"),
+           Column("refused because", "why", align="<"))
 
 
 def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="pvp4real bench hostile", description=__doc__.splitlines()[0])
-    parser.add_argument("--repeat", type=int, default=20, help="decodes of each payload")
-    parser.add_argument("--unbounded-max-mb", type=float, default=3.0,
-                        help="time the unbounded msgpack.unpackb only on payloads up to this size (it takes seconds "
-                             "and gigabytes on the 33 MB bombs)")
-    parser.add_argument("--json", type=Path, default=None, help="write the figures to this file")
-    args = parser.parse_args(argv)
-    results = measure(args.repeat, args.unbounded_max_mb)
-    print_table(results)
-    accepted = [name for name, r in results.items() if r["reason"] == "ACCEPTED"]
-    if args.json:
-        args.json.write_text(json.dumps({"repeat": args.repeat, "results": results}, indent=2))
+    cfg = options(HostileBench, "hostile", argv)
+    results = measure(cfg.repeat, cfg.unbounded_max_mb)
+    rows = [{"payload": name, **figures, "why": str(figures["reason"])[:70]} for name, figures in results.items()]
+    print_table(COLUMNS, rows)
+    for row in rows:
+        del row["why"]
+    write_json(cfg.json, "hostile", cfg, rows)
+    accepted = [row["payload"] for row in rows if row["reason"] == "ACCEPTED"]
     if accepted:
         print(f"ACCEPTED (a decoder bug): {accepted}")
         return 1

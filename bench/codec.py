@@ -6,16 +6,27 @@ image), since JPEG and PNG sizes depend on what the picture holds.
 
 from __future__ import annotations
 
-import argparse
-import json
 import time
 from collections.abc import Callable
-from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
 
+from pvp4real.bench.common import Column, json_option, options, print_table, write_json
 from pvp4real.common import protocol as p
+from pvp4real.common.config import option
 from pvp4real.common.sim import make_sim
+
+
+@dataclass
+class CodecBench:
+    """pvp4real bench codec: bytes on the wire and encode/decode time of every message type."""
+
+    steps: int = option(300, "RGB-D Steps rendered and encoded")
+    seed: int = option(0, "seed of the fake world")
+    jpeg_quality: int = option(90, "JPEG quality of the RGB frame")
+    repeat: int = option(200, "timing repetitions per message type")
+    json: str = json_option()
 
 
 def rgbd_steps(count: int, seed: int, jpeg_quality: int) -> list[bytes]:
@@ -73,26 +84,15 @@ def measure(count: int, seed: int, jpeg_quality: int, repeat: int) -> dict[str, 
     return results
 
 
-def print_table(results: dict[str, dict[str, float]]) -> None:
-    print(f"{'message':<14} {'mean B':>9} {'p95 B':>9} {'max B':>9} {'encode us':>10} {'decode us':>10}")
-    for name, r in results.items():
-        print(f"{name:<14} {r['bytes_mean']:>9.0f} {r['bytes_p95']:>9.0f} {r['bytes_max']:>9.0f} "
-              f"{r['encode_us']:>10.0f} {r['decode_us']:>10.0f}")
+COLUMNS = (Column("message", "message"), Column("mean B", "bytes_mean", ".0f"), Column("p95 B", "bytes_p95", ".0f"),
+           Column("max B", "bytes_max", ".0f"), Column("encode us", "encode_us", ".0f"),
+           Column("decode us", "decode_us", ".0f"))
 
 
 def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="pvp4real bench codec", description=__doc__.splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--steps", type=int, default=300, help="RGB-D Steps rendered and encoded")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the fake world")
-    parser.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of the RGB frame")
-    parser.add_argument("--repeat", type=int, default=200, help="timing repetitions per message type")
-    parser.add_argument("--json", type=Path, default=None, help="write the figures to this file")
-    args = parser.parse_args(argv)
-    results = measure(args.steps, args.seed, args.jpeg_quality, args.repeat)
-    print_table(results)
-    if args.json:
-        args.json.write_text(json.dumps({"jpeg_quality": args.jpeg_quality, "steps": args.steps, "results": results},
-                                        indent=2))
+    cfg = options(CodecBench, "codec", argv)
+    results = measure(cfg.steps, cfg.seed, cfg.jpeg_quality, cfg.repeat)
+    rows = [{"message": name, **figures} for name, figures in results.items()]
+    print_table(COLUMNS, rows)
+    write_json(cfg.json, "codec", cfg, rows)
     return 0
-

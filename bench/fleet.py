@@ -1,9 +1,9 @@
-"""`pvp4real bench fleet`: N fake robots, each with its own simulated human, teach one learner (issue 14).
+"""`pvp4real bench fleet`: N fake robots, each with its own simulated human, teach one learner.
 
 Part 1 (follow): `--robots` robots at real time (5 Hz, `--speedup 1`) share one learner for `--steps`
 Steps in total (steps/N each), exactly as `pvp4real demo --robots N` runs them (real processes on
 loopback); the final policy is evaluated once (`--trials` per sub-task) and set against the
-single-robot PVP4Real rows (the paper's, design §6; and this project's `bench learning` figure, from
+single-robot PVP4Real rows (the paper's, docs/benchmarks.md; and this project's `bench learning` figure, from
 docs/benchmarks.md); the robots' driving time is set against one robot making all the Steps at 5 Hz
 (steps / 5 s: 400 s for 2,000).
 
@@ -14,12 +14,14 @@ Steps interleaved in one learner (the learner's own `buffers.bytes_per_step`; ta
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pvp4real.bench.common import json_option, learner_option, options, write_json
+from pvp4real.common.config import option
 from pvp4real.learner.demo import DemoConfig, run, train
 
 RATE_HZ = 5.0
@@ -33,26 +35,25 @@ MEASURED_SINGLE_TAKEOVER_LAST_500 = 0.012
 ONE_TRIAL = 0.05
 
 
-def parse(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="pvp4real bench fleet", description=__doc__.splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--json", type=Path, default=None, help="write the figures to this file")
-    parser.add_argument("--robots", type=int, default=4, help="fake robots sharing the learner")
-    parser.add_argument("--steps", type=int, default=2000, help="follow: Steps of all robots together")
-    parser.add_argument("--speedup", type=float, default=1.0, help="follow: the robots' clock (1: real time)")
-    parser.add_argument("--trials", type=int, default=20, help="evaluation trials per sub-task")
-    parser.add_argument("--batch-size", type=int, default=1024, help="follow: minibatch N")
-    parser.add_argument("--nav-steps", type=int, default=100, help="nav: Steps per robot for the memory figure")
-    parser.add_argument("--nav-speedup", type=float, default=2.0, help="nav: the robots' clock")
-    parser.add_argument("--nav-utd", type=float, default=0.05, help="nav: learner updates per transition")
-    parser.add_argument("--device", default="auto", help="learner's torch device")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--run-dir", type=Path, default=None,
-                        help="folder of both runs (default: runs/bench-fleet-<time>)")
-    return parser.parse_args(argv)
+@dataclass
+class FleetBench:
+    """pvp4real bench fleet: N fake robots, each with its own simulated human, teach one learner."""
+
+    robots: int = option(4, "fake robots sharing the learner")
+    steps: int = option(2000, "follow: Steps of all robots together")
+    speedup: float = option(1.0, "follow: the robots' clock (1: real time)")
+    trials: int = option(20, "evaluation trials per sub-task")
+    batch_size: int = learner_option("batch_size", default=1024, doc="follow: minibatch N")
+    nav_steps: int = option(100, "nav: Steps per robot for the memory figure")
+    nav_speedup: float = option(2.0, "nav: the robots' clock")
+    nav_utd: float = option(0.05, "nav: learner updates per transition")
+    device: str = learner_option("device")
+    seed: int = learner_option("seed")
+    run_dir: str = option("", "folder of both runs (empty: runs/bench-fleet-<time>)")
+    json: str = json_option()
 
 
-def follow_fleet(args: argparse.Namespace, root: Path) -> dict[str, Any]:
+def follow_fleet(args: FleetBench, root: Path) -> dict[str, Any]:
     cfg = DemoConfig(task="follow", steps=args.steps, robots=args.robots, speedup=args.speedup,
                      batch_size=args.batch_size, eval_trials=args.trials, seed=args.seed,
                      run_dir=str(root / "follow"), device=args.device, view=False,
@@ -81,7 +82,7 @@ def steps_span_s(run_dir: Path) -> float:
     return (max(times) - min(times)) / 1e9 if times else 0.0
 
 
-def nav_memory(args: argparse.Namespace, root: Path) -> dict[str, Any]:
+def nav_memory(args: FleetBench, root: Path) -> dict[str, Any]:
     cfg = DemoConfig(task="nav", steps=args.nav_steps * args.robots, robots=args.robots, speedup=args.nav_speedup,
                      batch_size=8, utd=args.nav_utd, seed=args.seed, run_dir=str(root / "nav"), device=args.device,
                      view=False, realtime=True)
@@ -136,13 +137,13 @@ def table(follow: dict[str, Any] | None, memory: dict[str, Any] | None) -> str:
 
 
 def cli(argv: list[str]) -> int:
-    args = parse(argv)
-    root = args.run_dir or Path("runs") / f"bench-fleet-{time.strftime('%Y%m%d-%H%M%S')}"
+    cfg = options(FleetBench, "fleet", argv)
+    root = Path(cfg.run_dir) if cfg.run_dir else Path("runs") / f"bench-fleet-{time.strftime('%Y%m%d-%H%M%S')}"
     root.mkdir(parents=True, exist_ok=True)
-    follow = follow_fleet(args, root) if args.steps else None  # prints the eval table as the demo does
-    memory = nav_memory(args, root) if args.nav_steps else None
+    follow = follow_fleet(cfg, root) if cfg.steps else None  # prints the eval table as the demo does
+    memory = nav_memory(cfg, root) if cfg.nav_steps else None
     print(table(follow, memory))
-    if args.json:
-        args.json.write_text(json.dumps({"follow": follow, "nav_memory": memory}, indent=1))
+    rows = [{"robot": rid, **r} for rid, r in (follow or {}).get("robots", {}).items()]
+    write_json(cfg.json, "fleet", cfg, rows, {"follow": follow, "nav_memory": memory})
     ok = [r for r in (follow, memory) if r]
     return 0 if all(r["actor_exit"] == 0 and r["learner_exit"] == 0 for r in ok) else 1

@@ -11,20 +11,32 @@ doing nothing costs a lot of takeovers (docs/benchmarks.md, "The simulated human
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
+from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from .envs import ENV_IDS, Pvp4RealEnv, make_sim
-from .human import REASONS
+from pvp4real.bench.common import Column, json_option, log_line, options, print_table, write_json
+from pvp4real.common.config import option
+from pvp4real.common.sim.envs import ENV_IDS, Pvp4RealEnv, make_sim
+from pvp4real.common.sim.human import REASONS
 
 TARGET_RENDER_MS = 3.0
+
+
+@dataclass
+class SimBench:
+    """pvp4real bench sim: how fast the fake robot is, and what the simulated human's rule costs reference policies."""
+
+    frames: int = option(500, "nav frames to render")
+    steps: int = option(1000, "env steps per task")
+    takeover_steps: int = option(1000, "training steps per reference policy, seed and task (0: skip the takeover "
+                                 "table)")
+    takeover_seeds: int = option(3, "seeds of each reference policy")
+    json: str = json_option()
 
 
 def _timed(fn: Callable[[], object]) -> float:
@@ -105,15 +117,12 @@ def bench_takeovers(steps: int, seeds: int) -> dict[str, dict[str, dict[str, flo
     return out
 
 
-def format_takeovers(t: dict[str, dict[str, dict[str, float]]], steps: int, seeds: int) -> str:
-    lines = [f"simulated human on reference policies ({steps} steps x {seeds} seeds): takeover rate, and the share "
-             "of steps engaged for each reason",
-             f"{'task':<8}{'policy':<20}{'takeover':>16}" + "".join(f"{why:>11}" for why in REASONS)]
-    for task, rows in t.items():
-        for policy, row in rows.items():
-            rate = f"{row['takeover_rate']:.3f}±{row['takeover_std']:.3f}"
-            lines.append(f"{task:<8}{policy:<20}{rate:>16}" + "".join(f"{row[why]:>11.3f}" for why in REASONS))
-    return "\n".join(lines)
+def print_takeovers(rows: list[dict[str, Any]], steps: int, seeds: int) -> None:
+    print(f"simulated human on reference policies ({steps} steps x {seeds} seeds): takeover rate, and the share "
+          "of steps engaged for each reason")
+    columns = [Column("task", "task"), Column("policy", "policy", align="<"), Column("takeover", "takeover"),
+               *(Column(why, why, ".3f") for why in REASONS)]
+    print_table(columns, [{**r, "takeover": f"{r['takeover_rate']:.3f}±{r['takeover_std']:.3f}"} for r in rows])
 
 
 def bench_follow_expert(steps: int) -> float:
@@ -127,7 +136,7 @@ def bench_follow_expert(steps: int) -> float:
     return float(np.median(times) * 1e3)
 
 
-def format_table(r: dict) -> str:
+def print_speed(r: dict[str, Any]) -> None:
     render = r["render"]
     rows = [
         ("nav RGB-D frame 84x84, median", f"{render['median_ms']:.2f} ms", f"<= {TARGET_RENDER_MS:.0f} ms"),
@@ -139,40 +148,39 @@ def format_table(r: dict) -> str:
         e = r["env"][task]
         rows.append((f"{ENV_IDS[task]} env steps/s (sim. human)", f"{e['steps_per_s']:.0f} /s",
                      f"{e['ms_per_step']:.2f} ms/step"))
-    width = max(len(a) for a, _, _ in rows) + 2
-    lines = [f"{'what':<{width}}{'measured':>14}   target / note"]
-    lines += [f"{a:<{width}}{b:>14}   {c}" for a, b, c in rows]
+    columns = (Column("what", "what"), Column("measured", "measured"), Column("target / note", "note", align="<"))
+    print_table(columns, [{"what": a, "measured": b, "note": c} for a, b, c in rows])
     verdict = "meets" if render["median_ms"] <= TARGET_RENDER_MS else "MISSES"
-    lines.append(f"render {verdict} the {TARGET_RENDER_MS:.0f} ms target (wall clock on a shared machine: noisy)")
-    return "\n".join(lines)
+    print(f"render {verdict} the {TARGET_RENDER_MS:.0f} ms target (wall clock on a shared machine: noisy)")
+
+
+def env_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
+    return [{"what": "env", "task": task, **figures} for task, figures in result["env"].items()]
+
+
+def takeover_rows(takeovers: dict[str, dict[str, dict[str, float]]]) -> list[dict[str, Any]]:
+    return [{"what": "takeovers", "task": task, "policy": policy, **row}
+            for task, rows in takeovers.items() for policy, row in rows.items()]
 
 
 def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="pvp4real bench sim", description=__doc__.strip().splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--frames", type=int, default=500, help="nav frames to render")
-    parser.add_argument("--steps", type=int, default=1000, help="env steps per task")
-    parser.add_argument("--takeover-steps", type=int, default=1000, help="training steps per reference policy, seed "
-                        "and task (0: skip the takeover table)")
-    parser.add_argument("--takeover-seeds", type=int, default=3, help="seeds of each reference policy")
-    parser.add_argument("--json", type=Path, default=None)
-    args = parser.parse_args(argv)
-    log = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
-    log(f"rendering {args.frames} nav frames ...")
-    result = {"render": bench_render(args.frames)}
-    log("timing the follow expert ...")
-    result["follow_expert_median_ms"] = bench_follow_expert(min(args.steps, 500))
+    cfg = options(SimBench, "sim", argv)
+    log_line(f"rendering {cfg.frames} nav frames ...")
+    result: dict[str, Any] = {"render": bench_render(cfg.frames)}
+    log_line("timing the follow expert ...")
+    result["follow_expert_median_ms"] = bench_follow_expert(min(cfg.steps, 500))
     result["env"] = {}
     for task in ("nav", "follow"):
-        log(f"stepping {ENV_IDS[task]} {args.steps} times ...")
-        result["env"][task] = bench_env(task, args.steps)
-    print(format_table(result))
-    if args.takeover_steps > 0:
-        log(f"the simulated human on {len(REFERENCES)} reference policies, both tasks ...")
-        result["takeovers"] = bench_takeovers(args.takeover_steps, args.takeover_seeds)
-        print(format_takeovers(result["takeovers"], args.takeover_steps, args.takeover_seeds))
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
-        print(f"wrote {args.json}")
+        log_line(f"stepping {ENV_IDS[task]} {cfg.steps} times ...")
+        result["env"][task] = bench_env(task, cfg.steps)
+    print_speed(result)
+    rows = env_rows(result)
+    if cfg.takeover_steps > 0:
+        log_line(f"the simulated human on {len(REFERENCES)} reference policies, both tasks ...")
+        takeovers = takeover_rows(bench_takeovers(cfg.takeover_steps, cfg.takeover_seeds))
+        print_takeovers(takeovers, cfg.takeover_steps, cfg.takeover_seeds)
+        rows += takeovers
+    figures = {"render": result["render"], "follow_expert_median_ms": result["follow_expert_median_ms"],
+               "target_render_ms": TARGET_RENDER_MS}
+    write_json(cfg.json, "sim", cfg, rows, figures)
     return 0

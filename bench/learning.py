@@ -1,11 +1,12 @@
-"""`pvp4real bench learning`: learning with the simulated human on the fake robot, the paper's way (design §10).
+"""`pvp4real bench learning`: learning with the simulated human on the fake robot, the paper's way.
 
 For each seed: PVP4Real, PVP (λ_BC = 0) and the online `bc` variant (HG-DAgger-like) learn for `--steps`
 env steps with the simulated human taking over, from scratch, no reward; the paper's BC baseline gets
 the same number of steps of the expert driving alone, then MSE training offline (`--bc-epochs`; the
 paper used 5,000). Each final policy, as exported to the robot (`common.policy_net`), is evaluated on
-every sub-task (`--trials` each). Prints the paper-style table, the takeover rates, the design §10
-checks, and writes the figures (`--json`) and a PNG of the takeover-rate and success curves.
+every sub-task (`--trials` each). Prints the paper-style table, the takeover rates, the checks
+against the paper's and this repository's targets (docs/benchmarks.md), and writes the figures (`--json`)
+and a PNG of the takeover-rate and success curves.
 
 `--obs state` trains and evaluates every method on nav's privileged state vector (`common.sim.state_obs`, a
 256-256 MLP) instead of the camera's frames: an upper bound that tells perception from the task
@@ -15,35 +16,34 @@ randomly shifted images (DrQ's random shift, `learner.augment`).
 
 from __future__ import annotations
 
-import argparse
-import json
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 
-from pvp4real.common.config import UserError, resolve_device
+from pvp4real.bench.common import Column, json_option, learner_option, options, print_table, read_json, write_json
+from pvp4real.common.config import ConfigError, LearnerConfig, UserError, option, resolve_device
 from pvp4real.common.policy_net import build_policy, load_params
-from pvp4real.common.sim.envs import OBS_KINDS
 from pvp4real.common.sim.evaluate import SUBTASKS, evaluate
-from pvp4real.common.sim.nav_world import LOOKS
 from pvp4real.learner.algorithm import PVP4Real
 from pvp4real.learner.baselines import collect_expert, make_env, offline_bc, reward_td3
 from pvp4real.learner.networks import policy_spec
-from pvp4real.learner.settings import choose
+from pvp4real.learner.service import model_kwargs
+from pvp4real.learner.settings import TrainingSettings, choose
 
 ONLINE = ("pvp4real", "pvp", "bc")
 METHODS = (*ONLINE, "bc_offline", "td3")
 DEFAULT_METHODS = ("pvp4real", "pvp", "bc", "bc_offline")
 LABELS = {"pvp4real": "PVP4Real", "pvp": "PVP", "bc": "BC online (HG-DAgger-like)",
           "bc_offline": "BC offline (expert data)", "td3": "TD3 (task reward)"}
-# design §6: the paper's real-robot success rates after 2,000 steps (following: no sharp turn on coco)
+# the paper's real-robot success rates after 2,000 steps (following: no sharp turn on coco; docs/benchmarks.md)
 PAPER = {
     ("follow", "coco"): {"BC": {"straight": 1.0, "left_curve": 0.6, "right_curve": 0.6, "sudden_stop": 0.45},
                          "PVP4Real": {"straight": 1.0, "left_curve": 0.8, "right_curve": 1.0, "sudden_stop": 0.85}},
@@ -53,9 +53,62 @@ PAPER = {
     ("nav", "coco"): {"BC": {"straight": 0.25, "static": 0.5, "dynamic": 0.45, "estop": 0.6},
                       "PVP4Real": {"straight": 1.0, "static": 0.85, "dynamic": 0.9, "estop": 1.0}},
 }
-TAKEOVER_TARGET = 0.15  # design §10: over the last 500 steps
+TAKEOVER_TARGET = 0.15  # this repository's target over the last 500 steps (docs/benchmarks.md)
 PAPER_BC_EPOCHS = 5000
 CPU_CNN_BC_EPOCHS = 200  # about 1 s an epoch of 2,000 RGB-D stacks at batch 256 on a 2-core CPU
+
+
+@dataclass
+class LearningBench:
+    """pvp4real bench learning: learning with the simulated human on the fake robot, the paper's way."""
+
+    task: Literal["follow", "nav"] = learner_option("task", doc="task to learn")
+    embodiment: Literal["coco", "go2"] = option("coco", "fake robot's embodiment profile")
+    obs: Literal["image", "state"] = option("image", "what every method observes: the camera's frame stack, or "
+                                            "(nav) the privileged state vector, an upper bound (256-256 MLP)")
+    look: Literal["building", "random"] = option("building", "nav: one building's corridor, or materials and "
+                                                 "lighting drawn per episode (a harder benchmark)")
+    augment: bool = learner_option("augment", doc="nav images: every learned method trains on randomly shifted "
+                                   "images (DrQ: pad 4 by edge replication, random 84x84 crop per sample)")
+    steps: int = option(2000, "env steps of training (and of expert data for BC)")
+    seeds: int = option(3, "seeds of PVP4Real and offline BC")
+    methods: list[str] = option(list(DEFAULT_METHODS), f"methods to run, of {', '.join(METHODS)}")
+    trials: int = option(20, "evaluation trials per sub-task (final policies)")
+    eval_every: int = option(500, "steps between curve evaluations (0: none)")
+    curve_trials: int = option(5, "trials per sub-task of a curve evaluation")
+    batch_size: int = learner_option("batch_size")
+    baseline_seeds: int | None = option(None, "seeds of PVP, online BC and TD3 (default: --seeds)")
+    # At PVP4Real's lr 1e-4 and N = 1024 (2 steps an epoch) the BC fit was still far from converged after
+    # 5,000 epochs (train MSE 0.13 of a 0.16 action variance, success 0 everywhere): an unfair baseline.
+    bc_epochs: int = option(0, f"offline BC epochs over the expert data (0: the paper's 5,000; {CPU_CNN_BC_EPOCHS} "
+                            "for the CNN on a CPU, where 5,000 take hours)")
+    bc_batch_size: int = option(256, "offline BC minibatch size")
+    bc_lr: float = option(1e-3, "offline BC learning rate")
+    utd: str = option("1", "updates per env step (SB3's gradient_steps), or 'continuous': as many as fit in each "
+                      "200 ms control period on this machine (at most 16)")
+    tau: float = learner_option("tau")
+    learning_rate: float = learner_option("learning_rate")
+    policy_delay: int = option(1, "critic updates per actor update (PVP4Real's: 1)")
+    share_features: bool | None = option(None, "one CNN for actor and critic (SB3's share_features_extractor; "
+                                         "default: by device, as the learner: separate)")
+    device: str = learner_option("device")
+    threads: int = option(1, "torch threads (1 is fastest for these nets on CPU)")
+    json: str = json_option()
+    png: str = option("", "curves PNG (empty: next to --json, or ./bench_learning.png)")
+    resume: bool = option(False, "skip the runs --json FILE already holds (written after every run) and add the rest")
+
+    def validate(self) -> None:
+        if self.utd != "continuous" and not (self.utd.isdigit() and int(self.utd) >= 1):
+            raise ConfigError(f"utd: a whole number >= 1 or 'continuous', got {self.utd!r}")
+        if self.resume and not self.json:
+            raise ConfigError("resume: needs --json FILE (the partial results to resume from)")
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown:
+            raise ConfigError(f"methods: unknown method {unknown[0]!r}: choose from {', '.join(METHODS)}")
+        if self.task != "nav" and (self.obs == "state" or self.look != "building"):
+            raise ConfigError("obs: --obs state and --look random: nav only (follow observes a detector's boxes)")
+        if self.augment and (self.task != "nav" or self.obs != "image"):
+            raise ConfigError("augment: shifts images: nav with --obs image only")
 
 
 @dataclass
@@ -93,7 +146,7 @@ def evaluate_model(model: BaseAlgorithm, task: str, embodiment: str, trials: int
     return evaluate(exported_policy(model), task, embodiment, trials, **options)["subtasks"]
 
 
-def sim_options(args: argparse.Namespace) -> dict[str, Any]:
+def sim_options(args: LearningBench) -> dict[str, Any]:
     """What the policy observes and how the corridor looks, the same in training, expert data and evaluation."""
     return {"obs": args.obs, "look": args.look}
 
@@ -149,14 +202,13 @@ class ContinuousTraining:
         self.steps, self.updates, self.last = self.steps + 1, self.updates + done, time.perf_counter()
 
 
-def run_online(method: str, seed: int, args: argparse.Namespace) -> RunResult:
+def run_online(method: str, seed: int, args: LearningBench) -> RunResult:
     env = make_env(args.task, args.embodiment, human=method != "td3", **sim_options(args))
     policy = "CnnPolicy" if args.task == "nav" and args.obs == "image" else "MlpPolicy"
     if method == "td3":
         model: BaseAlgorithm = reward_td3(env, seed=seed, batch_size=args.batch_size, device=args.device)
     else:
-        model = PVP4Real(policy, env, variant=method, seed=seed, batch_size=args.batch_size, device=args.device,
-                         **algorithm_kwargs(args))
+        model = PVP4Real(policy, env, **algorithm_kwargs(args, method, seed))
     recorder = Recorder(f"{method} seed {seed}", args.task, args.embodiment, args.eval_every, args.curve_trials,
                         args.steps, human=method != "td3", options=sim_options(args))
     continuous = ContinuousTraining(model) if args.utd == "continuous" and method != "td3" else None
@@ -175,21 +227,20 @@ def run_online(method: str, seed: int, args: argparse.Namespace) -> RunResult:
     return RunResult(method, seed, final, rows, recorder.takeovers, curve, recorder.ends, wall)
 
 
-def algorithm_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    """The variant's settings that differ from PVP4Real's defaults (utd, tau, policy delay, shared CNN, augment)."""
-    kwargs: dict[str, Any] = {"gradient_steps": 1 if args.utd == "continuous" else int(args.utd)}
-    if args.tau is not None:
-        kwargs["tau"] = args.tau
-    if args.learning_rate is not None:
-        kwargs["learning_rate"] = args.learning_rate
-    if args.policy_delay is not None:
-        kwargs["policy_delay"] = args.policy_delay
-    kwargs["policy_kwargs"] = {"share_features_extractor": args.share_features}
-    kwargs["augment"] = args.augment
-    return kwargs
+def learner_config(args: LearningBench, method: str = "pvp4real", seed: int = 0) -> LearnerConfig:
+    """The learner's config of one run: its hyperparameters are the learner's, as the benchmark sets them."""
+    cnn = "auto" if args.share_features is None else ("shared" if args.share_features else "separate")
+    return LearnerConfig(task=args.task, variant=method, device=args.device, batch_size=args.batch_size, cnn=cnn,
+                         augment=args.augment, learning_rate=args.learning_rate, tau=args.tau, seed=seed)
 
 
-def run_offline_bc(seed: int, args: argparse.Namespace) -> RunResult:
+def algorithm_kwargs(args: LearningBench, method: str = "pvp4real", seed: int = 0) -> dict[str, Any]:
+    """PVP4Real's arguments as the learner builds them, plus the benchmark's own: utd and policy delay."""
+    return {**model_kwargs(learner_config(args, method, seed)),
+            "gradient_steps": 1 if args.utd == "continuous" else int(args.utd), "policy_delay": args.policy_delay}
+
+
+def run_offline_bc(seed: int, args: LearningBench) -> RunResult:
     start = time.perf_counter()
     obs, actions = collect_expert(args.task, args.embodiment, args.steps, seed, **sim_options(args))
     env = make_env(args.task, args.embodiment, **sim_options(args))
@@ -232,8 +283,9 @@ def summarize(results: list[RunResult], task: str) -> dict[str, Any]:
     return summary
 
 
-def design_checks(summary: dict[str, Any], task: str, embodiment: str) -> list[tuple[str, bool]]:
-    paper = PAPER.get((task, embodiment), {}).get("PVP4Real", {})
+def target_checks(summary: dict[str, Any], args: LearningBench) -> list[tuple[str, bool]]:
+    """The paper's PVP4Real success row and this repository's takeover target, for the methods that ran."""
+    paper = PAPER.get((args.task, args.embodiment), {}).get("PVP4Real", {})
     checks = []
     if "pvp4real" in summary:
         ours = summary["pvp4real"]["success_mean"]
@@ -250,31 +302,45 @@ def design_checks(summary: dict[str, Any], task: str, embodiment: str) -> list[t
     return checks
 
 
-def print_report(summary: dict[str, Any], args: argparse.Namespace) -> list[tuple[str, bool]]:
+def success_rows(summary: dict[str, Any], args: LearningBench) -> list[dict[str, Any]]:
+    """Each method's success per sub-task (mean ± std over seeds), then the paper's rows."""
     subs = SUBTASKS[args.task]
-    width = max(12, *(len(s) + 2 for s in subs))
+    rows = [{"method": LABELS[method], **{s: f"{row['success_mean'][s]:.2f}±{row['success_std'][s]:.2f}" for s in subs}}
+            for method, row in summary.items()]
+    rows += [{"method": f"paper {name}", **{s: f"{row[s]:.2f}" for s in subs if s in row}}
+             for name, row in PAPER.get((args.task, args.embodiment), {}).items()]
+    return rows
+
+
+def takeover_rows(summary: dict[str, Any]) -> list[dict[str, Any]]:
+    rows = []
+    for method, row in summary.items():
+        t = row["takeover"] or {"overall": "n/a (no human)"}
+        rows.append({"method": LABELS[method], **t, "wall_s": row["wall_s"], "seeds": row["seeds"]})
+    return rows
+
+
+TAKEOVER_COLUMNS = (Column("method", "method"), Column("overall", "overall", ".3f"),
+                    Column("first 500", "first_500", ".3f"), Column("last 500", "last_500", ".3f"),
+                    Column("s a run", "wall_s", ".0f"), Column("seeds", "seeds"))
+
+
+def print_report(summary: dict[str, Any], args: LearningBench) -> list[tuple[str, bool]]:
     print(f"\nSuccess rate, {args.task} / {args.embodiment}: {args.steps} steps, {args.seeds} seeds (mean ± std), "
           f"{args.trials} trials per sub-task, N = {args.batch_size}, {observed(args)}")
-    print(f"{'':30}" + "".join(f"{s:>{width}}" for s in subs))
-    for method, row in summary.items():
-        cells = "".join(f"{row['success_mean'][s]:>{width - 5}.2f}±{row['success_std'][s]:.2f}" for s in subs)
-        print(f"{LABELS[method]:30}{cells}")
-    for name, row in PAPER.get((args.task, args.embodiment), {}).items():
-        cells = "".join(f"{row[s]:>{width}.2f}" if s in row else f"{'-':>{width}}" for s in subs)
-        print(f"{'paper ' + name:30}{cells}")
-    print("\nTakeover rate during training (mean over seeds): overall / first 500 / last 500 steps")
-    for method, row in summary.items():
-        t = row["takeover"]
-        text = f"{t['overall']:.3f} / {t['first_500']:.3f} / {t['last_500']:.3f}" if t else "n/a (no human)"
-        print(f"  {LABELS[method]:30} {text}   [{row['wall_s']:.0f} s a run, {row['seeds']} seeds]")
-    checks = design_checks(summary, args.task, args.embodiment)
-    print("\nDesign §10 targets:")
+    columns = [Column("", "method", width=30), *(Column(s, s) for s in SUBTASKS[args.task])]
+    print_table(columns, success_rows(summary, args))
+    print("\nTakeover rate during training (mean over seeds), by steps")
+    print_table(TAKEOVER_COLUMNS, takeover_rows(summary))
+    checks = target_checks(summary, args)
+    if checks:
+        print("\nTargets (the paper's PVP4Real row, this repository's takeover rate; docs/benchmarks.md):")
     for text, ok in checks:
         print(f"  [{'pass' if ok else 'FAIL'}] {text}")
     return checks
 
 
-def observed(args: argparse.Namespace) -> str:
+def observed(args: LearningBench) -> str:
     """The observation and appearance of a run, for its table and plot titles."""
     if args.task != "nav":
         return "detector boxes"
@@ -306,7 +372,7 @@ def plot(results: list[RunResult], path: Path, title: str) -> None:
         xs = [s for s, _ in runs[0].curve]
         ys = np.array([[v for _, v in r.curve] for r in runs])
         ax_s.plot(xs, ys.mean(0), marker="o", label=LABELS[method])
-    ax_t.axhline(TAKEOVER_TARGET, color="grey", ls="--", lw=1, label="design target (last 500)")
+    ax_t.axhline(TAKEOVER_TARGET, color="grey", ls="--", lw=1, label="target (last 500)")
     ax_t.set(xlabel="env step", ylabel="takeover rate (rolling 100 steps)", ylim=(0, 1), title="Takeover rate")
     ax_s.set(xlabel="env step", ylabel="mean success over sub-tasks", ylim=(0, 1.05), title="Evaluation success")
     for ax in (ax_t, ax_s):
@@ -318,87 +384,34 @@ def plot(results: list[RunResult], path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def parse(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="pvp4real bench learning", description=__doc__.splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--task", choices=("follow", "nav"), default="follow")
-    parser.add_argument("--embodiment", choices=("coco", "go2"), default="coco")
-    parser.add_argument("--obs", choices=OBS_KINDS, default="image", help="what every method observes: the camera's "
-                        "frame stack, or (nav) the privileged state vector, an upper bound (256-256 MLP)")
-    parser.add_argument("--look", choices=LOOKS, default="building", help="nav: one building's corridor, or "
-                        "materials and lighting drawn per episode (a harder benchmark)")
-    parser.add_argument("--augment", action=argparse.BooleanOptionalAction, default=False, help="nav images: every "
-                        "learned method trains on randomly shifted images (DrQ: pad 4 by edge replication, random "
-                        "84x84 crop per sample)")
-    parser.add_argument("--steps", type=int, default=2000, help="env steps of training (and of expert data for BC)")
-    parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--methods", default=",".join(DEFAULT_METHODS), help=f"comma-separated, of {METHODS}")
-    parser.add_argument("--trials", type=int, default=20, help="evaluation trials per sub-task (final policies)")
-    parser.add_argument("--eval-every", type=int, default=500, help="steps between curve evaluations (0: none)")
-    parser.add_argument("--curve-trials", type=int, default=5, help="trials per sub-task of a curve evaluation")
-    parser.add_argument("--batch-size", type=int, default=0, help="N (0: by device, as the learner: the paper's 1024; "
-                        "64 for nav on a CPU)")
-    parser.add_argument("--baseline-seeds", type=int, default=None, help="seeds of PVP, online BC and TD3 (default: "
-                        "--seeds)")
-    parser.add_argument("--bc-epochs", type=int, default=0, help="offline BC epochs over the expert data (0: the "
-                        f"paper's 5,000; {CPU_CNN_BC_EPOCHS} for the CNN on a CPU, where 5,000 take hours)")
-    # At PVP4Real's lr 1e-4 and N = 1024 (2 steps an epoch) the BC fit was still far from converged after
-    # 5,000 epochs (train MSE 0.13 of a 0.16 action variance, success 0 everywhere): an unfair baseline.
-    parser.add_argument("--bc-batch-size", type=int, default=256, help="offline BC minibatch size")
-    parser.add_argument("--bc-lr", type=float, default=1e-3, help="offline BC learning rate")
-    parser.add_argument("--utd", default="1", help="updates per env step (SB3's gradient_steps), or 'continuous': "
-                        "as many as fit in each 200 ms control period on this machine (at most 16)")
-    parser.add_argument("--tau", type=float, default=None, help="Polyak coefficient (default: PVP4Real's)")
-    parser.add_argument("--learning-rate", type=float, default=None, help="Adam's learning rate (default: PVP4Real's)")
-    parser.add_argument("--policy-delay", type=int, default=None, help="critic updates per actor update (default: "
-                        "PVP4Real's)")
-    parser.add_argument("--share-features", action=argparse.BooleanOptionalAction, default=None,
-                        help="one CNN for actor and critic (SB3's share_features_extractor; default: by device, as "
-                        "the learner: separate)")
-    parser.add_argument("--device", default="auto")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these nets on CPU)")
-    parser.add_argument("--json", type=Path, default=None, help="write the figures to this file")
-    parser.add_argument("--png", type=Path, default=None, help="curves PNG (default: next to --json, or ./)")
-    parser.add_argument("--resume", action="store_true", help="skip the runs --json FILE already holds (written after "
-                        "every run) and add the rest")
-    args = parser.parse_args(argv)
-    if args.utd != "continuous" and not (args.utd.isdigit() and int(args.utd) >= 1):
-        parser.error(f"--utd: a whole number >= 1 or 'continuous', got {args.utd!r}")
-    if args.resume and args.json is None:
-        parser.error("--resume needs --json FILE (the partial results to resume from)")
-    args.methods = [m for m in args.methods.split(",") if m]
-    unknown = [m for m in args.methods if m not in METHODS]
-    if unknown:
-        parser.error(f"unknown method {unknown[0]!r}: choose from {METHODS}")
-    _check_observation(parser, args)
+def resolve(args: LearningBench) -> TrainingSettings:
+    """Fills in what the flags leave to the device (N, the CNN layout, BC epochs) and the file defaults."""
     cnn = "auto" if args.share_features is None else ("shared" if args.share_features else "separate")
     settings = choose(args.task, resolve_device(args.device), args.batch_size, cnn, images=args.obs == "image")
     args.batch_size, args.share_features = settings.batch_size, settings.share_features
-    args.settings = settings.describe()
     args.baseline_seeds = args.seeds if args.baseline_seeds is None else args.baseline_seeds
     if not args.bc_epochs:
         cnn_on_cpu = args.task == "nav" and args.obs == "image" and settings.device == "cpu"
         args.bc_epochs = CPU_CNN_BC_EPOCHS if cnn_on_cpu else PAPER_BC_EPOCHS
-    if args.png is None:
-        args.png = (args.json.with_suffix(".png") if args.json else Path("bench_learning.png"))
+    if not args.png:
+        args.png = str(Path(args.json).with_suffix(".png")) if args.json else "bench_learning.png"
+    return settings
+
+
+def parse(argv: list[str]) -> LearningBench:
+    """The benchmark's options, resolved; a bad one exits 2."""
+    args = options(LearningBench, "learning", argv)
+    resolve(args)
     return args
-
-
-def _check_observation(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    if args.task != "nav" and (args.obs == "state" or args.look != "building"):
-        parser.error("--obs state and --look random: nav only (follow observes a detector's boxes)")
-    if args.augment and (args.task != "nav" or args.obs != "image"):
-        parser.error("--augment shifts images: nav with --obs image only")
 
 
 # Settings that make runs comparable: a resumed file must have been written with the same ones.
 RUN_KEYS = ("task", "embodiment", "steps", "batch_size", "trials", "eval_every", "curve_trials", "bc_epochs",
             "bc_batch_size", "bc_lr", "utd", "tau", "policy_delay", "share_features",
             "learning_rate", "obs", "look", "augment")
-RUN_DEFAULTS = {"obs": "image", "look": "building", "augment": False}  # of files written before these existed
 
 
-def plan(args: argparse.Namespace) -> list[tuple[str, int]]:
+def plan(args: LearningBench) -> list[tuple[str, int]]:
     """(method, seed) of every run, seed by seed: PVP4Real and offline BC get `--seeds`, the other
     baselines `--baseline-seeds`."""
     main = ("pvp4real", "bc_offline")
@@ -406,38 +419,30 @@ def plan(args: argparse.Namespace) -> list[tuple[str, int]]:
             if m in main or seed < args.baseline_seeds]
 
 
-def _config(args: argparse.Namespace) -> dict[str, Any]:
-    return {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
-
-
-def finished_runs(args: argparse.Namespace) -> list[RunResult]:
+def finished_runs(args: LearningBench) -> list[RunResult]:
     """With `--resume`: the runs `--json FILE` already holds (same settings), which this invocation skips."""
-    if not args.resume or args.json is None or not args.json.exists():
+    if not args.resume or not args.json or not Path(args.json).exists():
         return []
-    data = json.loads(args.json.read_text())
-    before = data.get("config", {})
-    differ = [k for k in RUN_KEYS if before.get(k, RUN_DEFAULTS.get(k)) != _config(args).get(k)]
+    data = read_json(args.json)
+    before, now = data.get("config", {}), dataclasses.asdict(args)
+    differ = [k for k in RUN_KEYS if before.get(k) != now.get(k)]
     if differ:
         raise UserError(f"--resume: {args.json} was written with other settings ({', '.join(differ)}); "
                         "use another --json file or the same settings")
     planned = set(plan(args))
-    return [RunResult(**r) for r in data.get("runs", []) if (r["method"], r["seed"]) in planned]
+    return [RunResult(**r) for r in data.get("rows", []) if (r["method"], r["seed"]) in planned]
 
 
-def write_json(args: argparse.Namespace, results: list[RunResult], summary: dict[str, Any] | None = None,
-               checks: list[tuple[str, bool]] | None = None) -> None:
-    """The figures so far (after every run, `partial`: true), then the whole table; atomic (tmp + rename)."""
-    if args.json is None:
-        return
-    payload = {"config": _config(args), "partial": summary is None, "summary": summary or {},
-               "checks": [{"check": c, "pass": ok} for c, ok in checks or []], "runs": [asdict(r) for r in results]}
-    tmp = args.json.with_name(args.json.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=1))
-    tmp.replace(args.json)
+def save(args: LearningBench, results: list[RunResult], summary: dict[str, Any] | None = None,
+         checks: list[tuple[str, bool]] | None = None) -> None:
+    """The figures so far (after every run: partial), then the whole table."""
+    figures = {"summary": summary or {}, "checks": [{"check": c, "pass": ok} for c, ok in checks or []]}
+    write_json(args.json, "learning", args, [asdict(r) for r in results], figures, partial=summary is None)
 
 
 def cli(argv: list[str]) -> int:
-    args = parse(argv)
+    args = options(LearningBench, "learning", argv)
+    settings = resolve(args)
     if args.threads:
         th.set_num_threads(args.threads)
     results = finished_runs(args)
@@ -445,7 +450,7 @@ def cli(argv: list[str]) -> int:
     todo = [run for run in plan(args) if run not in done]
     if done:
         print(f"--resume: {len(done)} runs already in {args.json}, {len(todo)} to go", flush=True)
-    print(f"training: {args.settings}", flush=True)
+    print(f"training: {settings.describe()}", flush=True)
     started = time.perf_counter()
     for i, (method, seed) in enumerate(todo):
         print(f"[run {len(done) + i + 1}/{len(done) + len(todo)}] {LABELS[method]}, seed {seed} "
@@ -453,13 +458,13 @@ def cli(argv: list[str]) -> int:
         result = run_offline_bc(seed, args) if method == "bc_offline" else run_online(method, seed, args)
         print(f"  -> success {result.final} in {result.wall_s:.0f} s", flush=True)
         results.append(result)
-        write_json(args, results)  # partial results: a stopped benchmark resumes from here (--resume)
+        save(args, results)  # partial results: a stopped benchmark resumes from here (--resume)
     order = {run: i for i, run in enumerate(plan(args))}
     results.sort(key=lambda r: order[(r.method, r.seed)])
     summary = summarize(results, args.task)
     checks = print_report(summary, args)
-    plot(results, args.png, f"{args.task} / {args.embodiment}, simulated human, {args.seeds} seeds, "
-                            f"N = {args.batch_size}, {observed(args)}")
+    plot(results, Path(args.png), f"{args.task} / {args.embodiment}, simulated human, {args.seeds} seeds, "
+                                  f"N = {args.batch_size}, {observed(args)}")
     print(f"\ncurves: {args.png}")
-    write_json(args, results, summary, checks)
+    save(args, results, summary, checks)
     return 0

@@ -1,4 +1,4 @@
-"""`pvp4real bench latency`: the control-path numbers of design §10, over real processes on loopback.
+"""`pvp4real bench latency`: the control path's latencies against their targets, over real processes on loopback.
 
 A learner (nav task: the CNN policy) and an actor (fake robot, real time) run as processes; this process
 plays the teleop (liveliness token, Takeover at 20 Hz, an engage every `--period-s`) and listens to the
@@ -16,47 +16,44 @@ priority so that its training does not stand in for the robot's own CPU load.
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
-import signal
-import socket
-import subprocess
-import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pvp4real.bench.common import (
+    Column,
+    free_endpoint,
+    json_option,
+    launch,
+    learner_option,
+    options,
+    percentile,
+    print_table,
+    stop_process,
+    write_json,
+)
+from pvp4real.common.config import option
+
 TARGETS = {"engage_p99_ms": 10.0, "weights_max_ms": 100.0, "jitter_p99_ms": 5.0, "step_mean_kb": 12.0}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+@dataclass
+class LatencyBench:
+    """pvp4real bench latency: the control path's latencies against their targets, over real processes."""
 
-
-def _start(argv: list[str], log: Path, background: bool = False) -> subprocess.Popen:
-    """A real entry point; `background`: one torch thread and a lower priority (the learner: see below)."""
-    prefix = ["nice", "-n", "10"] if background else []
-    env = {**os.environ, "OMP_NUM_THREADS": "1"} if background else None
-    with open(log, "wb") as out:
-        return subprocess.Popen([*prefix, sys.executable, "-m", "pvp4real.common.cli", *argv], stdout=out,
-                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
-
-
-def _stop(proc: subprocess.Popen, timeout: float = 60.0) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+    duration: float = option(40.0, "seconds of measurement")
+    period_s: float = option(0.25, "mean time between engage and release")
+    batch_size: int = learner_option("batch_size", default=16, doc="learner minibatch (CPU: small)")
+    publish_every_s: float = learner_option("publish_every_s", default=0.5, doc="learner's weights period")
+    realtime_priority: int = option(0, "the actor's SCHED_FIFO priority (0: normal scheduling, as by default)")
+    keep: str = option("", "keep logs and the actor's stats in this folder (empty: a temporary one)")
+    json: str = json_option()
 
 
 class Teleop:
@@ -145,22 +142,18 @@ def durability(sizes: StepSizes, learner_stats: dict[str, Any]) -> dict[str, Any
             i += 1
         if covered >= seq:
             delays.append((arrived - durable_at[seq]) * 1000)
-    return {"durable_p50_ms": _pct(to_durable, 50), "durable_p99_ms": _pct(to_durable, 99),
-            "durable_n": len(to_durable), "watermark_p50_ms": _pct(delays, 50), "watermark_p99_ms": _pct(delays, 99),
-            "watermark_n": len(delays)}
+    return {"durable_p50_ms": percentile(to_durable, 50), "durable_p99_ms": percentile(to_durable, 99),
+            "durable_n": len(to_durable), "watermark_p50_ms": percentile(delays, 50),
+            "watermark_p99_ms": percentile(delays, 99), "watermark_n": len(delays)}
 
 
-def _pct(values: list[float], q: float) -> float:
-    return float(np.percentile(values, q)) if values else float("nan")
-
-
-def measure(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
+def measure(args: LatencyBench, tmp: Path) -> dict[str, Any]:
     from pvp4real.common import topics
     from pvp4real.common.config import NetConfig
     from pvp4real.common.transport import LivelinessWatch, open_session
 
-    hub = f"tcp/127.0.0.1:{_free_port()}"
-    learner = _start(["learner", "--task", "nav", "--listen", hub, "--run-dir", str(tmp / "run"), "--batch-size",
+    hub = free_endpoint()
+    learner = launch(["learner", "--task", "nav", "--listen", hub, "--run-dir", str(tmp / "run"), "--batch-size",
                       str(args.batch_size), "--publish-every-s", str(args.publish_every_s), "--device", "cpu"],
                      tmp / "learner.log", background=True)
     try:
@@ -170,17 +163,17 @@ def measure(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
                 raise RuntimeError(f"learner did not start: {(tmp / 'learner.log').read_text()[-2000:]}")
             watch.close()
             sizes, teleop = StepSizes(session), Teleop(session, "robot0", args.period_s)
-            actor = _start(["actor", "--driver", "fake", "--task", "nav", "--connect", hub, "--wait-learner-s", "60",
+            actor = launch(["actor", "--driver", "fake", "--task", "nav", "--connect", hub, "--wait-learner-s", "60",
                             "--stats-file", str(tmp / "actor.json"), "--spool-dir", str(tmp / "spool"),
                             "--realtime-priority", str(args.realtime_priority)], tmp / "actor.log")
             teleop.thread.start()
             _progress(args.duration, sizes)
             teleop.close()
-            _stop(actor)
+            stop_process(actor, timeout=60)
             time.sleep(1.5)  # the last watermarks
             sizes.close()
     finally:
-        _stop(learner, 120)
+        stop_process(learner, timeout=120)
     figures = _figures(json.loads((tmp / "actor.json").read_text()), sizes.sizes, teleop.engages)
     return {**figures, **durability(sizes, json.loads((tmp / "run" / "stats.json").read_text()))}
 
@@ -195,60 +188,55 @@ def _progress(duration: float, sizes: StepSizes) -> None:
 def _figures(actor: dict[str, Any], sizes: list[int], engages_sent: int) -> dict[str, Any]:
     engage, weights, jitter = actor["engage_latency_ms"], actor["weights_latency_ms"], actor["jitter_ms"][5:]
     return {
-        "engage_p50_ms": _pct(engage, 50), "engage_p99_ms": _pct(engage, 99), "engage_max_ms": _pct(engage, 100),
-        "engages": len(engage), "engages_sent": engages_sent,
-        "weights_p50_ms": _pct(weights, 50), "weights_max_ms": _pct(weights, 100), "weights_swaps": len(weights),
-        "jitter_p50_ms": _pct(jitter, 50), "jitter_p99_ms": _pct(jitter, 99), "ticks": len(jitter),
-        "tick_p50_ms": _pct(actor["tick_ms"], 50), "tick_p99_ms": _pct(actor["tick_ms"], 99),
+        "engage_p50_ms": percentile(engage, 50), "engage_p99_ms": percentile(engage, 99),
+        "engage_max_ms": percentile(engage, 100), "engages": len(engage), "engages_sent": engages_sent,
+        "weights_p50_ms": percentile(weights, 50), "weights_max_ms": percentile(weights, 100),
+        "weights_swaps": len(weights),
+        "jitter_p50_ms": percentile(jitter, 50), "jitter_p99_ms": percentile(jitter, 99), "ticks": len(jitter),
+        "tick_p50_ms": percentile(actor["tick_ms"], 50), "tick_p99_ms": percentile(actor["tick_ms"], 99),
         "step_mean_kb": float(np.mean(sizes)) / 1000 if sizes else float("nan"), "steps": len(sizes),
     }
 
 
-def table(figures: dict[str, Any]) -> str:
+COLUMNS = (Column("what", "what"), Column("value", "value"), Column("target", "target"), Column("ok", "ok"),
+           Column("detail", "detail", align="<"))
+
+
+def target_rows(figures: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per figure with a target: its value, the target, and whether it is met."""
     rows = [
-        ("takeover engage → driver command p99", figures["engage_p99_ms"], "ms", "engage_p99_ms",
+        ("takeover engage → driver command p99", "engage_p99_ms", "ms",
          f"p50 {figures['engage_p50_ms']:.2f}, n={figures['engages']}"),
-        ("weights published → in use (CNN), max", figures["weights_max_ms"], "ms", "weights_max_ms",
+        ("weights published → in use (CNN), max", "weights_max_ms", "ms",
          f"p50 {figures['weights_p50_ms']:.1f}, n={figures['weights_swaps']}"),
-        ("tick jitter p99 (5 Hz)", figures["jitter_p99_ms"], "ms", "jitter_p99_ms",
-         f"p50 {figures['jitter_p50_ms']:.2f}, n={figures['ticks']}"),
-        ("Step size on the wire, nav, mean", figures["step_mean_kb"], "KB", "step_mean_kb", f"n={figures['steps']}"),
+        ("tick jitter p99 (5 Hz)", "jitter_p99_ms", "ms", f"p50 {figures['jitter_p50_ms']:.2f}, n={figures['ticks']}"),
+        ("Step size on the wire, nav, mean", "step_mean_kb", "KB", f"n={figures['steps']}"),
     ]
-    lines = [f"{'what':<40} {'value':>9} {'target':>8}  ok   detail"]
-    for name, value, unit, key, detail in rows:
-        ok = "yes" if value <= TARGETS[key] else "NO"
-        lines.append(f"{name:<40} {value:>7.2f}{unit:>2} {TARGETS[key]:>6.0f}{unit:>2}  {ok:<4} {detail}")
-    lines.append(f"Step published → durable at the learner: p50 {figures['durable_p50_ms']:.1f} ms, "
-                 f"p99 {figures['durable_p99_ms']:.1f} ms (n={figures['durable_n']})")
-    lines.append(f"durable → its watermark seen on the robot's host: p50 {figures['watermark_p50_ms']:.1f} ms, "
-                 f"p99 {figures['watermark_p99_ms']:.1f} ms (n={figures['watermark_n']})")
-    lines.append(f"actor tick (sim render + CNN + encode): p50 {figures['tick_p50_ms']:.1f} ms, "
-                 f"p99 {figures['tick_p99_ms']:.1f} ms")
-    return "\n".join(lines)
+    return [{"what": name, "key": key, "value": f"{figures[key]:.2f} {unit}", "target": f"{TARGETS[key]:.0f} {unit}",
+             "ok": "yes" if figures[key] <= TARGETS[key] else "NO", "detail": detail}
+            for name, key, unit, detail in rows]
+
+
+def print_report(figures: dict[str, Any]) -> None:
+    print_table(COLUMNS, target_rows(figures))
+    print(f"Step published → durable at the learner: p50 {figures['durable_p50_ms']:.1f} ms, "
+          f"p99 {figures['durable_p99_ms']:.1f} ms (n={figures['durable_n']})")
+    print(f"durable → its watermark seen on the robot's host: p50 {figures['watermark_p50_ms']:.1f} ms, "
+          f"p99 {figures['watermark_p99_ms']:.1f} ms (n={figures['watermark_n']})")
+    print(f"actor tick (sim render + CNN + encode): p50 {figures['tick_p50_ms']:.1f} ms, "
+          f"p99 {figures['tick_p99_ms']:.1f} ms")
 
 
 def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="pvp4real bench latency", description=__doc__.splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--json", type=Path, help="write the figures here")
-    parser.add_argument("--duration", type=float, default=40.0, help="seconds of measurement")
-    parser.add_argument("--period-s", type=float, default=0.25, help="mean time between engage and release")
-    parser.add_argument("--batch-size", type=int, default=16, help="learner minibatch (CPU: small)")
-    parser.add_argument("--publish-every-s", type=float, default=0.5, help="learner's weights period")
-    parser.add_argument("--realtime-priority", type=int, default=0,
-                        help="the actor's SCHED_FIFO priority (0: normal scheduling, as by default)")
-    parser.add_argument("--keep", type=Path, help="keep logs and the actor's stats in this folder")
-    args = parser.parse_args(argv)
-    print(f"bench latency: learner + actor (nav, CNN, fake robot at 5 Hz) on loopback for {args.duration:.0f} s, "
-          f"actor {'SCHED_FIFO ' + str(args.realtime_priority) if args.realtime_priority else 'normal scheduling'}")
-    if args.keep:
-        args.keep.mkdir(parents=True, exist_ok=True)
-        figures = measure(args, args.keep)
+    cfg = options(LatencyBench, "latency", argv)
+    print(f"bench latency: learner + actor (nav, CNN, fake robot at 5 Hz) on loopback for {cfg.duration:.0f} s, "
+          f"actor {'SCHED_FIFO ' + str(cfg.realtime_priority) if cfg.realtime_priority else 'normal scheduling'}")
+    if cfg.keep:
+        Path(cfg.keep).mkdir(parents=True, exist_ok=True)
+        figures = measure(cfg, Path(cfg.keep))
     else:
         with tempfile.TemporaryDirectory(prefix="pvp4real-bench-") as tmp:
-            figures = measure(args, Path(tmp))
-    print(table(figures))
-    if args.json:
-        args.json.write_text(json.dumps({"figures": figures, "targets": TARGETS,
-                                         "actor_realtime_priority": args.realtime_priority}, indent=1))
+            figures = measure(cfg, Path(tmp))
+    print_report(figures)
+    write_json(cfg.json, "latency", cfg, figures={**figures, "targets": TARGETS})
     return 0
