@@ -72,10 +72,8 @@ COLUMNS = (Column("payload", "payload"), Column("bytes", "bytes", ".0f"),
 def cli(argv: list[str]) -> int:
     cfg = options(HostileBench, "hostile", argv)
     results = measure(cfg.repeat, cfg.unbounded_max_mb)
-    rows = [{"payload": name, **figures, "why": str(figures["reason"])[:70]} for name, figures in results.items()]
-    print_table(COLUMNS, rows)
-    for row in rows:
-        del row["why"]
+    rows = [{"payload": name, **figures} for name, figures in results.items()]
+    print_table(COLUMNS, [{**row, "why": str(row["reason"])[:70]} for row in rows])
     write_json(cfg.json, "hostile", cfg, rows)
     accepted = [row["payload"] for row in rows if row["reason"] == "ACCEPTED"]
     if accepted:

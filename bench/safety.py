@@ -66,8 +66,7 @@ def run_row(name: str, kinds: list[str], args: SafetyBench, tmp: Path) -> dict[s
     ms = np.array(latencies) * 1000
     return {"row": name, "trials": len(ms), "stop_p50_ms": float(np.percentile(ms, 50)),
             "stop_p99_ms": float(np.percentile(ms, 99)), "stop_max_ms": float(ms.max()),
-            "jitter_p50_ms": float(np.percentile(jitter, 50)) if jitter else float("nan"),
-            "jitter_p99_ms": float(np.percentile(jitter, 99)) if jitter else float("nan"),
+            "jitter_p50_ms": percentile(jitter, 50), "jitter_p99_ms": percentile(jitter, 99),
             "engage_p50_ms": percentile(stats.get("engage_latency_ms", []), 50),
             "engage_p99_ms": percentile(stats.get("engage_latency_ms", []), 99),
             "ticks": stats.get("ticks", 0), "takeovers": stats.get("takeovers", {}),
