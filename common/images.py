@@ -25,7 +25,13 @@ import zlib
 
 import numpy as np
 
-from pvp4real.common.protocol import DEPTH_QUANTUM_M, DEPTH_SCALE_M, MAX_IMAGE_SIDE, DecodeError
+from pvp4real.common.errors import DecodeError
+
+DEPTH_SCALE_M = 0.001  # one PNG-16 unit of depth, in metres
+# Depth is rounded to this before PNG encoding: 1 cm is still 4x finer than the observation's depth
+# channel (255 levels over the camera's range), and it keeps the RGB-D Step under 12 KB.
+DEPTH_QUANTUM_M = 0.01
+MAX_IMAGE_SIDE = 512  # frames are resized on the robot; this bounds what a decoder allocates
 
 CV_MAX_PIXELS = 1 << 24  # OpenCV's second guard: above any camera frame a driver decodes (4K is 8.3 Mpixel)
 os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(CV_MAX_PIXELS))  # before cv2 loads: read only then

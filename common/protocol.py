@@ -1,9 +1,9 @@
-"""The wire protocol (design §3): typed messages, msgpack codec, strict validation.
+"""The wire protocol (docs/contracts.md): typed messages, msgpack codec, strict validation.
 
 Every message is one msgpack map with a type tag `k`, the protocol version `v`, the sender's
 `robot` id, its monotonic stamp `t` and its per-sender counter `seq`. numpy arrays travel as
 `{dtype, shape, data}` with raw little-endian bytes; a Step's RGB frame travels as JPEG and its
-depth frame as 16-bit PNG (millimetres, rounded to DEPTH_QUANTUM_M), both through OpenCV
+depth frame as 16-bit PNG (millimetres, rounded to `images.DEPTH_QUANTUM_M`), both through OpenCV
 (`common.images`, imported only when a Step is encoded or decoded: this module loads neither cv2 nor torch).
 
 `decode(data, Type)` raises only `DecodeError`, with a readable reason, for anything that is not a
@@ -33,13 +33,9 @@ import msgpack
 import numpy as np
 
 from pvp4real.common import netspec
+from pvp4real.common.errors import DecodeError
 
 PROTOCOL_VERSION = 1
-DEPTH_SCALE_M = 0.001  # one PNG-16 unit of depth, in metres
-# Depth is rounded to this before PNG encoding: 1 cm is still 4x finer than the observation's depth
-# channel (255 levels over the camera's range), and it keeps the RGB-D Step under 12 KB.
-DEPTH_QUANTUM_M = 0.01
-MAX_IMAGE_SIDE = 512  # frames are resized on the robot; this bounds what a decoder allocates
 MAX_JPEG_BYTES = 1 << 20  # one compressed RGB frame (512x512 of noise at quality 100: 0.52 MB)
 MAX_PNG_BYTES = 3 << 18  # one compressed depth frame (512x512 of noise: 0.53 MB)
 MAX_STRING = 256  # bytes of UTF-8 of any string, map keys included
@@ -51,10 +47,6 @@ WEIGHTS_TENSOR_OVERHEAD = MAX_STRING + 64
 WEIGHTS_FIELDS_OVERHEAD = 4096
 SMALL_BYTES = 4096  # types whose limit is at most this are unpacked in one call (Takeover, Status)
 READ_SIZE = 1 << 16  # bytes the decoder's unpacker reads at a time
-
-
-class DecodeError(ValueError):
-    """A received payload is not a valid message; the message says why."""
 
 
 @dataclasses.dataclass(frozen=True)

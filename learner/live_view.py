@@ -33,7 +33,6 @@ import numpy as np
 from pvp4real.common import topics
 from pvp4real.common.config import ConfigError, LearnerConfig, is_loopback
 from pvp4real.common.protocol import DecodeError, Status, Step, decode
-from pvp4real.common.recording import read_records
 from pvp4real.common.views import CANVAS, View, status_views, step_views
 
 log = logging.getLogger("pvp4real.learner.view")
@@ -353,31 +352,3 @@ def matplotlib_rgb(color: str) -> tuple[float, float, float]:
     from matplotlib.colors import to_rgb
 
     return to_rgb(color)
-
-
-def history_from_records(paths: Iterable[str | Path], robot: str | None = None,
-                         last: int = HISTORY) -> tuple[list[Shown], np.ndarray | None, np.ndarray | None, str]:
-    """The picture's inputs from an MCAP record: the last `last` Steps of one robot (the first seen if None)."""
-    history: collections.deque = collections.deque(maxlen=last)
-    frame = box = None
-    for rec in read_records(paths, schema="Step"):
-        try:
-            step = decode(rec.data, Step)
-        except DecodeError:
-            continue
-        robot = robot or step.robot
-        if step.robot != robot:
-            continue
-        history.append(Shown(step.index, step.episode, step.a_n, step.a_h, step.intervened, step.weights_version))
-        frame = step.rgb if step.rgb is not None else frame
-        box = step.box if step.box is not None else box
-    return list(history), frame, box, robot or ""
-
-
-def render_record(paths: Iterable[str | Path], out: Path, robot: str | None = None) -> bool:
-    """`view.png` from a run's MCAP record (the README picture); False when the record holds no Step."""
-    history, frame, box, robot = history_from_records(paths, robot)
-    if not history:
-        return False
-    render_view(history, frame, box, out, robot)
-    return True

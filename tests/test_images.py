@@ -249,7 +249,7 @@ def test_damaged_frames_decode_to_the_declared_size_or_are_refused(codec: str, e
         out = images.decode_image("x", codec, bytes(data))
     except p.DecodeError:
         return
-    assert out.shape[:2] == images.image_size(codec, bytes(data)) and max(out.shape[:2]) <= p.MAX_IMAGE_SIDE
+    assert out.shape[:2] == images.image_size(codec, bytes(data)) and max(out.shape[:2]) <= images.MAX_IMAGE_SIDE
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -11,12 +11,13 @@ import msgpack
 import numpy as np
 import pytest
 
+from pvp4real.common import images
 from pvp4real.common import protocol as p
 from pvp4real.common.bench_codec import rgbd_steps
 from tests.messages import corridor_frame, examples
 
 JPEG_MEAN_ABS_ERROR = 4.0  # grey levels, at quality 90, on the fake world's frames
-DEPTH_MAX_ERROR_M = p.DEPTH_QUANTUM_M / 2 + 1e-6  # PNG-16 is lossless; depth is rounded to the quantum
+DEPTH_MAX_ERROR_M = images.DEPTH_QUANTUM_M / 2 + 1e-6  # PNG-16 is lossless; depth is rounded to the quantum
 
 
 def assert_same(a: p.Message, b: p.Message, skip: tuple[str, ...] = ()) -> None:

@@ -200,12 +200,6 @@ def decode_image(data: bytes | memoryview) -> Image:
     return Image(header, height, width, encoding, is_bigendian, step, r.octets())
 
 
-def encode_compressed_image(img: CompressedImage) -> bytes:
-    w = CdrWriter()
-    _write_header(w, img.header)
-    return w.string(img.format).octets(img.data).finish()
-
-
 def decode_compressed_image(data: bytes | memoryview) -> CompressedImage:
     r = CdrReader(data)
     header = _read_header(r)

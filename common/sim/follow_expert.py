@@ -7,21 +7,31 @@ the robot's own latency and lag), so it is smooth and a policy can learn it from
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from .robot import wrap
 
 if TYPE_CHECKING:
-    from .follow import FollowSim
+    from .person import Person
+    from .profiles import Profile
+    from .robot import Robot
 
 TARGET_DIST_M = 2.5
 K_BEARING = 2.0  # rad/s per rad of bearing
 K_DIST = 0.8  # m/s per metre of distance error
 
 
-def act(sim: FollowSim) -> np.ndarray:
+class FollowScene(Protocol):
+    """What the expert reads of a following simulator (its privileged state), so it depends on no simulator class."""
+
+    person: Person
+    robot: Robot
+    profile: Profile
+
+
+def act(sim: FollowScene) -> np.ndarray:
     p, r, prof = sim.person, sim.robot, sim.profile
     vx, vy = p.velocity
     lead = prof.latency_s + prof.tau_w  # where the person will be when a command bites

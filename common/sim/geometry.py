@@ -66,10 +66,3 @@ def point_box_distance(x: float, y: float, boxes: np.ndarray) -> np.ndarray:
     dx = np.maximum(np.maximum(boxes[:, 0] - x, x - boxes[:, 2]), 0.0)
     dy = np.maximum(np.maximum(boxes[:, 1] - y, y - boxes[:, 3]), 0.0)
     return np.hypot(dx, dy)
-
-
-def box_segments(boxes: np.ndarray) -> np.ndarray:
-    """The four sides of each box as segments, (4N, 4)."""
-    x0, y0, x1, y1 = boxes.T
-    sides = [(x0, y0, x1, y0), (x1, y0, x1, y1), (x1, y1, x0, y1), (x0, y1, x0, y0)]
-    return np.stack([np.stack(s, axis=-1) for s in sides], axis=1).reshape(-1, 4)

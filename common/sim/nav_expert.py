@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -20,7 +20,9 @@ from .nav_world import CRUISE_MPS, MID_Y, WIDTH_M, X_MAX, X_MIN
 from .robot import wrap
 
 if TYPE_CHECKING:
-    from .nav import NavSim
+    from .nav_world import NavWorld
+    from .profiles import Profile
+    from .robot import Robot
     from .walkers import Walker
 
 LOOKAHEAD_M = 6.0
@@ -50,7 +52,16 @@ class Memory:
     sides: dict[int, int] = dataclasses.field(default_factory=dict)  # obstacle → chosen gap (0 low, 1 high)
 
 
-def act(sim: NavSim) -> np.ndarray:
+class NavScene(Protocol):
+    """What the expert reads of a nav simulator (its privileged state), so it depends on no simulator class."""
+
+    robot: Robot
+    profile: Profile
+    world: NavWorld
+    expert_memory: Memory
+
+
+def act(sim: NavScene) -> np.ndarray:
     mem, robot = sim.expert_memory, sim.robot
     target, mem.reach = lane_target(sim)
     # close to a wall and off the lane: aim nearer, i.e. steer away harder (a person would, before the scrape)
@@ -83,7 +94,7 @@ def pursuit(x: float | np.ndarray, y, theta, lane_y: float, reach: float, w_max:
 
 
 # ------------------------------------------------------------------------------------------------ lane
-def lateral_obstacles(sim: NavSim) -> list[tuple[int, float, float, float, float]]:
+def lateral_obstacles(sim: NavScene) -> list[tuple[int, float, float, float, float]]:
     """(id, x0, x1, y0, y1) of everything to pass beside, inflated by the robot's radius and a margin."""
     r, world = sim.profile.radius_m, sim.world
     out = []
@@ -108,7 +119,7 @@ def walking_along(person: Walker) -> bool:
     return abs(person.vx) > WALKING_MPS and abs(person.vy) < abs(person.vx)
 
 
-def _meeting_x(sim: NavSim, px: float, pvx: float) -> float:
+def _meeting_x(sim: NavScene, px: float, pvx: float) -> float:
     """Where a person walking along the corridor meets the robot cruising on (their own x if they stand)."""
     ahead = px - sim.robot.x
     closing = CRUISE_MPS - pvx
@@ -130,7 +141,7 @@ def free_gaps(blocks: list[tuple[float, float]], radius: float) -> list[tuple[fl
     return [(a, b) for a, b in gaps if b > a]
 
 
-def lane_target(sim: NavSim) -> tuple[float, float]:
+def lane_target(sim: NavScene) -> tuple[float, float]:
     """The y to drive at (the nearest point of the chosen gap beside the next obstacle, else the centre line)
     and how far ahead to aim: closer as the obstacle nears, so a late swerve still clears it."""
     x, y = sim.robot.x, sim.robot.y
@@ -163,7 +174,7 @@ def _choose_gap(gaps: list[tuple[float, float]], y: float, side: int | None) -> 
 
 
 # ----------------------------------------------------------------------------------------------- speed
-def safe_speed(sim: NavSim, lane_y: float, reach: float) -> tuple[float, bool]:
+def safe_speed(sim: NavScene, lane_y: float, reach: float) -> tuple[float, bool]:
     """The fastest candidate speed whose 3 s rollout keeps clear of walls, obstacles and (predicted) people, and
     whether people are what stops the robot driving on."""
     xs, ys = rollout(sim, lane_y, reach, CANDIDATES)
@@ -177,7 +188,7 @@ def safe_speed(sim: NavSim, lane_y: float, reach: float) -> tuple[float, bool]:
     return float(CANDIDATES[safe[0]] if len(safe) else CANDIDATES[np.argmax(margin)]), people_block
 
 
-def _unblock(sim: NavSim, lane_y: float, reach: float) -> tuple[float, float]:
+def _unblock(sim: NavScene, lane_y: float, reach: float) -> tuple[float, float]:
     """(speed, reach) out of a dead end of walls and obstacles (a robot handed over nose to a box or a wall): a
     steeper approach to the lane if one is safe, else straight back a little (nothing behind), else stand."""
     for steeper in (0.6 * reach, 0.3 * reach):
@@ -189,7 +200,7 @@ def _unblock(sim: NavSim, lane_y: float, reach: float) -> tuple[float, float]:
     return (BACK_OFF_MPS if clear else 0.0), reach
 
 
-def rollout(sim: NavSim, lane_y: float, reach: float, speeds: np.ndarray,
+def rollout(sim: NavScene, lane_y: float, reach: float, speeds: np.ndarray,
             steer: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Positions (S, T) of the robot under pure pursuit (or none) at each commanded speed, with its velocity lag."""
     p, r = sim.profile, sim.robot
@@ -209,7 +220,7 @@ def rollout(sim: NavSim, lane_y: float, reach: float, speeds: np.ndarray,
     return xs, ys
 
 
-def _static_margin(sim: NavSim, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+def _static_margin(sim: NavScene, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
     """Clearance (S, T) from walls and obstacles beyond the required one (or beyond the current one if closer)."""
     r, w, x, y = sim.profile.radius_m, sim.world, sim.robot.x, sim.robot.y
     need = r + 0.02
@@ -226,7 +237,7 @@ def _static_margin(sim: NavSim, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
     return margin
 
 
-def _people_margin(sim: NavSim, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+def _people_margin(sim: NavScene, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
     margin = np.full(xs.shape, np.inf)
     t = np.arange(1, HORIZON_STEPS + 1) * HORIZON_DT
     for p in sim.world.walkers:
