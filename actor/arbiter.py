@@ -1,4 +1,4 @@
-"""Takeover arbitration and safety (design §4.3-4.4, §7): who drives the robot right now.
+"""Takeover arbitration and safety (docs/how-it-works.md, "When something fails"): who drives the robot right now.
 
 It runs in the guard process (`actor/guard.py`), which owns the driver's command side; nothing else
 commands the robot. Inputs: Takeover payloads (`offer`, from the Zenoh callback: decoded, one slot per
@@ -266,7 +266,7 @@ class Arbiter:
         if slot is not None and slot.order > latch.after and self._fresh(slot, now) and not slot.msg.estop:
             self._latch = None  # the teleop it names is back and says it is not e-stopped ...
             if slot.msg.engaged and slot.teleop in self._alive:
-                self._owner = slot.teleop  # ... and still holds its deadman: it drives again, as before
+                self._owner = slot.teleop  # ... and still holds its deadman: it drives again
         elif latch.teleop not in self._alive:
             takers = [s for s in self._engaged(now) if s.engaged_order > latch.after]
             if takers:

@@ -1,4 +1,4 @@
-"""The guard: a small process between the actor and the robot's command channel (design §4, safety invariants).
+"""The guard: a small process between the actor and the robot's command channel (docs/contracts.md, "The safety path").
 
 It holds everything the robot's safety depends on, in a process that shares no interpreter lock with the
 actor's decoding, network building or inference: its own Zenoh session with the Takeover subscription and

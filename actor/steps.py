@@ -1,4 +1,4 @@
-"""Step delivery (design §3, §4.5, §7): acknowledged, in order, exactly once, across restarts of either side.
+"""Step delivery: acknowledged, in order, exactly once, across restarts of either side (docs/contracts.md).
 
 The control loop only hands encoded Steps to `submit`; this thread owns the Step publisher (BLOCK, DATA)
 and the durable spool, so a slow link or a missing learner never delays a tick. Every Step is stored in

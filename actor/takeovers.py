@@ -5,7 +5,7 @@ import OpenCV or torch. `decode_takeover` accepts exactly what `protocol.encode(
 checks the size before unpacking and msgpack's container limits while unpacking, so nothing large is
 ever allocated.
 
-Freshness by the sender's clock (design §4): per teleop, `offset = arrival - t_sender` (clock offset plus
+Freshness by the sender's clock: per teleop, `offset = arrival - t_sender` (clock offset plus
 this message's delay). `SenderClock` keeps a reference, the smallest offset seen, allowed to rise by at
 most `RISE_PER_S` seconds per second (so a permanent change of route or a drifting clock is forgotten
 slowly); a message's estimated age on arrival is `offset - reference`. A message composed before a freeze

@@ -32,8 +32,8 @@ from pvp4real.common.netspec import (  # noqa: F401 - re-exported: the spec's ch
     tensor_count,
 )
 
-# The paper's CNN: channels 16-32-64-128 (design §5). Kernels and strides follow the Nature-DQN
-# pattern; one forward+backward at N = 1024 then costs about 1.7 s on the 2-core CPU (design §10).
+# The paper's CNN: channels 16-32-64-128. Kernels and strides follow the Nature-DQN
+# pattern; one forward+backward at N = 1024 then costs about 1.7 s on the 2-core CPU (docs/benchmarks.md).
 CNN_CHANNELS = (16, 32, 64, 128)
 CNN_KERNELS = (8, 4, 3, 3)
 CNN_STRIDES = (4, 2, 1, 1)

@@ -1,4 +1,4 @@
-"""MCAP recording of what a process sends and receives (design §8).
+"""MCAP recording of what a process sends and receives (docs/how-it-works.md, "A run folder").
 
 One file per run, one channel per key expression, msgpack payloads exactly as they travelled, each
 channel's schema named after the message type (`pvp4real.Step`, ...). Steps can also be written in forms

@@ -1,6 +1,6 @@
 """`pvp4real router --config FILE.json5`: a Zenoh router for sites without `zenohd` (which is not on PyPI).
 
-A Python session opened with `mode: "router"` routes peers and clients like zenohd does (design §3), with
+A Python session opened with `mode: "router"` routes peers and clients like zenohd does, with
 the same JSON5 config: TLS, user/password and access control included (deploy/zenoh/router.json5, filled
 by deploy/fleet.py). It runs until SIGINT or SIGTERM. Without `--config` it listens on loopback only; an endpoint beyond
 loopback without TLS + mTLS + user/password is refused unless `--insecure` (common/transport.py).

@@ -1,4 +1,4 @@
-"""Every Zenoh key expression of the system, built in one place (design §3).
+"""Every Zenoh key expression of the system, built in one place (docs/how-it-works.md, "What travels").
 
 Publishers use the concrete keys; only subscribers use the wildcards (`*` for "any robot").
 """

@@ -1,4 +1,4 @@
-"""Zenoh sessions, publishers with the QoS of each stream, liveliness, matching (design §3).
+"""Zenoh sessions, publishers with the QoS of each stream, liveliness, matching (docs/how-it-works.md, "What travels").
 
 Open sessions with `with open_session(cfg) as session:`; declare publishers once with
 `declare_publisher(session, key, STREAM)`. Callbacks handed to Zenoh must neither block nor call
@@ -31,7 +31,7 @@ SECURE_HINT = ("use the secure configs of deploy/ (deploy/fleet.py, --zenoh-conf
 
 @dataclass(frozen=True)
 class StreamQoS:
-    """How one stream is sent (design §3's stream table)."""
+    """How one stream is sent (one row of docs/how-it-works.md's table of streams)."""
 
     priority: zenoh.Priority
     congestion: zenoh.CongestionControl

@@ -143,7 +143,7 @@ def robot_rules(r: str) -> list[dict]:
             allow(f"{r}-see", "egress", ["liveliness_token", "reply"],
                   [f"{own}/alive/teleop/*", f"{policy}/alive/learner"]),
             # without these a robot never hears of the subscriptions to its streams: its publishers never match
-            # and its Steps stay in the spool (design §3)
+            # and its Steps stay in the spool
             allow(f"{r}-listeners", "egress", ["declare_subscriber"],
                   [f"{ROBOT}/*/step", f"{ROBOT}/*/status", f"{ROBOT}/*/sim/state"]),
             allow(f"{r}-watchers", "egress", ["declare_liveliness_subscriber"], [f"{ROBOT}/*/alive/**"])]

@@ -1,4 +1,4 @@
-"""PVP4Real as a stable-baselines3 algorithm: a `TD3` subclass (design §5, paper §III).
+"""PVP4Real as a stable-baselines3 algorithm: a `TD3` subclass (the paper's Section III; docs/how-it-works.md).
 
 Two ways to use it:
 - `PVP4Real("MlpPolicy" | "CnnPolicy" | "MultiInputPolicy", env).learn(n)` on a Gymnasium env (or a

@@ -1,4 +1,4 @@
-"""Baselines for the comparison tables only, never the method (design §5, paper §V "Baseline").
+"""Baselines for the comparison tables only, never the method (the paper's Section V, "Baseline").
 
 - `reward_td3`: plain SB3 `TD3` on the fake robot's task reward, no human, with PVP4Real's networks and
   hyper-parameters (N = 1024, lr 1e-4, τ = 0.05, γ = 0.99) plus Gaussian exploration noise, since

@@ -1,4 +1,4 @@
-"""The two replay buffers of PVP4Real, on stable-baselines3's `ReplayBuffer` (design §5).
+"""The two replay buffers of PVP4Real, on stable-baselines3's `ReplayBuffer`.
 
 `HumanNoviceBuffers` is what `PVP4Real.replay_buffer` holds: it routes each transition to the human
 buffer `D_h` (intervened steps and the takeover-start step) or the novice buffer `D_n`, and samples

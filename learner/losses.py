@@ -1,4 +1,4 @@
-"""PVP4Real's losses as pure functions of a typed batch (design §5, paper eqs. 3-7).
+"""PVP4Real's losses as pure functions of a typed batch (the paper's eqs. 3-7).
 
 Critic (twin Q, reward-free TD3):
     J_Q = E[I·(|Q(s,a_h) − B|² + |Q(s,a_n) + B|²)] + E[|Q(s,a) − γ·min_j Q̂_j(s', π̂(s')+ε)·(1−done)|²]

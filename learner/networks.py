@@ -1,4 +1,4 @@
-"""Networks of PVP4Real as stable-baselines3 parts (design §5, paper §III "Implementation Details").
+"""Networks of PVP4Real as stable-baselines3 parts (the paper's Section III, "Implementation Details").
 
 Box observations: SB3's flatten extractor, then 256-256 MLPs for the policy and for each twin critic.
 RGB-D [84, 84, 20]: the paper's CNN (channels 16-32-64-128, then 256-d) as an SB3 features extractor,

@@ -1,4 +1,4 @@
-"""Gymnasium envs of the two tasks with the simulated human inside (design §5: how researchers run PVP4Real).
+"""Gymnasium envs of the two tasks with the simulated human inside (how researchers run PVP4Real).
 
 `step(a_n)` asks the simulated human about the novice action a_n; when it engages, its action a_h is applied
 instead. `info` carries `takeover` (bool), `takeover_start` (first step of an engagement), `raw_action` (the

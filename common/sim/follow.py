@@ -1,4 +1,4 @@
-"""Human following (design §6): keep a walking person in view, between 1 m and 5 m away.
+"""Human following: keep a walking person in view, between 1 m and 5 m away (docs/how-it-works.md).
 
 The observation is the person's bounding box as a detector on the robot's 1280×720 pinhole camera reports it:
 the exact projection of the person (a 2·half_width × height upright rectangle facing the camera), then edge

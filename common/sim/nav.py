@@ -1,4 +1,4 @@
-"""Safe navigation (design §6): traverse the corridor on RGB-D camera frames without hitting anything.
+"""Safe navigation (docs/how-it-works.md): traverse the corridor on RGB-D camera frames without hitting anything.
 
 Ends with `success` at x ≥ 19 m, `collision` on contact with a wall, an obstacle or a person, `stuck` when the
 robot made less than 0.3 m of progress in 6 s, `timeout` after 300 steps. `score` counts the hazard zones passed

@@ -1,7 +1,7 @@
 """The safe-navigation corridor: layout, hazards of each scenario, and the scene the camera renders.
 
 The corridor runs along +x (20 m between its end walls, 2.5 m wide, y from 0 to 2.5), with door recesses in its
-walls. Hazards sit in three zones centred at x = 5, 10 and 15 m (design §6: one every 5 m):
+walls. Hazards sit in three zones centred at x = 5, 10 and 15 m (one every 5 m, as in the paper):
 `box` (a static obstacle blocking the centre line), `crossing` (a person walks across when the robot comes),
 `headon` (a person walks towards the robot along its lane: go round them), `estop` (a person hidden in a
 doorway steps in front of the robot, stands 2 s, and steps back).
