@@ -21,7 +21,8 @@ import uuid
 from dataclasses import dataclass
 from typing import Any
 
-from pvp4real.common.config import Go2Config, NetConfig, Ros2Config
+from pvp4real.actor.config import Go2Config, Ros2Config
+from pvp4real.common.config import NetConfig
 
 DDS_TYPES = {
     "Twist": "geometry_msgs::msg::dds_::Twist_",

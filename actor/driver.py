@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from pvp4real.common.config import ActorConfig
+from pvp4real.actor.config import ActorConfig
 
 Frame = dict[str, np.ndarray]  # "rgb" uint8 HxWx3, "depth" float32 HxW metres, and/or "box" float32[5]
 

@@ -14,8 +14,8 @@ from typing import Any
 
 import zenoh
 
+from pvp4real.actor.config import ActorConfig
 from pvp4real.common import progress, topics, transport
-from pvp4real.common.config import ActorConfig
 from pvp4real.common.protocol import DecodeError, Status, decode
 
 

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from pvp4real.actor.arbiter import Period
+from pvp4real.actor.config import ActorConfig
 from pvp4real.actor.driver import RobotDriver
 from pvp4real.actor.guard import GuardClient, GuardConfig, GuardLostError, guard_net
 from pvp4real.actor.inbox import BadMessages, Latest, history
@@ -37,7 +38,6 @@ from pvp4real.actor.spool import Spool, default_spool_dir
 from pvp4real.actor.steps import StepSender
 from pvp4real.actor.weights import PolicyHolder, payload_hash, read_weights_file
 from pvp4real.common import topics, transport
-from pvp4real.common.config import ActorConfig
 from pvp4real.common.protocol import DecodeError, Status, Step, Weights, decode, encode
 from pvp4real.common.recording import Recorder
 

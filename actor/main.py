@@ -10,7 +10,8 @@ import sys
 import threading
 from typing import Any
 
-from pvp4real.common.config import ActorConfig, parse_or_exit
+from pvp4real.actor.config import ActorConfig
+from pvp4real.common.config import parse_or_exit
 from pvp4real.common.files import write_json_atomic
 
 log = logging.getLogger("pvp4real.actor")

@@ -32,9 +32,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from pvp4real.actor.config import ActorConfig
 from pvp4real.actor.inbox import BadMessages, Latest
 from pvp4real.common import topics
-from pvp4real.common.config import ActorConfig
 from pvp4real.common.protocol import DecodeError, Trained, decode
 
 log = logging.getLogger("pvp4real.actor")

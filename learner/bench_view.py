@@ -29,9 +29,10 @@ from typing import Any
 import numpy as np
 
 from pvp4real.common import topics, transport
-from pvp4real.common.config import LearnerConfig, NetConfig
+from pvp4real.common.config import NetConfig
 from pvp4real.common.protocol import Step, encode
 from pvp4real.common.sim import make_sim
+from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.live_view import SUBPROTOCOL
 
 CASES = ("off", "on", "stalled")

@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
-from pvp4real.common.config import ConfigError, UserError, option, parse_or_exit, to_toml
+from pvp4real.common.config import ConfigError, Section, UserError, check_device, option, parse_or_exit, to_toml
 
 PROGRESS_EVERY_S = 5.0
 MAX_ROBOTS = 16  # processes on one machine: 2 per robot
@@ -40,12 +40,13 @@ TELEOP_UP_S = 60.0  # a robot's teleop must show its liveliness token within thi
 
 
 @dataclasses.dataclass
-class DemoConfig:
+class DemoConfig(Section):
     """pvp4real demo: learner + actor (fake robot) + teleop (simulated human) as three processes, then eval."""
 
     task: Literal["nav", "follow"] = option("follow", "task to learn")
     steps: int = option(2000, "actor ticks of training, all robots together (the paper: about 2,000)")
-    robots: int = option(1, "fake robots, each with its own simulated human, sharing the learner (steps/N each)")
+    robots: int = option(1, "fake robots, each with its own simulated human, sharing the learner (steps/N each)",
+                         ge=1, le=MAX_ROBOTS)
     speedup: float = option(4.0, "fake robot's clock: this many times faster than real time (paced: at most)")
     realtime: bool = option(False, "fake robots run free at --speedup whatever the learner does (a real robot's "
                                    "clock; latency work), not paced by the learner's training")
@@ -61,13 +62,9 @@ class DemoConfig:
     view: bool = option(True, "serve the learner's live Foxglove view on loopback (--no-view: off)")
     view_port: int = option(8765, "live view's port (taken: any free one; the demo prints which)")
 
-    def validate(self) -> None:
-        from pvp4real.common.config import check_device
-
+    def rules(self) -> None:
         if self.steps < 10:
             raise ConfigError(f"steps: at least 10, got {self.steps}")
-        if not 1 <= self.robots <= MAX_ROBOTS:
-            raise ConfigError(f"robots: must be in [1, {MAX_ROBOTS}], got {self.robots}")
         if self.steps < 10 * self.robots:
             raise ConfigError(f"steps: at least 10 per robot ({10 * self.robots} for {self.robots}), got {self.steps}")
         check_device(self.device)
@@ -409,7 +406,7 @@ def clock(cfg: DemoConfig, robots: dict[str, dict[str, Any]]) -> dict[str, Any]:
     longest time an actor's loop drove; with the time the actors waited for the learner and the human."""
     ticks = sum(r.get("ticks") or 0 for r in robots.values())
     drive_s = max((r.get("drive_s") or 0.0 for r in robots.values()), default=0.0)
-    from pvp4real.common.config import ActorConfig
+    from pvp4real.actor.config import ActorConfig
 
     sim_s = ticks / max(len(robots), 1) / ActorConfig().rate_hz  # the demo's actors run at the default rate
     waits = [r["wait_s"] for r in robots.values() if r.get("wait_s") is not None]

@@ -126,9 +126,9 @@ def resolve_policy(spec: str, task: str | None, seed: int, device: str) -> tuple
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    from pvp4real.common.config import _Parser
+    from pvp4real.common.config import ArgParser
 
-    parser = _Parser(prog="pvp4real eval", description="the paper's sub-task table of a policy on the fake robot",
+    parser = ArgParser(prog="pvp4real eval", description="the paper's sub-task table of a policy on the fake robot",
                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--policy", default=None, help=f"run folder | {WEIGHTS} | {MODEL} | {' | '.join(BUILTIN)}")
     parser.add_argument("--checkpoint", default=None, help="same as --policy PATH")

@@ -14,9 +14,10 @@ from pathlib import Path
 from typing import Any
 
 from pvp4real.common import progress
-from pvp4real.common.config import LearnerConfig, resolve_device
+from pvp4real.common.config import resolve_device
 from pvp4real.common.files import write_atomic, write_json_atomic
 from pvp4real.common.reach import ReachWatch
+from pvp4real.learner.config import LearnerConfig
 
 FILES_EVERY_S = 60.0
 

@@ -31,11 +31,12 @@ import cv2
 import numpy as np
 
 from pvp4real.common import topics
-from pvp4real.common.config import ConfigError, LearnerConfig, is_loopback
+from pvp4real.common.config import ConfigError, is_loopback
 from pvp4real.common.protocol import DecodeError, Status, Step, decode
 from pvp4real.common.recording import read_records
 from pvp4real.common.views import CANVAS, View, status_views, step_views
 
+from pvp4real.learner.config import LearnerConfig
 log = logging.getLogger("pvp4real.learner.view")
 VIEW_HZ = 20.0  # the view thread's wake-ups per second: 4x the robot's 5 Hz, so at real rate every Step shows
 INBOX = 64  # arrivals kept per stream between wake-ups (newest wins)

@@ -52,13 +52,14 @@ import numpy as np
 import zenoh
 
 from pvp4real.common import topics, transport
-from pvp4real.common.config import LearnerConfig, parse_or_exit, resolve_device, to_toml
+from pvp4real.common.config import parse_or_exit, resolve_device, to_toml
 from pvp4real.common.diskstate import DiskState
 from pvp4real.common.files import quarantine, read_json_checked, write_json_checked
 from pvp4real.common.protocol import WEIGHTS_COUNTER_BITS, DecodeError, Message, Step, Trained, Weights, decode, encode
 from pvp4real.common.ratelog import RateLimitedLog
 from pvp4real.common.recording import Damage, Recorder, read_records, record_step_for_foxglove
 from pvp4real.learner import checkpoint
+from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.delivery import RobotInbox, Watermarks
 from pvp4real.learner.ingest import Ingest, Transition, frame_of, task_mismatch
 from pvp4real.learner.labels import PACED_WAIT_S, TakeoverLedger, as_novice

@@ -31,10 +31,11 @@ import numpy as np
 import zenoh
 
 from pvp4real.common import topics
-from pvp4real.common.config import JoystickConfig, NetConfig, TeleopConfig
+from pvp4real.common.config import NetConfig
 from pvp4real.common.protocol import Takeover, decode
 from pvp4real.common.transport import open_session
 from pvp4real.teleop.client import ZenohSink, run_client
+from pvp4real.teleop.config import JoystickConfig, TeleopConfig
 from pvp4real.teleop.device import InputDevice
 from pvp4real.teleop.joystick import JS_EVENT_AXIS, JS_EVENT_BUTTON, LinuxJoystick, js_event
 
@@ -110,7 +111,7 @@ class Arrivals:
 
 def shaped(stick: float) -> float:
     """The linear action the default [gamepad] shaping gives a stick value."""
-    from pvp4real.common.config import GamepadConfig
+    from pvp4real.teleop.config import GamepadConfig
     from pvp4real.teleop.mapping import shape_axis
 
     g = GamepadConfig()

@@ -35,9 +35,9 @@ import numpy as np
 import zenoh
 
 from pvp4real.common import topics, transport
-from pvp4real.common.config import TeleopConfig
 from pvp4real.common.protocol import DecodeError, Status, Takeover, decode, encode
 from pvp4real.common.recording import Recorder
+from pvp4real.teleop.config import TeleopConfig
 from pvp4real.teleop.device import DeviceInput, DeviceUnavailableError, InputDevice, make_device
 
 DEVICE_MODULES = ("gamepad", "joystick", "keyboard", "simulated")

@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from pvp4real.common.config import TeleopConfig
+from pvp4real.teleop.config import TeleopConfig
 
 
 class DeviceUnavailableError(RuntimeError):

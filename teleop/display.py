@@ -18,8 +18,8 @@ import sys
 import typing
 from typing import Any, TextIO
 
-from pvp4real.common.config import TeleopConfig
 from pvp4real.common.protocol import Takeover, weights_label
+from pvp4real.teleop.config import TeleopConfig
 from pvp4real.teleop.device import DeviceInput
 from pvp4real.teleop.peers import presence_text
 

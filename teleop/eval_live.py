@@ -31,13 +31,14 @@ from pathlib import Path
 import zenoh
 
 from pvp4real.common import topics, transport
-from pvp4real.common.config import EvalLiveConfig, UserError, parse_or_exit
+from pvp4real.common.config import UserError, parse_or_exit
 from pvp4real.common.protocol import DecodeError, M, Scene, SceneEnd, Status, decode, encode
 from pvp4real.common.ratelog import RateLimitedLog
 from pvp4real.common.recording import Recorder
 from pvp4real.common.sim.evaluate import eval_seed
 from pvp4real.teleop.client import ZenohSink, load_devices, run_client
 from pvp4real.teleop.device import DeviceInput, DeviceUnavailableError, InputDevice, make_device
+from pvp4real.teleop.eval_config import EvalLiveConfig
 from pvp4real.teleop.eval_results import Results, Trial
 
 log = logging.getLogger("pvp4real.teleop")

@@ -16,9 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from pvp4real.common.config import EvalLiveConfig, UserError
+from pvp4real.common.config import UserError
 from pvp4real.common.files import write_json_atomic
 from pvp4real.common.sim.evaluate import SUBTASKS, format_table, paper_column
+from pvp4real.teleop.eval_config import EvalLiveConfig
 
 RESULTS = "results.json"
 LETTERS = {"takeover": "T", "e-stop": "E"}  # a failure's letter by its reason (else F)

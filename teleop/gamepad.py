@@ -14,7 +14,7 @@ import sys
 import time
 from typing import Any
 
-from pvp4real.common.config import TeleopConfig
+from pvp4real.teleop.config import TeleopConfig
 from pvp4real.teleop.device import DeviceInput, DeviceUnavailableError, InputDevice, register_device
 from pvp4real.teleop.mapping import Bindings, PadMapper
 

@@ -18,7 +18,7 @@ import select
 import struct
 import time
 
-from pvp4real.common.config import TeleopConfig
+from pvp4real.teleop.config import TeleopConfig
 from pvp4real.teleop.device import DeviceInput, DeviceUnavailableError, InputDevice, register_device
 from pvp4real.teleop.mapping import Bindings, PadMapper
 

@@ -24,7 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from pvp4real.common.config import TeleopConfig
+from pvp4real.teleop.config import TeleopConfig
 from pvp4real.teleop.device import DeviceInput, InputDevice, register_device
 from pvp4real.teleop.mapping import EstopLatch
 

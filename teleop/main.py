@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from pvp4real.common.config import TeleopConfig, parse_or_exit
+from pvp4real.common.config import parse_or_exit
+from pvp4real.teleop.config import TeleopConfig
 
 
 def cli(argv: list[str]) -> int:

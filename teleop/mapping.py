@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pvp4real.common.config import GamepadConfig
+from pvp4real.teleop.config import GamepadConfig
 from pvp4real.teleop.device import DeviceInput
 
 

@@ -22,8 +22,8 @@ import numpy as np
 import zenoh
 
 from pvp4real.common import topics
-from pvp4real.common.config import TeleopConfig
 from pvp4real.common.protocol import DecodeError, SimState, decode
+from pvp4real.teleop.config import TeleopConfig
 from pvp4real.teleop.device import DeviceInput, DeviceUnavailableError, InputDevice, register_device
 
 log = logging.getLogger("pvp4real.teleop")

@@ -16,10 +16,11 @@ import time
 
 import numpy as np
 
-from pvp4real.common.config import NetConfig, TeleopConfig
+from pvp4real.common.config import NetConfig
 from pvp4real.common.protocol import Takeover
 from pvp4real.common.transport import open_session
 from pvp4real.teleop.client import ZenohSink, run_client
+from pvp4real.teleop.config import TeleopConfig
 from pvp4real.teleop.device import DeviceInput, InputDevice
 
 

@@ -65,8 +65,8 @@ def recorded_steps(run_dir: Path) -> list[Step]:
 @contextlib.contextmanager
 def simulated_teleop(sessions: Any, hub: str, robot: str = "robot0") -> Any:
     """The simulated human's teleop client, on its own session at `hub`, in a thread for the `with` block."""
-    from pvp4real.common.config import TeleopConfig
     from pvp4real.teleop.client import load_devices, run_client
+    from pvp4real.teleop.config import TeleopConfig
     from pvp4real.teleop.device import make_device
 
     load_devices()

@@ -14,9 +14,9 @@ import numpy as np
 import zenoh
 
 from pvp4real.common import topics
-from pvp4real.common.config import TeleopConfig
 from pvp4real.common.protocol import Takeover, decode
 from pvp4real.teleop.client import run_client
+from pvp4real.teleop.config import TeleopConfig
 from pvp4real.teleop.device import DeviceInput, InputDevice
 
 WAIT_S = 10.0

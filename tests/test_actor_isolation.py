@@ -8,7 +8,7 @@ import sys
 CHECK = """
 import sys
 import pvp4real.actor.main, pvp4real.actor.loop, pvp4real.actor.drivers
-from pvp4real.common.config import ActorConfig
+from pvp4real.actor.config import ActorConfig
 import pvp4real.actor.drivers.fake as fake
 driver = fake.FakeDriver(ActorConfig(task="nav"))
 driver.connect()

@@ -91,10 +91,10 @@ def test_the_weights_thread_survives_an_unexpected_error_logs_counts_and_goes_on
     """An error nobody foresaw (here: injected into the holder) is logged with its traceback and counted;
     the thread then installs the next weights, on real Zenoh sessions."""
     import pvp4real.actor.drivers  # noqa: F401 - registers the fake driver
+    from pvp4real.actor.config import ActorConfig
     from pvp4real.actor.driver import make_driver
     from pvp4real.actor.loop import Actor
     from pvp4real.common import topics, transport
-    from pvp4real.common.config import ActorConfig
     from tests.system_helpers import wait_for
 
     cfg = ActorConfig(task="follow", connect=[hub], spool_dir=str(tmp_path / "spool"))

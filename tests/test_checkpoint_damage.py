@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from pvp4real.common.config import LearnerConfig
 from pvp4real.common.policy_net import spec_hash
 from pvp4real.common.protocol import Weights
 from pvp4real.learner import checkpoint
+from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.service import make_model
 
 

@@ -21,7 +21,7 @@ import builtins, os, shutil, sys
 from pathlib import Path
 import torch
 torch.set_num_threads(1)
-from pvp4real.common.config import LearnerConfig
+from pvp4real.learner.config import LearnerConfig
 from pvp4real.common.policy_net import spec_hash
 from pvp4real.common.protocol import Weights
 from pvp4real.learner import checkpoint

@@ -8,8 +8,11 @@ from pathlib import Path
 
 import pytest
 
+from pvp4real.actor.config import ActorConfig
 from pvp4real.common import cli
 from pvp4real.common import config as c
+from pvp4real.learner.config import LearnerConfig
+from pvp4real.teleop.config import TeleopConfig
 from tests.system_helpers import CLI
 
 
@@ -62,10 +65,10 @@ def test_subcommand_help_is_grouped_with_types_choices_and_defaults(command: str
 
 def test_endpoints_repeat_and_take_commas_in_every_process() -> None:
     argv = ["--connect", "tcp/127.0.0.1:7447", "--connect", "tls/127.0.0.1:7448,tcp/[::1]:7447"]
-    for cls in (c.ActorConfig, c.LearnerConfig, c.TeleopConfig):
+    for cls in (ActorConfig, LearnerConfig, TeleopConfig):
         cfg = c.parse(cls, argv)
         assert cfg.connect == ["tcp/127.0.0.1:7447", "tls/127.0.0.1:7448", "tcp/[::1]:7447"]
-    assert c.parse(c.ActorConfig, ["--ros2.connect", "tcp/127.0.0.1:7447", "--ros2.connect", "tcp/127.0.0.1:7448"]
+    assert c.parse(ActorConfig, ["--ros2.connect", "tcp/127.0.0.1:7447", "--ros2.connect", "tcp/127.0.0.1:7448"]
                    ).ros2.connect == ["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"]
 
 
@@ -77,29 +80,29 @@ def test_print_config_is_the_resolved_toml_and_loads_back(tmp_path: Path) -> Non
     assert proc.returncode == 0, proc.stderr
     printed = tmp_path / "printed.toml"
     printed.write_text(proc.stdout)
-    cfg = c.parse(c.ActorConfig, ["--config", str(printed)])
+    cfg = c.parse(ActorConfig, ["--config", str(printed)])
     assert (cfg.robot, cfg.driver, cfg.ros2.namespace, cfg.rate_hz, cfg.connect) == (
         "coco1", "ros2", "r1", 2.5, ["tcp/127.0.0.1:7447"])
-    assert cfg == c.parse(c.ActorConfig, ["--config", str(toml), "--rate-hz", "2.5", "--connect", "tcp/127.0.0.1:7447"])
+    assert cfg == c.parse(ActorConfig, ["--config", str(toml), "--rate-hz", "2.5", "--connect", "tcp/127.0.0.1:7447"])
 
 
 def test_errors_name_the_flag_typed_or_the_toml_key_and_file(tmp_path: Path) -> None:
     with pytest.raises(c.ConfigError, match=r"^--camera\.detect-width: must be >= 64, got 10$"):
-        c.parse(c.ActorConfig, ["--camera.detect-width", "10"])
+        c.parse(ActorConfig, ["--camera.detect-width", "10"])
     toml = tmp_path / "robot.toml"
     toml.write_text("[camera]\ndetect_width = 10\n")
     with pytest.raises(c.ConfigError, match=r"robot\.toml: camera\.detect_width: must be >= 64"):
-        c.parse(c.ActorConfig, ["--config", str(toml)])
+        c.parse(ActorConfig, ["--config", str(toml)])
     with pytest.raises(c.ConfigError, match=r"^--connect\[1\]: 'bogus' is not a Zenoh endpoint"):
-        c.parse(c.TeleopConfig, ["--connect", "tcp/127.0.0.1:7447,bogus"])
+        c.parse(TeleopConfig, ["--connect", "tcp/127.0.0.1:7447,bogus"])
 
 
 def test_settings_are_not_dropped_silently(tmp_path: Path) -> None:
     with pytest.raises(c.ConfigError, match="--run-dir"):
-        c.parse(c.LearnerConfig, ["--resume"])
-    assert c.parse(c.LearnerConfig, ["--resume", "--run-dir", str(tmp_path)]).resume  # a fresh folder: allowed
+        c.parse(LearnerConfig, ["--resume"])
+    assert c.parse(LearnerConfig, ["--resume", "--run-dir", str(tmp_path)]).resume  # a fresh folder: allowed
     with pytest.raises(c.ConfigError, match="--max-steps: must be >= 0"):
-        c.parse(c.ActorConfig, ["--max-steps", "-3"])
+        c.parse(ActorConfig, ["--max-steps", "-3"])
     assert c.resolve_device("cpu") == "cpu" and c.resolve_device("auto") in ("cpu", "cuda")
 
 

@@ -301,7 +301,8 @@ PROFILE_FOR_UNIT = {"/etc/pvp4real/robot.toml": ROOT / "deploy" / "robots" / "co
 
 @pytest.mark.parametrize("name", ["fake", "coco", "go2"])
 def test_robot_profiles_are_valid_actor_configs(name: str) -> None:
-    from pvp4real.common.config import ActorConfig, parse
+    from pvp4real.actor.config import ActorConfig
+    from pvp4real.common.config import parse
 
     cfg = parse(ActorConfig, ["--config", str(ROOT / "deploy" / "robots" / f"{name}.toml")])
     assert cfg.driver == name if name != "coco" else cfg.driver == "ros2"
@@ -310,7 +311,9 @@ def test_robot_profiles_are_valid_actor_configs(name: str) -> None:
 
 
 def test_laptop_configs_are_valid() -> None:
-    from pvp4real.common.config import LearnerConfig, TeleopConfig, parse
+    from pvp4real.common.config import parse
+    from pvp4real.learner.config import LearnerConfig
+    from pvp4real.teleop.config import TeleopConfig
 
     assert parse(LearnerConfig, ["--config", str(ROOT / "deploy" / "laptop" / "learner.toml")]).mode == "client"
     assert parse(TeleopConfig, ["--config", str(ROOT / "deploy" / "laptop" / "teleop.toml")]).device == "gamepad"
@@ -320,7 +323,10 @@ def test_laptop_configs_are_valid() -> None:
 def test_systemd_units_run_a_registered_command_with_valid_flags(unit: str, fleet: Path) -> None:
     from importlib.metadata import entry_points
 
-    from pvp4real.common.config import ActorConfig, LearnerConfig, TeleopConfig, parse
+    from pvp4real.actor.config import ActorConfig
+    from pvp4real.common.config import parse
+    from pvp4real.learner.config import LearnerConfig
+    from pvp4real.teleop.config import TeleopConfig
 
     text = (ROOT / "deploy" / "systemd" / f"{unit}.service").read_text()
     argv = re.search(r"^ExecStart=(.+)$", text, re.M).group(1).split()
@@ -540,7 +546,7 @@ def test_forged_human_labels_add_no_row_to_d_h_while_the_real_teleops_land(
 ) -> None:
     """robot1, with its own valid credentials, claims 40 interventions (and tries to back them with Takeovers on
     its own key): 0 rows reach D_h. robot2, driven by the real `pvp4real teleop` through the same router, does."""
-    from pvp4real.common.config import LearnerConfig
+    from pvp4real.learner.config import LearnerConfig
     from pvp4real.learner.service import LearnerService
     from tests.system_helpers import in_thread, interrupt, read_json, start, wait_for
 

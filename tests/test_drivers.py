@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 import pvp4real.actor.drivers  # noqa: F401 - registers the drivers
+from pvp4real.actor.config import ActorConfig, CameraConfig, Ros2Config
 from pvp4real.actor.driver import DRIVERS, DriverUnavailableError, make_driver
 from pvp4real.actor.drivers.cameras import FrameMaker, FrameWorker, OpenCvCamera, RealSenseCamera, make_camera
-from pvp4real.common.config import ActorConfig, CameraConfig, Ros2Config
 
 HAS_UNITREE = importlib.util.find_spec("unitree_sdk2py") is not None
 HAS_REALSENSE = importlib.util.find_spec("pyrealsense2") is not None

@@ -16,8 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from pvp4real.common.config import ControlsConfig, JoystickConfig
 from pvp4real.common.recording import read_records
+from pvp4real.teleop.config import JoystickConfig
+from pvp4real.teleop.eval_config import ControlsConfig
 from pvp4real.teleop.joystick import JS_EVENT_AXIS, JS_EVENT_BUTTON, js_event
 from tests.policy_helpers import file_hash, train_follow_run
 from tests.system_helpers import CLI, interrupt, read_json, start, wait_for

@@ -7,9 +7,10 @@ from pathlib import Path
 import pytest
 
 from pvp4real.common import topics
-from pvp4real.common.config import EvalLiveConfig, UserError
+from pvp4real.common.config import UserError
 from pvp4real.common.protocol import Status, encode
 from pvp4real.common.recording import Recorder
+from pvp4real.teleop.eval_config import EvalLiveConfig
 from pvp4real.teleop.eval_live import RobotLink
 from pvp4real.teleop.eval_results import Results, Trial
 from tests.system_helpers import wait_for

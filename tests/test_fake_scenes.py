@@ -8,9 +8,9 @@ import time
 import numpy as np
 
 import pvp4real.actor.drivers  # noqa: F401 - registers the fake driver
+from pvp4real.actor.config import ActorConfig
 from pvp4real.actor.driver import make_driver
 from pvp4real.common import topics, transport
-from pvp4real.common.config import ActorConfig
 from pvp4real.common.protocol import Scene, SceneEnd, decode, encode
 from pvp4real.common.sim import make_sim
 from pvp4real.common.sim.evaluate import eval_seed

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from pvp4real.common import topics, transport
-from pvp4real.common.config import ConfigError, LearnerConfig, parse_or_exit
+from pvp4real.common.config import ConfigError, parse_or_exit
 from pvp4real.common.protocol import Status, Step, encode
+from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.live_view import LiveView, check_host
 from pvp4real.learner.service import LearnerService
 from tests.foxglove_client import FoxgloveClient

@@ -16,13 +16,16 @@ import numpy as np
 import pytest
 
 import pvp4real.actor.drivers  # noqa: F401 - registers the fake driver
+from pvp4real.actor.config import ActorConfig
 from pvp4real.actor.driver import make_driver
 from pvp4real.actor.loop import Actor
 from pvp4real.actor.pace import PaceError, Pacer
 from pvp4real.common import topics
-from pvp4real.common.config import ActorConfig, ConfigError, LearnerConfig, TeleopConfig, parse
+from pvp4real.common.config import ConfigError, parse
 from pvp4real.common.protocol import DecodeError, Step, Trained, decode, encode
+from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.service import LearnerService
+from pvp4real.teleop.config import TeleopConfig
 from tests.conftest import endpoint, free_port
 from tests.system_helpers import (
     CLI,

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from pvp4real.common import topics
-from pvp4real.common.config import LearnerConfig
 from pvp4real.common.protocol import Step, encode
+from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.robot_stats import RobotStats
 from pvp4real.learner.service import LearnerService, weights_version
 from tests.system_helpers import in_thread, wait_for

@@ -15,10 +15,10 @@ import pytest
 import zenoh
 from zenoh.ext import Int64, z_deserialize
 
+from pvp4real.actor.config import ActorConfig, Ros2Config
 from pvp4real.actor.driver import make_driver
 from pvp4real.actor.drivers import cdr
 from pvp4real.actor.drivers.ros2 import Ros2Driver, topic_key
-from pvp4real.common.config import ActorConfig, Ros2Config
 from pvp4real.common.obs import encode_frame
 
 TWIST_HASH = "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a"

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from pvp4real.common.config import LearnerConfig, UserError
+from pvp4real.common.config import UserError
 from pvp4real.learner import bench_learning
+from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.service import make_model
 from pvp4real.learner.settings import CPU_NAV_BATCH, PAPER_BATCH, choose
 

@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 import pvp4real.actor.drivers  # noqa: F401 - registers the fake driver
-from pvp4real.common.config import ActorConfig, LearnerConfig
+from pvp4real.actor.config import ActorConfig
+from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.service import LearnerService
 from tests.system_helpers import drive, expected_transitions, in_thread, recorded_steps, simulated_teleop, wait_for
 

@@ -10,8 +10,8 @@ import time
 import numpy as np
 
 from pvp4real.common import topics, transport
-from pvp4real.common.config import TeleopConfig
 from pvp4real.teleop.client import PrintSink
+from pvp4real.teleop.config import TeleopConfig
 from tests.teleop_helpers import WAIT_S, ClientThread, ScriptedDevice, TakeoverInbox
 
 

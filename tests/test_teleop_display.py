@@ -11,9 +11,9 @@ import pytest
 import zenoh
 
 from pvp4real.common import topics, transport
-from pvp4real.common.config import TeleopConfig
 from pvp4real.common.protocol import Status, encode
 from pvp4real.teleop.client import RobotView, takeover_of
+from pvp4real.teleop.config import TeleopConfig
 from pvp4real.teleop.device import DeviceInput
 from pvp4real.teleop.display import TerminalDisplay, render
 from pvp4real.teleop.peers import ActorWatch, presence_text

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from pvp4real.common.config import KeyboardConfig, TeleopConfig
+from pvp4real.teleop.config import KeyboardConfig, TeleopConfig
 from pvp4real.teleop.keyboard import TerminalKeyboard, split_keys
 from tests.teleop_helpers import ClientThread, TakeoverInbox
 

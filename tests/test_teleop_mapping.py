@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from pvp4real.common.config import GamepadConfig
+from pvp4real.teleop.config import GamepadConfig
 from pvp4real.teleop.mapping import Bindings, PadMapper, shape_axis
 
 

@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from pvp4real.common.config import GamepadConfig, JoystickConfig, TeleopConfig
+from pvp4real.teleop.config import GamepadConfig, JoystickConfig, TeleopConfig
 from pvp4real.teleop.joystick import JS_EVENT_AXIS, JS_EVENT_BUTTON, LinuxJoystick, js_event
 from tests.teleop_helpers import ClientThread, TakeoverInbox
 

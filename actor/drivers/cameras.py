@@ -17,9 +17,9 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pvp4real.actor.config import CameraConfig
 from pvp4real.actor.driver import DriverUnavailableError, Frame
 from pvp4real.actor.perception import DetectorUnavailableError, PersonTracker, make_detector
-from pvp4real.common.config import CameraConfig
 from pvp4real.common.obs import DEPTH_MAX_M, IMAGE_SIZE
 
 

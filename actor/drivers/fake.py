@@ -23,11 +23,11 @@ from typing import Any
 import numpy as np
 
 from pvp4real.actor.commanders import CommandSpec
+from pvp4real.actor.config import ActorConfig
 from pvp4real.actor.driver import DriverUnavailableError, Frame, RobotDriver, VelocityLimits, register_driver
 from pvp4real.actor.drivers.scenes import RESET, Scenes
 from pvp4real.actor.motor import MotorRegister
 from pvp4real.common import topics, transport
-from pvp4real.common.config import ActorConfig
 from pvp4real.common.protocol import SimState, encode
 
 COMMAND_LOG = 100_000

@@ -16,9 +16,9 @@ import cv2
 import numpy as np
 
 from pvp4real.actor.commanders import CommandSpec
+from pvp4real.actor.config import ActorConfig, CameraConfig
 from pvp4real.actor.driver import DriverUnavailableError, Frame, RobotDriver, VelocityLimits, register_driver
 from pvp4real.actor.drivers.cameras import Camera, FrameMaker, FrameWorker, make_camera
-from pvp4real.common.config import ActorConfig, CameraConfig
 
 EXTRA_HINT = "pip install -e '.[go2]' in the clone (Unitree's SDK: unitree-sdk2, which needs cyclonedds 0.10.2)"
 

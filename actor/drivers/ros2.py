@@ -23,10 +23,11 @@ import numpy as np
 import zenoh
 
 from pvp4real.actor.commanders import CmdVelPublisher, CommandSpec, topic_key
+from pvp4real.actor.config import ActorConfig, Ros2Config
 from pvp4real.actor.driver import DriverUnavailableError, Frame, RobotDriver, VelocityLimits, register_driver
 from pvp4real.actor.drivers import cdr
 from pvp4real.actor.drivers.cameras import FrameMaker, FrameWorker
-from pvp4real.common.config import ActorConfig, NetConfig, Ros2Config
+from pvp4real.common.config import NetConfig
 from pvp4real.common.transport import open_session
 
 # --- images: ROS messages → numpy --------------------------------------------------------------------------

@@ -242,10 +242,10 @@ def _caption(sim: BaseSim, entry: dict, n: int, row: int) -> str:
 
 
 def cli(argv: list[str]) -> int:
-    from ..config import _Parser
+    from ..config import ArgParser
     from .evaluate import SUBTASKS
 
-    parser = _Parser(prog="pvp4real sim-render", description=__doc__.strip().splitlines()[0],
+    parser = ArgParser(prog="pvp4real sim-render", description=__doc__.strip().splitlines()[0],
                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--task", choices=("nav", "follow"), required=True, help="which world")
     parser.add_argument("--out", type=Path, required=True, help="PNG file to write")
