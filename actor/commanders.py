@@ -1,11 +1,12 @@
-"""The command side of each driver, built inside the guard process from a `CommandSpec` (design §4).
+"""The command side of each driver, built inside the guard process from a `CommandSpec`
+(docs/contracts.md, the safety path).
 
 A driver is split in two: its sensor side (`RobotDriver.read`, in the actor) and its command side here,
 which the guard builds from `driver.command_spec()` and alone drives. Light imports only (no OpenCV, no
 torch): `fake` writes the motor register in shared memory, `ros2` publishes `geometry_msgs/Twist` in CDR
 over Zenoh, `go2` calls the sport client of Unitree's SDK (imported when built).
 
-What each base does by itself when commands stop (design §7): the fake base stops after
+What each base does by itself when commands stop (docs/how-it-works.md, when something fails): the fake base stops after
 `[fake] command_timeout_s` (0.5 s) without a command; a Go2 in sport mode stops a `Move` by its own
 timeout (the SDK's Move is a velocity held for about 1 s unless re-sent: check your firmware); a ROS 2
 base depends on its base driver (many have a cmd_vel timeout, e.g. 0.5 s; some keep the last Twist).

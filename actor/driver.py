@@ -1,6 +1,6 @@
 """The robot-driver interface: a driver reads sensors, takes velocity commands and can stop.
 
-A driver is split in two (design §4, safety invariants): its sensor side is this class, in the actor; its
+A driver is split in two (docs/contracts.md, the safety path): its sensor side is this class, in the actor; its
 command side is built in the guard process from `command_spec()` (`actor/commanders.py`), and only the guard
 drives the robot. `send_velocity` / `stop` here remain for the actor's own last word (the guard died: stop).
 

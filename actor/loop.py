@@ -1,4 +1,4 @@
-"""The actor: the 5 Hz tick of design §4 and the threads around it.
+"""The actor: the 5 Hz tick (docs/how-it-works.md, one tick of the actor) and the threads around it.
 
 Threads: the control loop (this module's `Actor.run`), the weights thread (Weights in, late-joiner query,
 verify, swap) and the Step sender (publisher + spool). Zenoh callbacks only fill mailboxes. The safety

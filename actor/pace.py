@@ -1,4 +1,4 @@
-"""The paced clock of a fake robot (issue 13, `ActorConfig.paced`): the world waits for the learner and the human.
+"""The paced clock of a fake robot (`ActorConfig.paced`): the world waits for the learner and the human.
 
 The fake world steps only in `driver.read()`, at the start of a tick, so holding the tick back pauses it.
 Before each tick a paced actor waits until

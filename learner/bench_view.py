@@ -135,9 +135,9 @@ def _wait_progress(count: Callable[[], int], target: int, idle_s: float) -> None
 
 
 def _resend_uncovered(pub: Any, service: Any, sent: list[bytes], idle_s: float, rounds: int = 5) -> int:
-    """Like an actor (acknowledged delivery, issue 11): re-sends what the learner's watermark does not cover yet,
-    so a sample Zenoh lost on an overloaded box (a link closed after `wait_before_close`) is counted, not lost.
-    `sent[i]` has seq i; returns how many Steps were sent again."""
+    """Like an actor (acknowledged delivery: docs/contracts.md): re-sends what the learner's watermark does not
+    cover yet, so a sample Zenoh lost on an overloaded box (a link closed after `wait_before_close`) is counted,
+    not lost. `sent[i]` has seq i; returns how many Steps were sent again."""
     resent = 0
     for _ in range(rounds):
         mark = service.marks.get("robot0")

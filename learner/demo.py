@@ -5,17 +5,17 @@ It trains for `--steps` actor ticks, then evaluates the final policy on every su
 writes the run folder: config, checkpoint, MCAP record, `results.json`, `curves.png` (takeover rate and success)
 and logs.
 
-`--robots N` (a fleet, issue 14): N fake robots `r0 .. r{N-1}` (world seeds seed, seed+1, ...), each with
+`--robots N` (a fleet): N fake robots `r0 .. r{N-1}` (world seeds seed, seed+1, ...), each with
 its own simulated-human teleop process, share the one learner; `--steps` is their total (each robot
 makes steps/N). Per-robot logs and stats are `actor-<id>.log`, `teleop-<id>.log`, `actor-stats-<id>.json`;
 `results.json` adds per-robot transitions, takeover rates and weights lag (from the learner's report).
-With one robot (the default) names are as before: `robot0`, `actor.log`, `actor-stats.json`.
+With one robot (the default) the robot is `robot0` and its files have no suffix: `actor.log`, `actor-stats.json`.
 
-The clock (issue 13): by default the learner and the actors run paced (`--paced`): the fake world advances
-only as fast as the learner keeps its update-to-data ratio (at most `--speedup` times real time), so the
-same seed gives the same learning whatever the machine's speed or load; the summary says what speed-up
-that achieved. `--realtime` runs the fake robots free at `--speedup` (what a real robot does: the learner
-falls behind on a busy machine; for latency work).
+The clock (docs/how-it-works.md, the paced clock): by default the learner and the actors run paced
+(`--paced`): the fake world advances only as fast as the learner keeps its update-to-data ratio (at most
+`--speedup` times real time), so the same seed gives the same learning whatever the machine's speed or load;
+the summary says what speed-up that achieved. `--realtime` runs the fake robots free at `--speedup` (what a
+real robot does: the learner falls behind on a busy machine; for latency work).
 """
 
 from __future__ import annotations

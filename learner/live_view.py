@@ -1,4 +1,5 @@
-"""The learner's live view (issue 16): every robot's camera, box, mode, a_n beside a_h, weights and link, in Foxglove.
+"""The learner's live view (docs/live-view.md): every robot's camera, box, mode, a_n beside a_h, weights
+and link, in Foxglove.
 
 A Foxglove WebSocket server (the `foxglove-sdk` package) on `cfg.view_host:cfg.view_port`, fed by this view's
 *own* Zenoh subscribers on every robot's Step and Status keys, apart from the learner's ingest:
@@ -35,8 +36,8 @@ from pvp4real.common.config import ConfigError, is_loopback
 from pvp4real.common.protocol import DecodeError, Status, Step, decode
 from pvp4real.common.recording import read_records
 from pvp4real.common.views import CANVAS, View, status_views, step_views
-
 from pvp4real.learner.config import LearnerConfig
+
 log = logging.getLogger("pvp4real.learner.view")
 VIEW_HZ = 20.0  # the view thread's wake-ups per second: 4x the robot's 5 Hz, so at real rate every Step shows
 INBOX = 64  # arrivals kept per stream between wake-ups (newest wins)

@@ -1,4 +1,4 @@
-"""`pvp4real learner`: the training service (design §1, §3, §5, §7, §8).
+"""`pvp4real learner`: the training service (docs/how-it-works.md, docs/contracts.md).
 
 Threads:
 - the Zenoh Step callback only puts the payload into its robot's bounded queue (`delivery.RobotInbox`);
@@ -63,8 +63,8 @@ from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.delivery import RobotInbox, Watermarks
 from pvp4real.learner.ingest import Ingest, Transition, frame_of, task_mismatch
 from pvp4real.learner.labels import PACED_WAIT_S, TakeoverLedger, as_novice
-from pvp4real.learner.pace import TrainedMarks  # issue 13: the paced clock
-from pvp4real.learner.robot_stats import RobotStats  # issue 14: per-robot figures of report()
+from pvp4real.learner.pace import TrainedMarks  # the paced clock
+from pvp4real.learner.robot_stats import RobotStats  # per-robot figures of report()
 
 log = logging.getLogger("pvp4real.learner")
 STATS = "stats.json"
@@ -138,7 +138,7 @@ class LearnerService:
         self.published_version = -1
         self.resumed_from: dict[str, Any] | None = None
         self.takeovers: list[bool] = []
-        self.robot_stats = RobotStats()  # per robot: transitions, takeover rate, weights lag (issue 14)
+        self.robot_stats = RobotStats()  # per robot: transitions, takeover rate, weights lag
         self.durable_log: collections.deque[tuple[str, int, float, float]] = collections.deque(maxlen=DURABLE_LOG)
         self._last_publish = time.monotonic()
         self._last_checkpoint_at = 0
@@ -151,7 +151,7 @@ class LearnerService:
         self._published_at_updates = -1
         self._marks_sent_at = 0.0
         self._marks_repeated_at = 0.0
-        self.trained_marks = TrainedMarks()  # paced (issue 13): per robot, the highest Step seq all trained
+        self.trained_marks = TrainedMarks()  # paced: per robot, the highest Step seq all trained
         self.made = 0  # transitions built by the drain thread (all robots)
         self._queued_version = -1  # the version of the newest weights queued for publication
         self._trained_out: dict[str, Trained] = {}  # paced: marks to publish after their weights (weights thread)
@@ -162,7 +162,7 @@ class LearnerService:
         self._start_epoch(stored_epoch)
         self.recorder = Recorder(run_dir / f"record-{len(record_files(run_dir))}.mcap")
         (run_dir / "learner.toml").write_text(to_toml(cfg))
-        self.labels = TakeoverLedger()  # the Takeovers that back human labels (issue 12)
+        self.labels = TakeoverLedger()  # the Takeovers that back human labels
         self._declare()
         self.view = _live_view(cfg, session, run_dir, lambda: self.published_version)
 
@@ -732,7 +732,7 @@ def _buffers(rb: Any) -> dict[str, Any]:
 
 
 def _live_view(cfg: LearnerConfig, session: Any, run_dir: Path, version: Any) -> Any:
-    """The Foxglove live view (issue 16) when `--view`: its own subscribers, never in the ingest path."""
+    """The Foxglove live view (docs/live-view.md) when `--view`: its own subscribers, never in the ingest path."""
     if not cfg.view:
         return None
     from pvp4real.learner.live_view import LiveView

@@ -1,4 +1,4 @@
-"""The takeover client: an input device turned into Takeover messages (design §1, §3, §4).
+"""The takeover client: an input device turned into Takeover messages (docs/contracts.md, teleop).
 
 Every change of the device's state is published at once (an engage must not wait for the next
 resend); between changes the newest state is re-sent at `cfg.rate_hz` (>= 20 Hz), so the actor's

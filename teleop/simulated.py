@@ -1,4 +1,4 @@
-"""`--device simulated`: the simulated human as an input device (design §6).
+"""`--device simulated`: the simulated human as an input device (docs/how-it-works.md).
 
 It listens to the fake robot's `SimState` (privileged state, the policy's a_n and the expert's action)
 and applies `SimulatedHuman`'s rule from `common.sim`: take over when a_n is unlikely under the

@@ -1,4 +1,4 @@
-"""The robot side never loads SB3 or the learner (design §1, §9): checked in a fresh interpreter."""
+"""The robot side never loads SB3 or the learner (docs/contracts.md): checked in a fresh interpreter."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """Checkpoint sets are atomic: a process killed (os._exit) before any one file operation of a save leaves
-the previous set or the next one, loadable and consistent, never a mix (issue 11 point 4).
+the previous set or the next one, loadable and consistent, never a mix.
 
 One child process builds a real SB3 model; for every k it forks a grandchild that saves set 1, changes
 the model, then saves set 2 with a kill injected before the k-th file operation (open for writing, fsync,

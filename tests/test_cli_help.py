@@ -1,4 +1,4 @@
-"""Issue 15 point 4: the CLI of the ecosystem (grouped typed --help, --version, endpoints, --print-config)."""
+"""The CLI of the ecosystem (grouped typed --help, --version, endpoints, --print-config)."""
 
 from __future__ import annotations
 

@@ -129,7 +129,7 @@ def test_wrong_password_is_refused(fleet: Path, connect, tmp_path: Path) -> None
 @pytest.mark.parametrize("how", ["no certificate", "mtls off on the client"])
 def test_missing_client_certificate_is_refused(fleet: Path, connect, tmp_path: Path, how: str) -> None:
     def drop_certificate(text: str) -> str:
-        if how == "mtls off on the client":  # design §3: enable_mtls is needed on both sides
+        if how == "mtls off on the client":  # enable_mtls is needed on both sides
             return text.replace("enable_mtls: true", "enable_mtls: false")
         return re.sub(r"\s*connect_(private_key|certificate): \"[^\"]+\",", "", text)
 
@@ -177,7 +177,7 @@ def test_a_robot_cannot_listen_to_another_robots_takeover(fleet: Path, connect) 
 def test_without_the_egress_rule_the_learners_subscription_never_reaches_the_robot(
     fleet: Path, tmp_path: Path
 ) -> None:
-    """Design §3's Zenoh fact, shown: drop robot1's 'listeners' rule from its policy and Steps never leave."""
+    """A Zenoh fact, shown: drop robot1's 'listeners' rule from its policy and Steps never leave."""
     config = variant(fleet / "router" / "zenoh.json5", tmp_path, lambda t: t.replace(', "robot1-listeners"', ""))
     port = free_port()
     with open_router(config, [f"tls/127.0.0.1:{port}"]):
@@ -399,7 +399,7 @@ def test_the_actor_process_streams_through_the_fleet_router(fleet: Path, router:
     token.undeclare()
 
 
-# ------------------------------------------------------------------ least privilege (issue 12)
+# ------------------------------------------------------------------ least privilege
 def test_a_robot_cannot_write_its_own_takeover_nor_declare_a_teleop_token(fleet: Path, connect) -> None:
     from pvp4real.common.transport import LivelinessWatch, declare_token
 
@@ -519,7 +519,7 @@ def test_revoke_removes_a_device_from_the_router(fleet: Path, tmp_path: Path) ->
     assert again.returncode == 1 and "not a device of this fleet" in again.stderr
 
 
-# ------------------------------------------------------------------ human labels only from the human (issue 12)
+# ------------------------------------------------------------------ human labels only from the human
 def forged_step(i: int) -> bytes:
     import numpy as np
 

@@ -1,4 +1,4 @@
-"""The learner's live Foxglove view (issue 16): real Zenoh sessions, a real Foxglove server, a protocol client."""
+"""The learner's live Foxglove view: real Zenoh sessions, a real Foxglove server, a protocol client."""
 
 from __future__ import annotations
 

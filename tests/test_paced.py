@@ -1,4 +1,4 @@
-"""The paced clock (issue 13): a paced fake robot ticks only as fast as a paced learner trains.
+"""The paced clock: a paced fake robot ticks only as fast as a paced learner trains.
 
 Real parts: the learner service, the actor (its guard a real process) and the simulated-human teleop, each on
 its own Zenoh session in this process, on a free loopback port; the learner's MCAP record is what is compared.

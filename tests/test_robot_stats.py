@@ -1,4 +1,4 @@
-"""The learner report's per-robot figures (issue 14): transitions, takeover rates, weights lag in Steps."""
+"""The learner report's per-robot figures: transitions, takeover rates, weights lag in Steps."""
 
 from __future__ import annotations
 
