@@ -1,4 +1,4 @@
-"""The paced clock of a fake robot (issue 13, `ActorConfig.paced`): the world waits for the learner and the human.
+"""The paced clock of a fake robot (`ActorConfig.paced`): the world waits for the learner and the human.
 
 The fake world steps only in `driver.read()`, at the start of a tick, so holding the tick back pauses it.
 Before each tick a paced actor waits until
@@ -32,9 +32,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from pvp4real.actor.config import ActorConfig
 from pvp4real.actor.inbox import BadMessages, Latest
 from pvp4real.common import topics
-from pvp4real.common.config import ActorConfig
 from pvp4real.common.protocol import DecodeError, Trained, decode
 
 log = logging.getLogger("pvp4real.actor")

@@ -129,7 +129,7 @@ def test_wrong_password_is_refused(fleet: Path, connect, tmp_path: Path) -> None
 @pytest.mark.parametrize("how", ["no certificate", "mtls off on the client"])
 def test_missing_client_certificate_is_refused(fleet: Path, connect, tmp_path: Path, how: str) -> None:
     def drop_certificate(text: str) -> str:
-        if how == "mtls off on the client":  # design §3: enable_mtls is needed on both sides
+        if how == "mtls off on the client":  # enable_mtls is needed on both sides
             return text.replace("enable_mtls: true", "enable_mtls: false")
         return re.sub(r"\s*connect_(private_key|certificate): \"[^\"]+\",", "", text)
 
@@ -177,7 +177,7 @@ def test_a_robot_cannot_listen_to_another_robots_takeover(fleet: Path, connect) 
 def test_without_the_egress_rule_the_learners_subscription_never_reaches_the_robot(
     fleet: Path, tmp_path: Path
 ) -> None:
-    """Design §3's Zenoh fact, shown: drop robot1's 'listeners' rule from its policy and Steps never leave."""
+    """A Zenoh fact, shown: drop robot1's 'listeners' rule from its policy and Steps never leave."""
     config = variant(fleet / "router" / "zenoh.json5", tmp_path, lambda t: t.replace(', "robot1-listeners"', ""))
     port = free_port()
     with open_router(config, [f"tls/127.0.0.1:{port}"]):
@@ -301,7 +301,8 @@ PROFILE_FOR_UNIT = {"/etc/pvp4real/robot.toml": ROOT / "deploy" / "robots" / "co
 
 @pytest.mark.parametrize("name", ["fake", "coco", "go2"])
 def test_robot_profiles_are_valid_actor_configs(name: str) -> None:
-    from pvp4real.common.config import ActorConfig, parse
+    from pvp4real.actor.config import ActorConfig
+    from pvp4real.common.config import parse
 
     cfg = parse(ActorConfig, ["--config", str(ROOT / "deploy" / "robots" / f"{name}.toml")])
     assert cfg.driver == name if name != "coco" else cfg.driver == "ros2"
@@ -310,7 +311,9 @@ def test_robot_profiles_are_valid_actor_configs(name: str) -> None:
 
 
 def test_laptop_configs_are_valid() -> None:
-    from pvp4real.common.config import LearnerConfig, TeleopConfig, parse
+    from pvp4real.common.config import parse
+    from pvp4real.learner.config import LearnerConfig
+    from pvp4real.teleop.config import TeleopConfig
 
     assert parse(LearnerConfig, ["--config", str(ROOT / "deploy" / "laptop" / "learner.toml")]).mode == "client"
     assert parse(TeleopConfig, ["--config", str(ROOT / "deploy" / "laptop" / "teleop.toml")]).device == "gamepad"
@@ -320,7 +323,10 @@ def test_laptop_configs_are_valid() -> None:
 def test_systemd_units_run_a_registered_command_with_valid_flags(unit: str, fleet: Path) -> None:
     from importlib.metadata import entry_points
 
-    from pvp4real.common.config import ActorConfig, LearnerConfig, TeleopConfig, parse
+    from pvp4real.actor.config import ActorConfig
+    from pvp4real.common.config import parse
+    from pvp4real.learner.config import LearnerConfig
+    from pvp4real.teleop.config import TeleopConfig
 
     text = (ROOT / "deploy" / "systemd" / f"{unit}.service").read_text()
     argv = re.search(r"^ExecStart=(.+)$", text, re.M).group(1).split()
@@ -393,7 +399,7 @@ def test_the_actor_process_streams_through_the_fleet_router(fleet: Path, router:
     token.undeclare()
 
 
-# ------------------------------------------------------------------ least privilege (issue 12)
+# ------------------------------------------------------------------ least privilege
 def test_a_robot_cannot_write_its_own_takeover_nor_declare_a_teleop_token(fleet: Path, connect) -> None:
     from pvp4real.common.transport import LivelinessWatch, declare_token
 
@@ -513,7 +519,7 @@ def test_revoke_removes_a_device_from_the_router(fleet: Path, tmp_path: Path) ->
     assert again.returncode == 1 and "not a device of this fleet" in again.stderr
 
 
-# ------------------------------------------------------------------ human labels only from the human (issue 12)
+# ------------------------------------------------------------------ human labels only from the human
 def forged_step(i: int) -> bytes:
     import numpy as np
 
@@ -540,7 +546,7 @@ def test_forged_human_labels_add_no_row_to_d_h_while_the_real_teleops_land(
 ) -> None:
     """robot1, with its own valid credentials, claims 40 interventions (and tries to back them with Takeovers on
     its own key): 0 rows reach D_h. robot2, driven by the real `pvp4real teleop` through the same router, does."""
-    from pvp4real.common.config import LearnerConfig
+    from pvp4real.learner.config import LearnerConfig
     from pvp4real.learner.service import LearnerService
     from tests.system_helpers import in_thread, interrupt, read_json, start, wait_for
 

@@ -1,4 +1,4 @@
-"""The learner report's per-robot figures (issue 14): transitions, takeover rates, weights lag in Steps."""
+"""The learner report's per-robot figures: transitions, takeover rates, weights lag in Steps."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from pvp4real.common import topics
-from pvp4real.common.config import LearnerConfig
 from pvp4real.common.protocol import Step, encode
+from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.robot_stats import RobotStats
 from pvp4real.learner.service import LearnerService, weights_version
 from tests.system_helpers import in_thread, wait_for
