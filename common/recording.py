@@ -1,4 +1,4 @@
-"""MCAP recording of what a process sends and receives (design §8).
+"""MCAP recording of what a process sends and receives.
 
 One file per run, one channel per key expression, msgpack payloads exactly as they travelled, each
 channel's schema named after the message type (`pvp4real.Step`, ...). Steps can also be written in forms
@@ -23,6 +23,7 @@ import json
 import logging
 import mmap
 import os
+import re
 import struct
 import threading
 import time
@@ -225,6 +226,12 @@ class Damage:
         _rlog.warning(("record-damaged", str(path)), "record %s: %d damaged bytes at offset %d skipped (%s); the "
                       "messages in them are lost, reading goes on with the next intact record (%d damaged so far)",
                       path, len(raw), start, where, self.regions)
+
+
+def record_files(run_dir: Path) -> list[Path]:
+    """A learner run folder's MCAP records in the order they were written (record-0, record-1 after a resume, ...)."""
+    found = [(int(m.group(1)), p) for p in run_dir.glob("record-*.mcap") if (m := re.match(r"record-(\d+)", p.stem))]
+    return [p for _, p in sorted(found)]
 
 
 def read_records(paths: Iterable[str | Path], schema: str | None = None,

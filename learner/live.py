@@ -17,6 +17,7 @@ from pvp4real.common import progress
 from pvp4real.common.config import LearnerConfig, resolve_device
 from pvp4real.common.files import write_atomic, write_json_atomic
 from pvp4real.common.reach import ReachWatch
+from pvp4real.common.recording import record_files
 
 FILES_EVERY_S = 60.0
 
@@ -24,7 +25,6 @@ FILES_EVERY_S = 60.0
 def write_run_files(run_dir: Path, cfg: LearnerConfig, report: dict[str, Any]) -> None:
     """`curves.png` (takeover rate, training success) from the run's MCAP records, and `results.json`."""
     from pvp4real.learner.curves import curves_from_records, plot
-    from pvp4real.learner.service import record_files
 
     curves = curves_from_records(record_files(run_dir))  # a record being written reads up to its last message
     title = f"PVP4Real learner: {cfg.task}, policy {cfg.policy}, {len(curves.takeover)} steps"

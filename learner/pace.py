@@ -1,4 +1,4 @@
-"""The paced learner's Trained marks (issue 13): per robot, the highest Step seq whose transitions are all trained.
+"""The paced learner's Trained marks: per robot, the highest Step seq whose transitions are all trained.
 
 A Step's transition (from its predecessor to it) is built by `Ingest` when the Step is taken; a Step that
 starts an episode or a run after a gap builds none, and a terminal Step closes its episode's last one. So
@@ -14,7 +14,14 @@ from __future__ import annotations
 
 import collections
 import threading
+import time
+from typing import Any
 
+from pvp4real.common import topics
+from pvp4real.common.protocol import Trained, encode
+from pvp4real.learner.acks import DURABLE
+
+TRAINED_REPEAT_S = 1.0  # each robot's newest mark again this often (a lost sample, a late actor)
 MAX_PENDING = 10_000  # notes kept per robot; the oldest go first (a later note covers an earlier one)
 
 
@@ -45,3 +52,27 @@ class TrainedMarks:
     def snapshot(self) -> dict[str, int]:
         with self._lock:
             return dict(self._marks)
+
+
+class TrainedBroadcast:
+    """The weights thread's side: each new mark once its weights are out, every robot's newest one again each
+    TRAINED_REPEAT_S, and the newest to a query. A free-running learner queues none, so it sends none."""
+
+    def __init__(self, session: Any, policy: str) -> None:
+        self.session, self.policy = session, policy
+        self._last: dict[str, Trained] = {}  # each robot's newest mark published
+        self._repeated_at = 0.0
+
+    def send(self, marks: dict[str, Trained]) -> None:
+        self._last.update(marks)
+        if time.monotonic() - self._repeated_at >= TRAINED_REPEAT_S:
+            marks, self._repeated_at = dict(self._last), time.monotonic()
+        for robot, mark in marks.items():
+            self.session.put(topics.trained(self.policy, robot), encode(mark),
+                             congestion_control=DURABLE.congestion, priority=DURABLE.priority)
+
+    def answer(self, query: Any) -> None:
+        wanted = str(query.key_expr).rsplit("/", 1)[-1]
+        for robot, mark in list(self._last.items()):
+            if wanted in (topics.ANY, robot):
+                query.reply(topics.trained(self.policy, robot), encode(mark))

@@ -1,4 +1,4 @@
-"""The paced clock (issue 13): a paced fake robot ticks only as fast as a paced learner trains.
+"""The paced clock: a paced fake robot ticks only as fast as a paced learner trains.
 
 Real parts: the learner service, the actor (its guard a real process) and the simulated-human teleop, each on
 its own Zenoh session in this process, on a free loopback port; the learner's MCAP record is what is compared.
@@ -185,21 +185,21 @@ def test_the_trained_seq_counts_a_step_once_its_transition_and_its_updates_are_d
                         device="cpu", checkpoint_every_steps=10_000)
     service = LearnerService(cfg, sessions(), tmp_path / "run")
     try:
-        service._queue_weights()  # as run() does: the first version
+        service.publisher.queue()  # as run() does: the first version
         plan = [("a", 0, False, 0), ("a", 1, False, 1), ("a", 2, False, 1), ("a", 3, True, 1),
                 ("b", 0, False, 0), ("b", 1, False, 1), ("b", 5, False, 0), ("b", 6, False, 0)]
         marks = []
         for seq, (episode, index, done, builds) in enumerate(plan, start=1):
             fed = service.fed
-            service._take("r0", topics.step("r0"), encode(_box_step(seq, episode, index, done)), 0.0)
+            service.intake.take("r0", topics.step("r0"), encode(_box_step(seq, episode, index, done)), 0.0)
             assert service.made - fed == builds
-            assert service.trained_marks.snapshot().get("r0", 0) == seq - 1  # not before its updates are made
+            assert service.schedule.marks.snapshot().get("r0", 0) == seq - 1  # not before its updates are made
             for _ in range(3):  # feed one, make its updates, then (idle) publish
                 service._train_once()
             assert service.updates == int(UTD * service.fed)
-            with service._publish_lock:
-                mark, service._trained_out = service._trained_out.pop("r0"), {}
-            assert mark.seq == seq and mark.updates == service.updates and mark.version == service._queued_version
+            mark = service.publisher.take_queued_marks()["r0"]
+            assert mark.seq == seq and mark.updates == service.updates
+            assert mark.version == service.publisher.queued_version
             marks.append(mark)
         assert [m.seq for m in marks] == list(range(1, len(plan) + 1))
         assert service.fed == sum(p[3] for p in plan) == 4
