@@ -1,4 +1,4 @@
-"""The actor: the 5 Hz tick of design §4 and the threads around it.
+"""The actor: the 5 Hz tick and the threads around it.
 
 Threads: the control loop (this module's `Actor.run`), the weights thread (Weights in, late-joiner query,
 verify, swap) and the Step sender (publisher + spool). Zenoh callbacks only fill mailboxes. The safety
@@ -38,7 +38,7 @@ from pvp4real.actor.steps import StepSender
 from pvp4real.actor.weights import PolicyHolder, payload_hash, read_weights_file
 from pvp4real.common import topics, transport
 from pvp4real.common.config import ActorConfig
-from pvp4real.common.protocol import DecodeError, Status, Step, Weights, decode, encode
+from pvp4real.common.protocol import DecodeError, Status, Step, Weights, decode, encode, weights_label
 from pvp4real.common.recording import Recorder
 
 log = logging.getLogger("pvp4real.actor")
@@ -413,7 +413,7 @@ class Actor:
             return
         if self.policy.offer(msg, live):
             self.policy.policy_hash = payload_hash(data)
-            log.debug("weights v%d in use", msg.version)  # the progress line shows the version
+            log.debug("weights %s in use", weights_label(msg.version))  # the progress line shows the version
             return
         self._requery = self._requery or live
         if self.policy.stats.last_reason:

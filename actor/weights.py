@@ -36,7 +36,7 @@ from pvp4real.actor.inbox import history
 from pvp4real.common import policy_net
 from pvp4real.common.config import UserError
 from pvp4real.common.obs import TASKS, observation_shape
-from pvp4real.common.protocol import DecodeError, Weights, decode
+from pvp4real.common.protocol import WEIGHTS_COUNTER_BITS, DecodeError, Weights, decode, weights_label
 
 
 def initial_spec(task: str) -> dict[str, Any]:
@@ -252,8 +252,9 @@ class PolicyHolder:
             self.stats.duplicates += 1  # the same version again (a late-joiner query racing the live stream)
             return False
         if msg.version < self.version:
-            self._refuse("refused", f"weights v{msg.version} refused: v{msg.version} is not newer than "
-                                    f"v{self.version} in use")
+            label = weights_label(msg.version)
+            self._refuse("refused", f"weights {label} refused: {label} is not newer than "
+                                    f"{weights_label(self.version)} in use")
             return False
         try:
             module = verified_module(msg, self.task, self.locked_spec, self._spare)
@@ -261,7 +262,7 @@ class PolicyHolder:
             self._mismatched(msg, str(exc))
             return False
         except Exception as exc:  # ValueError from the checks, anything torch raises: a refusal, never a crash
-            self._refuse("rejected", f"weights v{msg.version} rejected: {exc}")
+            self._refuse("rejected", f"weights {weights_label(msg.version)} rejected: {exc}")
             return False
         with self.lock:
             previous = self._module
@@ -281,12 +282,12 @@ class PolicyHolder:
         a learner publishes every few tenths of a second, a log line each time would bury everything else."""
         self._refuse("rejected", reason)
         self.stats.mismatch, self.stats.mismatches = reason[:200], self.stats.mismatches + 1
-        key = (msg.version >> 24, reason)  # the version's epoch: one per learner start (learner.service)
+        key = (msg.version >> WEIGHTS_COUNTER_BITS, reason)  # the version's epoch: one per learner start
         if key == self._mismatch_logged:
             self.stats.last_reason = ""
         else:
             self._mismatch_logged = key
-            self.stats.last_reason = f"weights v{msg.version} refused: {reason}"
+            self.stats.last_reason = f"weights {weights_label(msg.version)} refused: {reason}"
 
     def _refuse(self, counter: str, reason: str) -> None:
         setattr(self.stats, counter, getattr(self.stats, counter) + 1)

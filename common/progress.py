@@ -14,6 +14,8 @@ import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from pvp4real.common.protocol import weights_label
+
 EVERY_S = 5.0
 
 
@@ -95,7 +97,8 @@ def actor_line(status: Any, report: Mapping[str, Any], learner_alive: bool | Non
         return "actor: no tick yet"
     paused = status.reason.startswith("paced:")  # a paced fake robot whose world waits (actor/pace.py)
     mode = f"{status.mode} ({status.reason})" if (status.mode == "stopped" or paused) and status.reason else status.mode
-    version = f"weights v{status.weights_version}" if status.weights_version >= 0 else "weights: initial (random)"
+    initial = status.weights_version < 0
+    version = "weights: initial (random)" if initial else f"weights {weights_label(status.weights_version)}"
     age = f", new {weights_age_s:.0f} s ago" if weights_age_s is not None and status.weights_version >= 0 else ""
     if status.frozen:  # a saved policy kept whatever arrives: its file's hash says which
         version, age = f"weights frozen {status.policy_hash}", ""
@@ -117,7 +120,7 @@ def actor_summary(report: Mapping[str, Any]) -> str:
     bad = count(report.get("bad_messages"))
     return (f"actor summary: {report.get('steps', 0)} steps in {len(episodes)} episodes, "
             f"{report.get('engages', 0)} takeovers, {report.get('stops', 0)} safety stops, weights "
-            f"v{report.get('weights_version', -1)} ({report.get('weights_accepted', 0)} accepted, "
+            f"{weights_label(report.get('weights_version', -1))} ({report.get('weights_accepted', 0)} accepted, "
             f"{report.get('weights_rejected', 0)} refused), {report.get('spool_pending', 0)} Steps left in the "
             f"spool, {bad} bad messages dropped")
 
@@ -134,7 +137,7 @@ def learner_line(report: Mapping[str, Any], updates_per_s: float | None, device:
                           f"{pct(report.get('takeover_rate_recent', 0.0))}",
              f"{report.get('updates', 0)} updates{per_s(updates_per_s)}",
              ", ".join(f"{name} {size}" for name, size in buffers.items()),
-             f"weights v{report.get('weights_version', -1)}", f"device {device}"]
+             f"weights {weights_label(report.get('weights_version', -1))}", f"device {device}"]
     if report.get("gaps"):
         parts.append(f"{report['gaps']} gaps")
     return " | ".join(p for p in parts if p)
@@ -142,5 +145,5 @@ def learner_line(report: Mapping[str, Any], updates_per_s: float | None, device:
 
 def learner_summary(report: Mapping[str, Any], run_dir: Any) -> str:
     return (f"learner summary: {report.get('transitions', 0)} transitions from {report.get('steps', 0)} Steps, "
-            f"{report.get('updates', 0)} updates, weights v{report.get('weights_version', -1)}, "
+            f"{report.get('updates', 0)} updates, weights {weights_label(report.get('weights_version', -1))}, "
             f"{report.get('gaps', 0)} gaps, {count(report.get('bad_messages'))} bad messages; run folder {run_dir}")

@@ -1,4 +1,4 @@
-"""The wire protocol (design §3): typed messages, msgpack codec, strict validation.
+"""The wire protocol: typed messages, msgpack codec, strict validation.
 
 Every message is one msgpack map with a type tag `k`, the protocol version `v`, the sender's
 `robot` id, its monotonic stamp `t` and its per-sender counter `seq`. numpy arrays travel as
@@ -130,12 +130,13 @@ class Takeover(Message):
     sim_seq: int = -1  # the SimState seq this decision answers (simulated human); -1 from a person's device
 
 
-WEIGHTS_COUNTER_BITS = 24  # Weights.version = epoch · 2^24 + counter (learner/service.py)
+WEIGHTS_COUNTER_BITS = 24  # Weights.version = epoch · 2^24 + counter (learner/publication.py)
 
 
 def weights_label(version: int) -> str:
-    """A weights version as a person reads it: its counter within the learner's epoch and the epoch's last digits
-    ("v412 e4692"); the whole number stays in logs and refusals."""
+    """A weights version as a person reads it: its counter within the learner's epoch and the epoch's last four
+    digits ("v412 e4692"), in every log line, status line and picture; the whole number stays in the files
+    programs read (stats.json, results.json, the records)."""
     if version < 0:
         return "none"
     epoch, counter = version >> WEIGHTS_COUNTER_BITS, version & ((1 << WEIGHTS_COUNTER_BITS) - 1)

@@ -1,4 +1,4 @@
-"""The learner's live view (issue 16): every robot's camera, box, mode, a_n beside a_h, weights and link, in Foxglove.
+"""The learner's live view: every robot's camera, box, mode, a_n beside a_h, weights and link, in Foxglove.
 
 A Foxglove WebSocket server (the `foxglove-sdk` package) on `cfg.view_host:cfg.view_port`, fed by this view's
 *own* Zenoh subscribers on every robot's Step and Status keys, apart from the learner's ingest:
@@ -32,7 +32,7 @@ import numpy as np
 
 from pvp4real.common import topics
 from pvp4real.common.config import ConfigError, LearnerConfig, is_loopback
-from pvp4real.common.protocol import DecodeError, Status, Step, decode
+from pvp4real.common.protocol import DecodeError, Status, Step, decode, weights_label
 from pvp4real.common.recording import read_records
 from pvp4real.common.views import CANVAS, View, status_views, step_views
 
@@ -318,7 +318,8 @@ def render_view(history: Sequence[Shown], frame: np.ndarray | None, box: np.ndar
             ax.legend(loc="upper left", fontsize=8, ncol=2)
     _mode_strip(fig.add_subplot(grid[2, 1]), history, gap)
     rate = float(np.mean([s.intervened for s in history]))
-    fig.suptitle(f"pvp4real live view: {title}; weights v{history[-1].weights_version}, takeover {rate:.0%} "
+    weights = weights_label(history[-1].weights_version)
+    fig.suptitle(f"pvp4real live view: {title}; weights {weights}, takeover {rate:.0%} "
                  f"of the last {len(history)} Steps shown", fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, bbox_inches="tight")

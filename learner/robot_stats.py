@@ -1,4 +1,4 @@
-"""Per-robot figures of the learner's report (`report()["robots"]`, issue 14): a fleet's view per robot.
+"""Per-robot figures of the learner's report (`report()["robots"]`): a fleet's view per robot.
 
 For each robot the learner has heard from: its Steps and transitions received, its takeover rate (over all
 its non-terminal Steps, and over its last 500), the weights version its newest Step used, and its weights
@@ -22,9 +22,9 @@ import dataclasses
 import threading
 from typing import Any
 
-WINDOW = 500  # Steps of the recent takeover rate (design §10: the last 500)
+WINDOW = 500  # Steps of the recent takeover rate (the last 500)
 MAX_BEHIND = 4096  # publications remembered per robot that it has not caught up with (at 0.2 s: ~14 min)
-COUNTER_MASK = (1 << 24) - 1  # Weights.version = epoch · 2^24 + counter (learner/service.py)
+COUNTER_MASK = (1 << 24) - 1  # Weights.version = epoch · 2^24 + counter (learner/publication.py)
 
 
 @dataclasses.dataclass

@@ -62,7 +62,7 @@ def test_versions_only_go_up_older_refused_and_counted_same_ignored() -> None:
     in_use, _ = holder.act(obs)
     assert not holder.offer(weights(3, scale=0.5, seed=2))  # replayed / from a learner that lost its epoch
     assert holder.stats.refused == 1 and holder.weights_refused == 1
-    assert holder.warning() == "weights v3 refused: v3 is not newer than v5 in use"
+    assert holder.warning() == "weights v3 e0000 refused: v3 e0000 is not newer than v5 e0000 in use"
     assert not holder.offer(weights(5, scale=0.5, seed=3))  # the version in use again: never re-installed
     assert holder.stats.duplicates == 1 and holder.weights_refused == 1
     np.testing.assert_array_equal(holder.act(obs)[0], in_use)

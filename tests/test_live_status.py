@@ -1,4 +1,4 @@
-"""Issue 15 points 2-3 (hand-started processes): progress lines, summaries at exit, the run folder's curves
+"""Hand-started processes: progress lines, summaries at exit, the run folder's curves
 and results, and the actor saying when no learner of its policy is alive. Real processes on loopback."""
 
 from __future__ import annotations
@@ -27,10 +27,10 @@ def test_three_processes_by_hand_show_progress_and_leave_curves_and_results(tmp_
     try:
         wait_for(lambda: re.search(r"r0: (policy|human|STOPPED)", logs["teleop"].read_text()), WAIT_S,
                  "the teleop to see the robot's Status")
-        wait_for(lambda: re.search(r"step \d+ \(\d+\.\d/s\) .*weights v\d+.*learner alive \| teleop alive",
+        wait_for(lambda: re.search(r"step \d+ \(\d+\.\d/s\) .*weights v\d+ e\d{4}.*learner alive \| teleop alive",
                                    logs["actor"].read_text()), WAIT_S, "the actor's progress line")
         wait_for(lambda: re.search(r"r0 \d+ transitions, takeover \d+%, weights lag \d+ steps \| \d+ updates "
-                                   r"\(\d+\.\d/s\) .*weights v\d+ \| device cpu", logs["learner"].read_text()),
+                                   r"\(\d+\.\d/s\) .*weights v\d+ e\d{4} \| device cpu", logs["learner"].read_text()),
                  WAIT_S, "the learner's line (per robot: transitions, takeover rate, weights lag)")
     finally:
         codes = [interrupt(p, 120.0) for p in procs]

@@ -59,7 +59,7 @@ def test_a_mismatch_is_counted_logged_once_per_learner_held_until_weights_fit() 
     epoch = 1_700_000_000 << 24
     first = weights(epoch + 1, initial_spec("nav"))
     assert not holder.offer(first)
-    assert holder.stats.last_reason == f"weights v{epoch + 1} refused: {NAV_FOR_FOLLOW}"
+    assert holder.stats.last_reason == f"weights v1 e{(epoch >> 24) % 10_000:04d} refused: {NAV_FOR_FOLLOW}"
     holder.stats.last_reason = ""  # what the weights thread does once it logged it
     for version in (epoch + 2, epoch + 3):  # the same learner publishing on: counted, not logged again
         assert not holder.offer(weights(version, initial_spec("nav")))
