@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from pvp4real.common import topics
 from pvp4real.common.config import LearnerConfig
 from pvp4real.common.diskstate import DiskState
 from pvp4real.common.protocol import DecodeError, Message, Step, decode, encode
@@ -88,6 +89,10 @@ class StepIntake:
         self.ingest, self.inbox, self.acks = parts.ingest, parts.inbox, parts.acks
         self.recorder, self.disk, self.labels, self.counts = parts.recorder, parts.disk, parts.labels, parts.counts
         self.marks = self.acks.marks
+
+    def on_sample(self, sample: Any) -> None:  # Zenoh callback: into the robot's bounded queue, nothing else
+        key = str(sample.key_expr)
+        self.inbox.put(topics.robot_of(key) or "", key, sample.payload.to_bytes(), time.monotonic())
 
     def loop(self, guarded: Guarded) -> None:
         """Until the inbox is closed and empty; the last watermarks then go out."""

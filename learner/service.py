@@ -102,18 +102,14 @@ class LearnerService:
 
     def _declare(self) -> None:
         policy, s = self.cfg.policy, self.session
-        self.step_sub = s.declare_subscriber(topics.step(topics.ANY), self._on_step)
-        self.lost_sub = s.declare_subscriber(topics.lost(topics.ANY), self._on_step)  # same inbox: same order
+        self.step_sub = s.declare_subscriber(topics.step(topics.ANY), self.intake.on_sample)
+        self.lost_sub = s.declare_subscriber(topics.lost(topics.ANY), self.intake.on_sample)  # one inbox: one order
         self.publisher.pub = transport.declare_publisher(s, topics.weights(policy), transport.WEIGHTS)
         self.queryables = [s.declare_queryable(key, self.desk.callback(kind)) for kind, key in (
             ("weights", topics.weights(policy)), ("durable", topics.durable(policy, topics.ANY)),
             ("trained", topics.trained(policy, topics.ANY)))]
         self.token = transport.declare_token(s, topics.learner_alive(policy))
         self.takeover_sub = self.labels.subscribe(s)  # every robot's takeover key: labels come from the human
-
-    def _on_step(self, sample: Any) -> None:  # Zenoh callback: into the robot's bounded queue, nothing else
-        key = str(sample.key_expr)
-        self.inbox.put(topics.robot_of(key) or "", key, sample.payload.to_bytes(), time.monotonic())
 
     # ------------------------------------------------------------------ run
     def run(self, stop: threading.Event) -> None:
@@ -145,7 +141,7 @@ class LearnerService:
         self.publisher.queue()  # the final weights, then the weights thread may go
         self._stop_weights.set()
         threads[2].join(10.0)
-        self._guarded("the last checkpoint", self.save_checkpoint)
+        self._guarded("the last checkpoint", self.checkpointer.save)
         self.write_stats()
 
     def close(self) -> None:
@@ -172,11 +168,9 @@ class LearnerService:
     def _train_once(self) -> None:
         self.schedule.step()
         if self.checkpointer.due():
-            self.save_checkpoint()
+            self.checkpointer.save()
 
-    # ------------------------------------------------------------------ checkpoints and stats
-    def save_checkpoint(self) -> None:
-        self.checkpointer.save()
+    # ------------------------------------------------------------------ settings and stats
 
     def settings_text(self) -> str:
         """What the model trains with (a resumed model keeps the N and CNN layout it was made with)."""

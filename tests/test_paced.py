@@ -295,5 +295,5 @@ def test_a_paced_robot_with_a_learner_that_sends_no_marks_ends_with_a_clear_erro
         learner.join(60)
         service.close()
     lag = actor.report()["pace"]["lag"]
-    assert actor.stats.ticks == len(lag) >= 2 and actor._seq >= 1  # it ticked until a Step it sent needed training
+    assert actor.stats.ticks == len(lag) >= 2 and actor.periods.seq >= 1  # it ticked until a Step needed training
     assert all(sent == 0 and mark == 0 for sent, mark in lag)  # ... and never once one did
