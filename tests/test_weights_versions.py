@@ -48,7 +48,8 @@ def test_older_weights_are_refused_and_hostile_ones_never_stop_the_next_good_one
             pub.put(v5)
             status.wait(lambda s: s.weights_version == 5, 30, "v5 in use")
             pub.put(v3)
-            wait_for(lambda: "v3 is not newer than v5 in use" in log.read_text(), 30, "v3 refused in the log")
+            refusal = "v3 e0000 is not newer than v5 e0000 in use"  # versions as a person reads them
+            wait_for(lambda: refusal in log.read_text(), 30, "v3 refused in the log")
             for data in hostile_payloads:
                 pub.put(data)
             pub.put(v6)
