@@ -1,4 +1,4 @@
-"""Checkpoints of the learner as one atomic set (design §7): a kill at any instant leaves the previous set or
+"""Checkpoints of the learner as one atomic set: a kill at any instant leaves the previous set or
 the next one, never a mix.
 
 A set is a folder `checkpoints/<n>/` holding `policy.zip` (the SB3 model: actor, critics and optimisers,

@@ -1,4 +1,4 @@
-"""The learner's side of acknowledged Step delivery (design §3, §7): per-robot inboxes and watermarks.
+"""The learner's side of acknowledged Step delivery (docs/contracts.md): per-robot inboxes and watermarks.
 
 `RobotInbox`: the Zenoh Step callback puts payloads into one bounded FIFO per robot (`MAX_QUEUED` Steps,
 `MAX_QUEUED_BYTES`), and the drain thread takes them round robin, so one robot's flood can neither evict

@@ -1,4 +1,4 @@
-"""Steps → transitions (design §3): per (robot, episode), consecutive Steps pair into `(s, a_n, a_h, I, s')`.
+"""Steps → transitions: per (robot, episode), consecutive Steps pair into `(s, a_n, a_h, I, s')`.
 
 The actor sends the newest frame only; the stacked observation of Step i is rebuilt from frames
 i-4..i (at an episode's start the first frame fills the missing slots, exactly as the actor's

@@ -1,4 +1,4 @@
-"""Human labels only from the human (issue 12): a Step's `intervened` / `a_h` count only when the learner itself
+"""Human labels only from the human: a Step's `intervened` / `a_h` count only when the learner itself
 received the Takeover behind them.
 
 The learner subscribes to every robot's takeover key (`topics.takeover("*")`) and keeps, per robot, the engaged

@@ -1,4 +1,4 @@
-"""Training settings chosen by device when the user leaves them at auto (issue 13).
+"""Training settings chosen by device when the user leaves them at auto.
 
 On a GPU, and for the follow task's MLP anywhere, the paper's settings: N = 1024, actor and critic each
 with their own CNN. Nav's RGB-D CNN on a CPU is another matter: one update at the paper's settings takes

@@ -93,7 +93,7 @@ QUARTER_TURN = math.pi / 2
 
 
 def eval_script(name: str, rng: np.random.Generator) -> tuple[list[Segment], float]:
-    """The script of an evaluation sub-task (paper §V) and the person's initial heading."""
+    """The script of an evaluation sub-task (the paper's Section V) and the person's initial heading."""
     speed = float(rng.uniform(1.0, 1.3))
     start = [Segment("stand", duration_s=float(rng.uniform(0.6, 1.2)))]
     end = [Segment("stand", duration_s=2.0)]
