@@ -1,6 +1,6 @@
 """The robot-driver interface: a driver reads sensors, takes velocity commands and can stop.
 
-A driver is split in two (design §4, safety invariants): its sensor side is this class, in the actor; its
+A driver is split in two (docs/contracts.md, "The safety path"): its sensor side is this class, in the actor; its
 command side is built in the guard process from `command_spec()` (`actor/commanders.py`), and only the guard
 drives the robot. `send_velocity` / `stop` here remain for the actor's own last word (the guard died: stop).
 
@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from pvp4real.common.config import ActorConfig
+from pvp4real.actor.config import ActorConfig
 
 Frame = dict[str, np.ndarray]  # "rgb" uint8 HxWx3, "depth" float32 HxW metres, and/or "box" float32[5]
 

@@ -16,19 +16,23 @@ import socket
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from pvp4real.common.config import LearnerConfig, option, parse_or_exit
+from pvp4real.common.config import option, parse_or_exit
 
 T = TypeVar("T")
 
 
 def options(cls: type[T], name: str, argv: Sequence[str]) -> T:
     """The benchmark's config from its flags (`pvp4real bench NAME --help` lists them); a bad one exits 2."""
-    return parse_or_exit(cls, list(argv), prog=f"pvp4real bench {name}")
+    with warnings.catch_warnings():
+        # `--json FILE` is a field named json, which pydantic's model of the config warns shadows BaseModel.json
+        warnings.filterwarnings("ignore", message='Field name "json"', category=UserWarning)
+        return parse_or_exit(cls, list(argv), prog=f"pvp4real bench {name}")
 
 
 def json_option() -> Any:
@@ -36,7 +40,11 @@ def json_option() -> Any:
 
 
 def learner_option(name: str, **override: Any) -> Any:
-    """A learner hyperparameter as the learner declares it (its default and doc), for a benchmark's config."""
+    """A learner hyperparameter as the learner declares it (its default and doc), for a benchmark's config.
+
+    Imported here, not at the top: the teleop's benchmark shares this module and must not load the learner."""
+    from pvp4real.learner.config import LearnerConfig
+
     field = next(f for f in dataclasses.fields(LearnerConfig) if f.name == name)
     default = override.pop("default", field.default)
     return option(default, override.pop("doc", field.metadata.get("doc", "")), **override)

@@ -22,10 +22,11 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecTransposeImage
 
 from pvp4real.bench.common import Column, json_option, learner_option, options, print_table, write_json
-from pvp4real.common.config import LearnerConfig, option
+from pvp4real.common.config import option
 from pvp4real.learner.algorithm import PVP4Real
+from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.networks import default_policy_kwargs
-from pvp4real.learner.service import model_kwargs
+from pvp4real.learner.training import model_kwargs
 
 ACTIONS = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
 SPACES = {

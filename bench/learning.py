@@ -29,14 +29,15 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 
 from pvp4real.bench.common import Column, json_option, learner_option, options, print_table, read_json, write_json
-from pvp4real.common.config import ConfigError, LearnerConfig, UserError, option, resolve_device
+from pvp4real.common.config import ConfigError, UserError, option, resolve_device
 from pvp4real.common.policy_net import build_policy, load_params
 from pvp4real.common.sim.evaluate import SUBTASKS, evaluate
 from pvp4real.learner.algorithm import PVP4Real
 from pvp4real.learner.baselines import collect_expert, make_env, offline_bc, reward_td3
+from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.networks import policy_spec
-from pvp4real.learner.service import model_kwargs
 from pvp4real.learner.settings import TrainingSettings, choose
+from pvp4real.learner.training import model_kwargs
 
 ONLINE = ("pvp4real", "pvp", "bc")
 METHODS = (*ONLINE, "bc_offline", "td3")
@@ -89,8 +90,8 @@ class LearningBench:
     tau: float = learner_option("tau")
     learning_rate: float = learner_option("learning_rate")
     policy_delay: int = option(1, "critic updates per actor update (PVP4Real's: 1)")
-    share_features: bool | None = option(None, "one CNN for actor and critic (SB3's share_features_extractor; "
-                                         "default: by device, as the learner: separate)")
+    share_features: bool = option(False, "one CNN for actor and critic (SB3's share_features_extractor; off: "
+                                  "separate, as the learner's --cnn auto)")
     device: str = learner_option("device")
     threads: int = option(1, "torch threads (1 is fastest for these nets on CPU)")
     json: str = json_option()
@@ -106,7 +107,7 @@ class LearningBench:
         if unknown:
             raise ConfigError(f"methods: unknown method {unknown[0]!r}: choose from {', '.join(METHODS)}")
         if self.task != "nav" and (self.obs == "state" or self.look != "building"):
-            raise ConfigError("obs: --obs state and --look random: nav only (follow observes a detector's boxes)")
+            raise ConfigError("obs: state, and --look random, are nav only (follow observes a detector's boxes)")
         if self.augment and (self.task != "nav" or self.obs != "image"):
             raise ConfigError("augment: shifts images: nav with --obs image only")
 
@@ -229,7 +230,7 @@ def run_online(method: str, seed: int, args: LearningBench) -> RunResult:
 
 def learner_config(args: LearningBench, method: str = "pvp4real", seed: int = 0) -> LearnerConfig:
     """The learner's config of one run: its hyperparameters are the learner's, as the benchmark sets them."""
-    cnn = "auto" if args.share_features is None else ("shared" if args.share_features else "separate")
+    cnn = "shared" if args.share_features else "auto"
     return LearnerConfig(task=args.task, variant=method, device=args.device, batch_size=args.batch_size, cnn=cnn,
                          augment=args.augment, learning_rate=args.learning_rate, tau=args.tau, seed=seed)
 
@@ -386,7 +387,7 @@ def plot(results: list[RunResult], path: Path, title: str) -> None:
 
 def resolve(args: LearningBench) -> TrainingSettings:
     """Fills in what the flags leave to the device (N, the CNN layout, BC epochs) and the file defaults."""
-    cnn = "auto" if args.share_features is None else ("shared" if args.share_features else "separate")
+    cnn = "shared" if args.share_features else "auto"
     settings = choose(args.task, resolve_device(args.device), args.batch_size, cnn, images=args.obs == "image")
     args.batch_size, args.share_features = settings.batch_size, settings.share_features
     args.baseline_seeds = args.seeds if args.baseline_seeds is None else args.baseline_seeds

@@ -39,9 +39,10 @@ from pvp4real.bench.common import (
     write_json,
 )
 from pvp4real.common import topics, transport
-from pvp4real.common.config import LearnerConfig, NetConfig, option
+from pvp4real.common.config import NetConfig, option
 from pvp4real.common.protocol import Step, encode
 from pvp4real.common.sim import make_sim
+from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.live_view import SUBPROTOCOL
 
 CASES = ("off", "on", "stalled")
@@ -149,7 +150,7 @@ def _wait_progress(count: Callable[[], int], target: int, idle_s: float) -> None
 
 
 def _resend_uncovered(pub: Any, service: Any, sent: list[bytes], idle_s: float, rounds: int = 5) -> int:
-    """Like an actor (acknowledged delivery, docs/contracts.md): re-sends what the learner's watermark does not
+    """Like an actor (acknowledged delivery: docs/contracts.md): re-sends what the learner's watermark does not
     cover yet, so a sample Zenoh lost on an overloaded box (a link closed after `wait_before_close`) is counted,
     not lost. `sent[i]` has seq i; returns how many Steps were sent again."""
     resent = 0

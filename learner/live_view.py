@@ -1,4 +1,4 @@
-"""The learner's live view (issue 16): every robot's camera, box, mode, a_n beside a_h, weights and link, in Foxglove.
+"""The learner's live view: every robot's camera, box, mode, a_n beside a_h, weights and link, in Foxglove.
 
 A Foxglove WebSocket server (the `foxglove-sdk` package) on `cfg.view_host:cfg.view_port`, fed by this view's
 *own* Zenoh subscribers on every robot's Step and Status keys, apart from the learner's ingest:
@@ -31,10 +31,10 @@ import cv2
 import numpy as np
 
 from pvp4real.common import topics
-from pvp4real.common.config import ConfigError, LearnerConfig, is_loopback
-from pvp4real.common.protocol import DecodeError, Status, Step, decode
-from pvp4real.common.recording import read_records
+from pvp4real.common.config import ConfigError, is_loopback
+from pvp4real.common.protocol import DecodeError, Status, Step, decode, weights_label
 from pvp4real.common.views import CANVAS, View, status_views, step_views
+from pvp4real.learner.config import LearnerConfig
 
 log = logging.getLogger("pvp4real.learner.view")
 VIEW_HZ = 20.0  # the view thread's wake-ups per second: 4x the robot's 5 Hz, so at real rate every Step shows
@@ -318,7 +318,8 @@ def render_view(history: Sequence[Shown], frame: np.ndarray | None, box: np.ndar
             ax.legend(loc="upper left", fontsize=8, ncol=2)
     _mode_strip(fig.add_subplot(grid[2, 1]), history, gap)
     rate = float(np.mean([s.intervened for s in history]))
-    fig.suptitle(f"pvp4real live view: {title}; weights v{history[-1].weights_version}, takeover {rate:.0%} "
+    weights = weights_label(history[-1].weights_version)
+    fig.suptitle(f"pvp4real live view: {title}; weights {weights}, takeover {rate:.0%} "
                  f"of the last {len(history)} Steps shown", fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, bbox_inches="tight")
@@ -353,31 +354,3 @@ def matplotlib_rgb(color: str) -> tuple[float, float, float]:
     from matplotlib.colors import to_rgb
 
     return to_rgb(color)
-
-
-def history_from_records(paths: Iterable[str | Path], robot: str | None = None,
-                         last: int = HISTORY) -> tuple[list[Shown], np.ndarray | None, np.ndarray | None, str]:
-    """The picture's inputs from an MCAP record: the last `last` Steps of one robot (the first seen if None)."""
-    history: collections.deque = collections.deque(maxlen=last)
-    frame = box = None
-    for rec in read_records(paths, schema="Step"):
-        try:
-            step = decode(rec.data, Step)
-        except DecodeError:
-            continue
-        robot = robot or step.robot
-        if step.robot != robot:
-            continue
-        history.append(Shown(step.index, step.episode, step.a_n, step.a_h, step.intervened, step.weights_version))
-        frame = step.rgb if step.rgb is not None else frame
-        box = step.box if step.box is not None else box
-    return list(history), frame, box, robot or ""
-
-
-def render_record(paths: Iterable[str | Path], out: Path, robot: str | None = None) -> bool:
-    """`view.png` from a run's MCAP record (the README picture); False when the record holds no Step."""
-    history, frame, box, robot = history_from_records(paths, robot)
-    if not history:
-        return False
-    render_view(history, frame, box, out, robot)
-    return True

@@ -1,4 +1,4 @@
-"""The takeover client: an input device turned into Takeover messages (design §1, §3, §4).
+"""The takeover client: an input device turned into Takeover messages (docs/how-it-works.md).
 
 Every change of the device's state is published at once (an engage must not wait for the next
 resend); between changes the newest state is re-sent at `cfg.rate_hz` (>= 20 Hz), so the actor's
@@ -35,9 +35,9 @@ import numpy as np
 import zenoh
 
 from pvp4real.common import topics, transport
-from pvp4real.common.config import TeleopConfig
 from pvp4real.common.protocol import DecodeError, Status, Takeover, decode, encode
 from pvp4real.common.recording import Recorder
+from pvp4real.teleop.config import TeleopConfig
 from pvp4real.teleop.device import DeviceInput, DeviceUnavailableError, InputDevice, make_device
 
 DEVICE_MODULES = ("gamepad", "joystick", "keyboard", "simulated")

@@ -1,4 +1,4 @@
-"""`--device simulated`: the simulated human as an input device (design §6).
+"""`--device simulated`: the simulated human as an input device (docs/how-it-works.md, "The simulated human").
 
 It listens to the fake robot's `SimState` (privileged state, the policy's a_n and the expert's action)
 and applies `SimulatedHuman`'s rule from `common.sim`: take over when a_n is unlikely under the
@@ -22,8 +22,8 @@ import numpy as np
 import zenoh
 
 from pvp4real.common import topics
-from pvp4real.common.config import TeleopConfig
 from pvp4real.common.protocol import DecodeError, SimState, decode
+from pvp4real.teleop.config import TeleopConfig
 from pvp4real.teleop.device import DeviceInput, DeviceUnavailableError, InputDevice, register_device
 
 log = logging.getLogger("pvp4real.teleop")

@@ -1,5 +1,5 @@
 """Checkpoint sets are atomic: a process killed (os._exit) before any one file operation of a save leaves
-the previous set or the next one, loadable and consistent, never a mix (issue 11 point 4).
+the previous set or the next one, loadable and consistent, never a mix.
 
 One child process builds a real SB3 model; for every k it forks a grandchild that saves set 1, changes
 the model, then saves set 2 with a kill injected before the k-th file operation (open for writing, fsync,
@@ -21,7 +21,7 @@ import builtins, os, shutil, sys
 from pathlib import Path
 import torch
 torch.set_num_threads(1)
-from pvp4real.common.config import LearnerConfig
+from pvp4real.learner.config import LearnerConfig
 from pvp4real.common.policy_net import spec_hash
 from pvp4real.common.protocol import Weights
 from pvp4real.learner import checkpoint
