@@ -82,7 +82,7 @@ class Pvp4RealEnv(gym.Env):
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
-        from .render import camera_view
+        from .snapshot import camera_view
 
         return camera_view(self.sim)
 
