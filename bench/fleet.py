@@ -75,8 +75,7 @@ def follow_fleet(args: FleetBench, root: Path) -> dict[str, Any]:
 
 def steps_span_s(run_dir: Path) -> float:
     """Seconds from the first Step the learner recorded to the last (its MCAP log times): the fleet's driving."""
-    from pvp4real.common.recording import read_records
-    from pvp4real.learner.service import record_files
+    from pvp4real.common.recording import read_records, record_files
 
     times = [rec.log_time_ns for rec in read_records(record_files(run_dir), schema="Step")]
     return (max(times) - min(times)) / 1e9 if times else 0.0

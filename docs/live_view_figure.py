@@ -14,9 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from pvp4real.common.protocol import DecodeError, Step, decode
-from pvp4real.common.recording import read_records
+from pvp4real.common.recording import read_records, record_files
 from pvp4real.learner.live_view import HISTORY, Shown, render_view
-from pvp4real.learner.service import record_files
 
 OUT = Path(__file__).with_name("live-view.png")
 

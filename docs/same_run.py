@@ -19,8 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from pvp4real.common.protocol import Step, decode
-from pvp4real.common.recording import read_records
-from pvp4real.learner.service import record_files
+from pvp4real.common.recording import read_records, record_files
 
 FIELDS = ("index", "intervened", "takeover_start", "done", "terminal_reason", "a_n", "a_h", "rgb", "depth", "box")
 

@@ -330,9 +330,10 @@ def _exit(codes: dict[str, int | None]) -> int | None:
 
 
 def run(cfg: DemoConfig) -> dict[str, Any]:
+    from pvp4real.common.recording import record_files
     from pvp4real.learner.curves import curves_from_records, plot
     from pvp4real.learner.policy_file import evaluate_policy_file
-    from pvp4real.learner.service import default_run_dir, record_files
+    from pvp4real.learner.service import default_run_dir
 
     started = time.monotonic()
     run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg.task)
