@@ -16,7 +16,6 @@ import socket
 import subprocess
 import sys
 import time
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,10 +28,7 @@ T = TypeVar("T")
 
 def options(cls: type[T], name: str, argv: Sequence[str]) -> T:
     """The benchmark's config from its flags (`pvp4real bench NAME --help` lists them); a bad one exits 2."""
-    with warnings.catch_warnings():
-        # `--json FILE` is a field named json, which pydantic's model of the config warns shadows BaseModel.json
-        warnings.filterwarnings("ignore", message='Field name "json"', category=UserWarning)
-        return parse_or_exit(cls, list(argv), prog=f"pvp4real bench {name}")
+    return parse_or_exit(cls, list(argv), prog=f"pvp4real bench {name}")
 
 
 def json_option() -> Any:

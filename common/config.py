@@ -17,6 +17,7 @@ import functools
 import re
 import sys
 import typing
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -178,7 +179,11 @@ def _model(cls: type) -> type[pydantic.BaseModel]:
         tp = hints[f.name]
         fields[f.name] = (_model(tp) if dataclasses.is_dataclass(tp) else _strict_scalar(tp),
                           pydantic.Field(**f.metadata.get("constraints", {})))
-    return pydantic.create_model(cls.__name__, __config__=pydantic.ConfigDict(extra="forbid"), **fields)
+    with warnings.catch_warnings():
+        # a field may be named like a BaseModel method (`json`: `--json FILE`); the model is only validated and
+        # dumped, never used as an object, so the shadowing is harmless
+        warnings.filterwarnings("ignore", message="Field name .* shadows an attribute", category=UserWarning)
+        return pydantic.create_model(cls.__name__, __config__=pydantic.ConfigDict(extra="forbid"), **fields)
 
 
 def _strict_scalar(tp: Any) -> Any:
