@@ -1,8 +1,16 @@
-"""Shared fixtures: real Zenoh sessions on 127.0.0.1, a free port each, multicast scouting off."""
+"""Shared fixtures: real Zenoh sessions on 127.0.0.1, a free port each, multicast scouting off.
+
+Two speeds: a test marked `slow` may start processes, train and wait on real time; every other test is the
+fast tier (`python -m pytest -m "not slow"`), and starting a process in one fails it (`_in_process_only`)."""
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing.process
+import os
+import platform
 import socket
+import subprocess
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -22,6 +30,60 @@ def free_port() -> int:
 
 def endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
+
+
+# platform caches `uname -p` (a subprocess) on first use; SB3 asks for it in every save: asked once here
+platform.platform()
+
+# Every way a test (or the code it calls) could start a process: subprocess (run, Popen, check_output, ...),
+# multiprocessing (fork, spawn, forkserver), and the os calls beneath them.
+_PROCESS_STARTERS = [(subprocess.Popen, "_execute_child"), (multiprocessing.process.BaseProcess, "start"),
+                     *((os, name) for name in ("fork", "forkpty", "posix_spawn", "posix_spawnp", "system")
+                       if hasattr(os, name))]
+
+
+@contextlib.contextmanager
+def _in_process_only(item: pytest.Item) -> Iterator[None]:
+    """While a fast-tier test (not marked `slow`) sets up, runs or tears down, starting a process fails it:
+    the fast tier stays in-process by construction, and the full run checks the marks."""
+    if item.get_closest_marker("slow") is not None:
+        yield
+        return
+
+    def refuse(owner: object, name: str) -> Callable[..., None]:
+        def refused(*args: object, **kwargs: object) -> None:
+            what = f" {args[1]!r}" if owner is subprocess.Popen and len(args) > 1 else ""  # the command line
+            pytest.fail(f"{item.nodeid} starts a process ({getattr(owner, '__name__', owner)}.{name}{what}) but is "
+                        "in the fast tier: mark it @pytest.mark.slow, or keep it in-process", pytrace=True)
+
+        return refused
+
+    saved = [(owner, name, getattr(owner, name)) for owner, name in _PROCESS_STARTERS]
+    for owner, name, _ in saved:
+        setattr(owner, name, refuse(owner, name))
+    try:
+        yield
+    finally:
+        for owner, name, original in saved:
+            setattr(owner, name, original)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_setup(item: pytest.Item) -> Iterator[None]:
+    with _in_process_only(item):
+        return (yield)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item: pytest.Item) -> Iterator[None]:
+    with _in_process_only(item):
+        return (yield)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
+    with _in_process_only(item):
+        return (yield)
 
 
 @pytest.fixture(autouse=True)

@@ -200,6 +200,7 @@ def test_the_first_teleop_to_engage_owns_the_robot_others_are_ignored_and_told()
     assert arbiter.owner == "pad-b" and robot.sent[-1] == (-2.0, 1.0)
 
 
+@pytest.mark.slow
 def test_garbage_and_floods_cannot_displace_the_owner_or_cause_a_stale_stop() -> None:
     arbiter, robot, clock, _, pad = attended()
     flood = Teleop(clock, "intruder")

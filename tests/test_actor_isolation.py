@@ -5,6 +5,10 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
+pytestmark = pytest.mark.slow  # starts processes (the fast tier refuses that)
+
 CHECK = """
 import sys
 import pvp4real.actor.main, pvp4real.actor.loop, pvp4real.actor.drivers

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 
 from pvp4real.actor.weights import PolicyHolder, initial_spec
 from pvp4real.common import policy_net
@@ -86,6 +87,7 @@ def test_any_exception_while_verifying_is_a_counted_rejection_not_a_crash() -> N
     assert holder.stats.rejected == 3 and holder.weights_refused == 3 and holder.version == -1
 
 
+@pytest.mark.slow
 def test_the_weights_thread_survives_an_unexpected_error_logs_counts_and_goes_on(hub, sessions, tmp_path,
                                                                                   caplog) -> None:
     """An error nobody foresaw (here: injected into the holder) is logged with its traceback and counted;

@@ -36,6 +36,7 @@ def fed_model(variant: str = "pvp4real", n: int = 40, seed: int = 0, **kwargs: o
     return model
 
 
+@pytest.mark.slow
 def test_learn_on_a_simulated_human_env_routes_takeovers_and_trains_from_the_first_step() -> None:
     env = ToyFollowEnv()
     model = PVP4Real("MlpPolicy", env, batch_size=32, seed=1, device="cpu")
@@ -52,6 +53,7 @@ def test_learn_on_a_simulated_human_env_routes_takeovers_and_trains_from_the_fir
     assert values["train/buffer_human"] + values["train/buffer_novice"] == 60
 
 
+@pytest.mark.slow
 def test_learn_on_an_image_env_with_the_cnn_policy() -> None:
     env = ToyImageEnv(episode_steps=15)
     model = PVP4Real("CnnPolicy", env, batch_size=8, seed=0, device="cpu",
@@ -103,6 +105,7 @@ def test_training_works_while_one_buffer_is_empty(only: str) -> None:
     assert model.logger.name_to_value[f"train/buffer_{only}"] == 10
 
 
+@pytest.mark.slow
 def test_proxy_value_separates_human_from_intervened_novice_actions() -> None:
     model = fed_model(n=64, seed=3)
     model.train(150)
@@ -114,6 +117,7 @@ def test_proxy_value_separates_human_from_intervened_novice_actions() -> None:
     assert (q_h.mean() - q_n.mean()).item() > 0.5  # towards +B and -B
 
 
+@pytest.mark.slow
 def test_bc_variant_imitates_the_human_action() -> None:
     model = fed_model(variant="bc", n=40, seed=4, learning_rate=1e-3)
     model.train(200)
@@ -183,6 +187,7 @@ def test_reward_td3_baseline_has_the_paper_networks_and_learns_from_reward() -> 
     assert model.replay_buffer.size() == 20 and model.replay_buffer.rewards[:20].min() < 0  # it sees the reward
 
 
+@pytest.mark.slow
 def test_offline_bc_fits_the_expert_actions() -> None:
     from pvp4real.learner.baselines import offline_bc
 
@@ -222,6 +227,7 @@ def reference_update(model: PVP4Real, batch: object) -> None:
     polyak_update(model.actor.parameters(), model.actor_target.parameters(), model.tau)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("share", [False, True])
 def test_one_pass_preprocessing_and_feature_reuse_compute_sb3s_update(share: bool) -> None:
     """Same batch, same noise: the fast update (prepared channels-last batch, features of s and s' once when the

@@ -82,6 +82,7 @@ def image_model(augment_images: bool) -> PVP4Real:
     return model
 
 
+@pytest.mark.slow
 def test_the_update_shifts_s_and_s_prime_each_with_their_own_offsets() -> None:
     model = image_model(True)
     sampled = model.replay_buffer.sample(model.batch_size)
@@ -98,6 +99,7 @@ def test_the_update_shifts_s_and_s_prime_each_with_their_own_offsets() -> None:
     assert th.equal(plain._prepared(sampled).observations, prepare(sampled.observations, space))
 
 
+@pytest.mark.slow
 def test_an_augmented_update_is_reproducible_and_differs_from_the_plain_one() -> None:
     model = image_model(True)
     twin, plain = copy.deepcopy(model), copy.deepcopy(model)
@@ -111,6 +113,7 @@ def test_an_augmented_update_is_reproducible_and_differs_from_the_plain_one() ->
     assert not all(th.equal(a, c) for a, c in zip(weights[0], weights[2], strict=True))
 
 
+@pytest.mark.slow
 def test_the_option_survives_save_and_load(tmp_path: Path) -> None:
     model = PVP4Real.from_spaces(IMAGES, spaces.Box(-1.0, 1.0, (2,), dtype=np.float32), augment=True, batch_size=4,
                                  buffer_size=10, device="cpu", policy_kwargs=CNN_KWARGS)

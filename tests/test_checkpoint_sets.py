@@ -16,6 +16,8 @@ import pytest
 
 from pvp4real.learner import checkpoint
 
+pytestmark = pytest.mark.slow  # starts processes (the fast tier refuses that)
+
 CHILD = r'''
 import builtins, os, shutil, sys
 from pathlib import Path

@@ -5,6 +5,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 from pvp4real.common import cli
 
 
@@ -20,6 +22,7 @@ def test_unknown_subcommand_is_an_error(capsys) -> None:
     assert "unknown command 'fly'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_dispatcher_imports_no_part() -> None:
     code = ("import sys; from pvp4real.common import cli; cli._registered(cli.COMMANDS); "
             "bad = [m for m in sys.modules if m.split('.')[:2] in (['pvp4real','actor'], ['pvp4real','learner'], "

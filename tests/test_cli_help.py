@@ -17,6 +17,7 @@ def run(argv: list[str]) -> subprocess.CompletedProcess:
     return subprocess.run(CLI + argv, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
 
 
+@pytest.mark.slow
 def test_top_level_help_lists_each_subcommand_with_one_line() -> None:
     proc = run(["--help"])
     assert proc.returncode == 0
@@ -27,6 +28,7 @@ def test_top_level_help_lists_each_subcommand_with_one_line() -> None:
     assert "--version" in proc.stdout
 
 
+@pytest.mark.slow
 def test_version() -> None:
     proc = run(["--version"])
     assert proc.returncode == 0 and proc.stdout.strip() == f"pvp4real {version('pvp4real')}"
@@ -37,6 +39,7 @@ def test_no_command_is_usage_on_stderr_and_exit_2(capsys: pytest.CaptureFixture[
     assert "commands:" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("command", "expected"),
     [
@@ -69,6 +72,7 @@ def test_endpoints_repeat_and_take_commas_in_every_process() -> None:
                    ).ros2.connect == ["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"]
 
 
+@pytest.mark.slow
 def test_print_config_is_the_resolved_toml_and_loads_back(tmp_path: Path) -> None:
     toml = tmp_path / "robot.toml"
     toml.write_text('robot = "coco1"\ndriver = "ros2"\n[ros2]\nnamespace = "r1"\n')
@@ -103,6 +107,7 @@ def test_settings_are_not_dropped_silently(tmp_path: Path) -> None:
     assert c.resolve_device("cpu") == "cpu" and c.resolve_device("auto") in ("cpu", "cuda")
 
 
+@pytest.mark.slow
 def test_a_bad_flag_is_one_line_not_the_whole_usage() -> None:
     proc = run(["learner", "--bach-size", "8"])
     assert proc.returncode == 2 and proc.stdout == ""
@@ -148,6 +153,7 @@ def test_eval_takes_the_run_folder_or_policy_weights_and_its_task(tmp_path: Path
     assert "trained for task 'follow'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_bench_help_lists_each_benchmark_and_each_shows_defaults() -> None:
     proc = run(["bench", "--help"])
     assert proc.returncode == 0

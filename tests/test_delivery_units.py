@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from pvp4real.common.protocol import Step
 from pvp4real.learner.delivery import RobotInbox, Watermarks
@@ -84,6 +85,7 @@ def test_weights_versions_only_go_up_across_restarts_even_with_the_clock_set_bac
     assert weights_version(2**38, (1 << COUNTER_BITS) - 1) < 2**63  # fits an int64 for any real clock
 
 
+@pytest.mark.slow
 def test_a_learner_that_fails_at_start_leaves_no_run_folder(tmp_path: Path) -> None:
     import subprocess
 

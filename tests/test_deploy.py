@@ -23,6 +23,8 @@ from pvp4real.common.router import open_router
 from pvp4real.common.transport import open_session, wait_matching
 from tests.conftest import free_port
 
+pytestmark = pytest.mark.slow  # starts processes (the fast tier refuses that)
+
 ROOT = Path(__file__).resolve().parents[1]
 FLEET = ROOT / "deploy" / "fleet.py"
 NO_MESSAGE_S = 1.5  # how long a refused message is waited for

@@ -18,6 +18,7 @@ from tests.disk_helpers import fill, remount, small_tmpfs
 from tests.system_helpers import CLI
 
 
+@pytest.mark.slow
 def test_a_full_spool_disk_drops_in_the_stated_order_and_recovers(tmp_path: Path,
                                                                   caplog: pytest.LogCaptureFixture) -> None:
     with small_tmpfs(tmp_path / "fs", 2) as fs:
@@ -51,6 +52,7 @@ def test_a_full_spool_disk_drops_in_the_stated_order_and_recovers(tmp_path: Path
         again.close()
 
 
+@pytest.mark.slow
 def test_a_recorder_write_that_finds_the_disk_full_leaves_the_file_readable(tmp_path: Path) -> None:
     with small_tmpfs(tmp_path / "fs", 1) as fs:
         rec = Recorder(fs / "record-0.mcap")
@@ -77,19 +79,20 @@ def test_a_failure_repeating_for_60_s_writes_a_few_lines(monkeypatch: pytest.Mon
     limited = ratelog.RateLimitedLog(logging.getLogger("pvp4real.test"))
     key = None
     with caplog.at_level(logging.WARNING):
-        for _ in range(60_000):  # 1,000 a second for 60 s
+        for _ in range(15_000):  # 250 a second for 60 s: the lines it writes depend on the span, not the rate
             try:
                 raise OSError(28, "No space left on device")
             except OSError as exc:
                 limited.exception(exc, "step sender: pass failed")
                 key = ratelog.failure_key(exc)
-            now[0] += 0.001
+            now[0] += 0.004
         limited.flush()
     lines = [r for r in caplog.records if r.name == "pvp4real.test"]
     assert len(lines) <= 14 and "again" in lines[-1].getMessage()
-    assert limited.count(key) == 60_000
+    assert limited.count(key) == 15_000
 
 
+@pytest.mark.slow
 def test_a_learner_on_a_read_only_run_folder_says_so_in_one_line(tmp_path: Path) -> None:
     with small_tmpfs(tmp_path / "fs", 1) as fs:
         remount(fs, "ro")
@@ -103,6 +106,7 @@ def test_a_learner_on_a_read_only_run_folder_says_so_in_one_line(tmp_path: Path)
     assert not (fs / "run").exists()
 
 
+@pytest.mark.slow
 def test_an_actor_on_a_read_only_spool_folder_says_so_in_one_line(tmp_path: Path) -> None:
     with small_tmpfs(tmp_path / "fs", 1) as fs:
         (fs / "spool").mkdir()

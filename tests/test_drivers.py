@@ -34,6 +34,7 @@ def test_go2_without_its_extra_names_it() -> None:
         driver.connect()
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(HAS_UNITREE, reason="unitree-sdk2 is installed here")
 def test_actor_command_prints_one_line_and_no_traceback() -> None:
     run = subprocess.run([sys.executable, "-m", "pvp4real.common.cli", "actor", "--driver", "go2", "--max-steps", "1"],
@@ -43,6 +44,7 @@ def test_actor_command_prints_one_line_and_no_traceback() -> None:
     assert len([line for line in run.stderr.splitlines() if "pvp4real actor:" in line]) == 1
 
 
+@pytest.mark.slow
 def test_unknown_driver_name_prints_one_line_and_no_traceback() -> None:
     run = subprocess.run([sys.executable, "-m", "pvp4real.common.cli", "actor", "--driver", "hovercraft",
                           "--max-steps", "1"], capture_output=True, text=True, timeout=120)

@@ -142,6 +142,7 @@ TYPES = {"Step": p.Step, "StepBox": p.Step, "Takeover": p.Takeover, "Weights": p
          "Status": p.Status, "SimState": p.SimState}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["Step", "Takeover", "Weights", "Status", "SimState"])
 def test_decoder_raises_only_decode_error(name: str) -> None:
     cls = TYPES[name]
@@ -157,6 +158,7 @@ def test_decoder_raises_only_decode_error(name: str) -> None:
     assert len(runs) >= EXAMPLES_PER_TYPE, f"only {len(runs)} examples ran"
 
 
+@pytest.mark.slow
 def test_box_step_fuzz() -> None:
     @settings(max_examples=500, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
     @given(payloads("StepBox"))

@@ -191,7 +191,7 @@ def test_ancillary_chunks_are_skipped() -> None:
 @pytest.mark.parametrize(("make", "reason"), [
     (lambda: png16(60000, 60000, idat=b""), "60000x60000 exceeds 512"),
     (lambda: png16(84, 2**31 - 1, idat=b""), "exceeds 512"),
-    (hostile.png_inflate_bomb, "does not inflate to exactly 14196 bytes"),
+    pytest.param(hostile.png_inflate_bomb, "does not inflate to exactly 14196 bytes", marks=pytest.mark.slow),
     (lambda: png16(84, 84, idat=zlib.compress(b"\0" * 100)), "does not inflate to exactly"),
     (lambda: png16(84, 84, idat=zlib.compress(b"\0" * 14196) + b"junk"), "does not inflate to exactly"),
     (lambda: png16(84, 84, idat=b"not zlib"), "not a zlib stream"),
@@ -230,6 +230,7 @@ def test_non_consecutive_idat_is_refused() -> None:
 # Fuzz: any damage to a valid frame gives the right image or DecodeError, never a larger one
 
 
+@pytest.mark.slow
 @settings(max_examples=1500, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True,
           database=None)
 @given(st.sampled_from(["jpeg", "png16"]), st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)),
@@ -271,6 +272,7 @@ print("DECODED" if img is not None else "REFUSED")
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("setup", "env_limit", "expected"), [
     ("import pvp4real.common.images\nimport cv2", None, "REFUSED"),  # the module sets the limit before cv2 loads
     ("import pvp4real.common\nimport cv2", None, "REFUSED"),  # so does the package every entry point loads first

@@ -78,6 +78,7 @@ def learner(hub: str, sessions: Any, tmp_path: Path) -> Any:
     service.close()
 
 
+@pytest.mark.slow
 def test_every_channel_carries_what_the_robots_sent(learner: Any, hub: str, sessions: Any) -> None:
     """The learner's view, a Foxglove protocol client subscribed to every channel, two robots (the box robot's
     Steps are the wrong task for this learner, which drops them; the view shows what every robot sends)."""
@@ -145,6 +146,7 @@ def check_follow(client: FoxgloveClient) -> None:
     assert outline["type"] == 2  # LINE_LOOP
 
 
+@pytest.mark.slow
 def test_the_picture_is_written_at_close(hub: str, sessions: Any, tmp_path: Path) -> None:
     cfg = LearnerConfig(view=True, view_port=0, listen=[hub])
     live = LiveView(sessions(listen=[hub]), cfg, run_dir=tmp_path)
@@ -179,14 +181,15 @@ def test_a_non_loopback_view_needs_insecure() -> None:
     check_host(LearnerConfig(view_host="::1"))
 
 
-def test_a_stalled_viewer_does_not_slow_or_lose_ingestion(capsys: Any) -> None:
+@pytest.mark.slow
+def test_a_stalled_viewer_does_not_slow_or_lose_ingestion() -> None:
     """Ingest rate with the view off, on, and on with a client that never reads (one run); no Step lost."""
     from pvp4real.learner.bench_view import format_table, run
 
     rows = run("follow", 200, 32, rounds=1, progress=lambda line: None)
-    with capsys.disabled():
-        print("\n" + format_table(rows))
     assert [r["case"] for r in rows] == ["off", "on", "stalled"]
+    table = [line.split()[:2] for line in format_table(rows).splitlines()]  # the bench's table, not printed here
+    assert all(["median", row["case"]] in table for row in rows), table
     for row in rows:
         assert (row["steps_ingested"], row["gaps"], row["missing_steps"], row["bad"]) == (200, 0, 0, 0), row
     for row in rows[1:]:  # the view kept showing while its one client was stalled

@@ -59,6 +59,7 @@ def test_wrong_shapes_and_tasks_are_refused() -> None:
         obs.FrameStack("fly")
 
 
+@pytest.mark.slow
 def test_module_is_light_for_the_robot() -> None:
     code = "import sys, pvp4real.common.obs; sys.exit(1 if 'gymnasium' in sys.modules or 'torch' in sys.modules else 0)"
     assert subprocess.run([sys.executable, "-c", code], timeout=60).returncode == 0

@@ -131,6 +131,7 @@ def _divergence(detail: list, at: int) -> str:
     return "\n".join(lines)
 
 
+@pytest.mark.slow
 def test_paced_needs_the_fake_robot() -> None:
     with pytest.raises(ConfigError, match="paced: only the fake robot can wait for the learner, not --driver ros2"):
         parse(ActorConfig, ["--paced", "--driver", "ros2"])
@@ -140,6 +141,7 @@ def test_paced_needs_the_fake_robot() -> None:
     assert len(lines) == 1 and "paced: only the fake robot" in lines[0], done.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_a_paced_robot_without_a_learner_ends_with_a_clear_error(tmp_path: Path, sessions: Any) -> None:
     hub = endpoint(free_port())
@@ -177,6 +179,7 @@ def _box_step(seq: int, episode: str, index: int, done: bool = False) -> Step:
                 box=np.array([0.5, 0.5, 0.1, 0.3, 1.0], np.float32))
 
 
+@pytest.mark.slow
 def test_the_trained_seq_counts_a_step_once_its_transition_and_its_updates_are_done(tmp_path: Path,
                                                                                     sessions: Any) -> None:
     """Hand-built Steps through the learner's own ingest and paced training (no threads): episode a, 0-2 and a
@@ -270,6 +273,7 @@ def test_the_simulated_human_answers_a_simstate_once_and_a_repeat_only_keeps_it_
         device.close()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_a_paced_robot_with_a_learner_that_sends_no_marks_ends_with_a_clear_error(tmp_path: Path,
                                                                                   sessions: Any) -> None:

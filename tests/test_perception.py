@@ -75,6 +75,7 @@ def test_no_person_in_photographs_without_people(detector: PersonDetector, data,
     assert detector.detect(frame) == []
 
 
+@pytest.mark.slow
 def test_tracks_a_real_person_moving_across_the_view_and_loses_them_when_gone(detector: PersonDetector, data) -> None:
     tracker = PersonTracker(detector, max_missed=3)
     photo, step = data.astronaut(), 24

@@ -105,6 +105,7 @@ def test_validate_spec_rejects_malformed_specs(bad: dict) -> None:
         pn.build_policy({**pn.cnn_spec(), **bad})
 
 
+@pytest.mark.slow
 def test_policy_net_does_not_load_stable_baselines3_and_learner_package_is_cheap() -> None:
     code = ("import sys, pvp4real.common.policy_net, pvp4real.learner; "
             "assert 'stable_baselines3' not in sys.modules, 'policy_net pulled in SB3'")
@@ -154,6 +155,7 @@ def test_check_spec_bounds_the_cnn(cnn: dict, reason: str) -> None:
         pn.build_policy(spec)
 
 
+@pytest.mark.slow
 def test_a_hostile_spec_allocates_nothing() -> None:
     """hidden [20000, 20000] on 1000 inputs was a 1.6 GB network built before any check: now refused first."""
     code = ("import resource, torch\nfrom pvp4real.common import policy_net as pn\n"

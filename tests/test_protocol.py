@@ -137,6 +137,7 @@ print("HEAVY", sorted(m for m in sys.modules if m.split(".")[0] in ("cv2", "torc
 """
 
 
+@pytest.mark.slow
 def test_decoding_takeovers_loads_neither_opencv_nor_torch() -> None:
     """The guard process decodes Takeovers: it must stay light (the image codec is imported by Steps only)."""
     out = subprocess.run([sys.executable, "-c", LIGHT], capture_output=True, text=True, timeout=120, check=True)

@@ -209,6 +209,7 @@ def test_no_image_within_the_timeout_is_a_clear_error(sessions, hub) -> None:
         driver.connect()
 
 
+@pytest.mark.slow
 def test_actor_drives_a_ros2_robot_end_to_end(sessions, hub) -> None:
     """`pvp4real actor --driver ros2` in its own process: camera frames in, one Twist per tick out, zero at exit."""
     import subprocess

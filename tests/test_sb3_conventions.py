@@ -40,6 +40,7 @@ def stored_rows(model: PVP4Real, part: str) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------------------ VecNormalize
+@pytest.mark.slow
 def test_vec_normalize_stores_raw_observations_and_trains_on_normalised_ones() -> None:
     venv = VecNormalize(DummyVecEnv([lambda: OffsetObs(ToyFollowEnv())]), norm_reward=False)
     model = PVP4Real("MlpPolicy", venv, batch_size=256, seed=0, device="cpu", replay_buffer_class=RecordingBuffers)
@@ -67,6 +68,7 @@ def test_an_env_whose_info_lacks_a_key_fails_on_the_first_step_naming_it(key: st
 
 
 # ------------------------------------------------------------------------------------------ Dict observations
+@pytest.mark.slow
 def test_dict_observations_learn_with_multi_input_policy() -> None:
     env = DictObs(ToyFollowEnv())
     model = PVP4Real("MultiInputPolicy", env, batch_size=32, seed=0, device="cpu")
@@ -91,6 +93,7 @@ def test_dict_observations_learn_with_multi_input_policy() -> None:
 
 
 # ------------------------------------------------------------------------------------------ image channels
+@pytest.mark.slow
 @pytest.mark.parametrize(("frame_channels", "stack"), [(3, 1), (1, 1), (3, 4), (1, 5)])
 def test_images_of_any_channel_count_learn_and_are_stored_once_per_frame(frame_channels: int, stack: int) -> None:
     env = ToyImageEnv(frame_channels=frame_channels, stack=stack, episode_steps=12, record=True)
@@ -111,6 +114,7 @@ def test_images_of_any_channel_count_learn_and_are_stored_once_per_frame(frame_c
 
 
 # ------------------------------------------------------------------------------------------ raw_action
+@pytest.mark.slow
 def test_raw_action_outside_the_action_space_is_stored_clipped() -> None:
     model = PVP4Real("MlpPolicy", OverdriveHuman(ToyFollowEnv(), gain=3.0), batch_size=16, seed=2, device="cpu")
     log = VecLog()
@@ -122,6 +126,7 @@ def test_raw_action_outside_the_action_space_is_stored_clipped() -> None:
 
 
 # ------------------------------------------------------------------------------------------ capacity 1
+@pytest.mark.slow
 def test_capacity_1_buffers_on_an_image_env_hold_the_last_transition_of_each_kind() -> None:
     env = ToyImageEnv(episode_steps=10, record=True)
     model = PVP4Real("CnnPolicy", env, buffer_size=1, batch_size=4, seed=0, device="cpu", policy_kwargs=SMALL_CNN)
@@ -137,6 +142,7 @@ def test_capacity_1_buffers_on_an_image_env_hold_the_last_transition_of_each_kin
 
 
 # ------------------------------------------------------------------------------------------ n_envs > 1
+@pytest.mark.slow
 def test_a_vec_env_of_three_envs_routes_each_envs_takeovers_by_env_index() -> None:
     # each env has its own human (its own ToyFollowEnv); different episode lengths keep them out of step
     venv = DummyVecEnv([lambda n=n: ToyFollowEnv(episode_steps=20 + 7 * n) for n in range(3)])
@@ -153,6 +159,7 @@ def test_a_vec_env_of_three_envs_routes_each_envs_takeovers_by_env_index() -> No
     assert model.replay_buffer.human.size() > 0 and model.replay_buffer.novice.size() > 0
 
 
+@pytest.mark.slow
 def test_a_vec_env_of_image_envs_links_frames_per_env() -> None:
     envs = [ToyImageEnv(episode_steps=15, record=True) for _ in range(2)]
     model = PVP4Real("CnnPolicy", DummyVecEnv([lambda e=e: e for e in envs]), batch_size=8, seed=0, device="cpu",

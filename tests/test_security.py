@@ -23,6 +23,7 @@ def refused(argv: list[str]) -> subprocess.CompletedProcess:
     return subprocess.run([*CLI, *argv], capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("argv", [
     ["learner", "--listen", "tcp/0.0.0.0:{port}"],
     ["learner", "--mode", "client", "--connect", f"tcp/{UNREACHABLE}:{{port}}"],
@@ -44,6 +45,7 @@ def test_an_exposed_endpoint_without_tls_and_auth_is_refused_in_one_line(argv: l
     assert not (tmp_path / "run").exists()  # refused before anything was made
 
 
+@pytest.mark.slow
 def test_the_actor_with_insecure_runs_and_warns(tmp_path: Path) -> None:
     """A peer's connect endpoint is retried in the background: the actor runs its steps and says it is exposed."""
     run = subprocess.run([*CLI, "actor", "--connect", f"tcp/{UNREACHABLE}:{free_port()}", "--insecure",
@@ -54,6 +56,7 @@ def test_the_actor_with_insecure_runs_and_warns(tmp_path: Path) -> None:
     assert len(warnings) >= 1 and f"connects to tcp/{UNREACHABLE}" in warnings[0], run.stderr[-2000:]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("argv", [["learner", "--listen", "tcp/0.0.0.0:{port}", "--insecure"],
                                   ["router", "--listen", "tcp/0.0.0.0:{port}", "--insecure"],
                                   ["teleop", "--device", "simulated", "--listen", "tcp/0.0.0.0:{port}",

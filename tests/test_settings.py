@@ -49,6 +49,7 @@ def _bench(path: Path, seeds: int, steps: int = 40) -> list[str]:
             "--trials", "1", "--eval-every", "0", "--batch-size", "16", "--json", str(path)]
 
 
+@pytest.mark.slow
 def test_learning_benchmark_writes_partial_results_and_resumes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "learning.json"
     assert bench_learning.cli(_bench(out, seeds=1)) == 0

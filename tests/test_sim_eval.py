@@ -24,6 +24,7 @@ def test_expert_succeeds_and_random_fails_on_follow() -> None:
     assert "sharp_turn" in format_table(random)
 
 
+@pytest.mark.slow
 def test_nav_scores_per_obstacle_and_expert_passes_all() -> None:
     expert = evaluate(EXPERT, "nav", trials=1, name="expert")
     assert expert["policy"] == "expert"
@@ -62,6 +63,7 @@ def test_eval_cli_loads_a_saved_sb3_model(tmp_path) -> None:
     assert row["trials"] == 1 and sum(row["reasons"].values()) == 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ["nav", "follow"])
 def test_sim_render_writes_a_png(tmp_path, task: str) -> None:
     out = tmp_path / f"{task}.png"
@@ -70,9 +72,15 @@ def test_sim_render_writes_a_png(tmp_path, task: str) -> None:
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
 
 
+@pytest.mark.slow
 def test_bench_sim_runs_and_writes_json(tmp_path) -> None:
     out = tmp_path / "bench.json"
-    assert bench.cli(["--frames", "10", "--steps", "20", "--json", str(out)]) == 0
+    # the takeover table on 20 steps and one seed (the default, 1000 x 3 per policy and task, is the bench's own)
+    assert bench.cli(["--frames", "10", "--steps", "20", "--takeover-steps", "20", "--takeover-seeds", "1",
+                      "--json", str(out)]) == 0
     data = json.loads(out.read_text())
     assert data["render"]["median_ms"] > 0 and data["env"]["nav"]["steps"] == 20
     assert data["env"]["follow"]["steps_per_s"] > 0
+    for task in ("nav", "follow"):
+        assert set(data["takeovers"][task]) == set(bench.REFERENCES)
+        assert all(0.0 <= row["takeover_rate"] <= 1.0 for row in data["takeovers"][task].values())

@@ -60,6 +60,7 @@ def test_walking_into_a_person_is_a_collision() -> None:
     assert math.hypot(sim.robot.x - 4.0, sim.robot.y - MID_Y) == pytest.approx(0.3 + person.radius, abs=0.03)
 
 
+@pytest.mark.slow
 def test_standing_still_or_spinning_is_stuck_after_the_window() -> None:
     for action in ([0.0, 0.0], [0.0, 1.0]):
         sim = make_sim("nav", seed=0, **QUIET)
@@ -68,6 +69,7 @@ def test_standing_still_or_spinning_is_stuck_after_the_window() -> None:
         assert (sim.outcome, sim.steps) == ("stuck", STUCK_WINDOW_STEPS)
 
 
+@pytest.mark.slow
 def test_slow_progress_is_not_stuck_and_reaching_the_end_is_success() -> None:
     sim = make_sim("nav", seed=0, **QUIET)
     sim.load_world(world())
@@ -98,11 +100,13 @@ def test_a_box_ahead_appears_in_the_middle_of_the_frame_and_nearer_than_the_wall
     assert near == pytest.approx(3.0 - 0.5 - sim.profile.nav_camera.forward_offset_m, abs=0.1)
 
 
+@pytest.mark.slow
 def test_random_looks_vary_lighting_and_colours_between_episodes() -> None:
     means = [make_sim("nav", seed=s, look="random").frame["rgb"].reshape(-1, 3).mean(axis=0) for s in range(4)]
     assert np.ptp(np.array(means), axis=0).max() > 15.0
 
 
+@pytest.mark.slow
 def test_estop_person_appears_in_front_and_leaves_after_two_seconds() -> None:
     sim = make_sim("nav", seed=0, scenario="estop")
     sim.reset(seed=3)
@@ -129,6 +133,7 @@ def test_estop_person_appears_in_front_and_leaves_after_two_seconds() -> None:
     assert min(robot_v_there) < 0.05 and sim.outcome == "success"  # the expert stopped, then went on
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["straight", "static", "dynamic", "estop"])
 def test_expert_passes_and_straight_policy_fails_obstacles(scenario: str) -> None:
     expert = make_sim("nav", seed=0, scenario=scenario)

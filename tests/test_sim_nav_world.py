@@ -57,6 +57,7 @@ def test_a_crossing_walker_walks_round_a_robot_in_its_way() -> None:
     assert person.y > 2.5  # reached the doorway across the corridor
 
 
+@pytest.mark.slow
 def test_the_expert_reads_motion_not_the_kind_of_a_person() -> None:
     actions = {}
     for kind in ("headon", "estop"):
@@ -91,6 +92,7 @@ HANDERS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["static", "dynamic", "estop"])
 def test_the_expert_drives_on_from_states_where_other_policies_left_the_robot(scenario: str) -> None:
     """Nose to a box, facing a wall, stopped before a person: every state the robot can still stop in is solvable."""
@@ -137,6 +139,7 @@ def test_the_robot_reports_what_a_watching_person_sees() -> None:
     assert turned.watch(np.array([0.0, 1.0])).ttc_s == NOT_SEEN  # turning on the spot touches nothing
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ["nav", "follow"])
 def test_doing_nothing_costs_the_person_many_takeovers_and_the_expert_none(task: str) -> None:
     rates = {}

@@ -8,6 +8,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from pvp4real.common import topics, transport
 from pvp4real.common.config import TeleopConfig
@@ -43,6 +44,7 @@ def test_an_engage_is_published_at_once_with_the_person_action(sessions, hub) ->
     assert stats.changes >= 3
 
 
+@pytest.mark.slow
 def test_the_state_is_resent_at_the_configured_rate_while_nothing_changes(sessions, hub) -> None:
     _, inbox, device, client = start(sessions, hub, rate_hz=40.0)
     device.push(engaged=True, action=(0.1, 0.0))
@@ -113,6 +115,7 @@ def test_a_dry_run_prints_instead_of_publishing() -> None:
     assert "re-sent" in text
 
 
+@pytest.mark.slow
 def test_the_teleop_never_imports_the_actor_or_the_learner() -> None:
     code = (
         "import sys\n"
@@ -128,6 +131,7 @@ def test_the_teleop_never_imports_the_actor_or_the_learner() -> None:
     assert out.stdout.strip() == "", out.stdout
 
 
+@pytest.mark.slow
 def test_the_teleop_benchmark_runs_and_writes_its_figures(tmp_path) -> None:
     import json
 
@@ -140,6 +144,7 @@ def test_the_teleop_benchmark_runs_and_writes_its_figures(tmp_path) -> None:
     assert 0 < row["p50_ms"] <= row["p99_ms"] <= row["max_ms"]
 
 
+@pytest.mark.slow
 def test_the_teleop_command_drives_over_the_network_and_releases_on_sigterm(sessions, hub, tmp_path) -> None:
     import os
     import signal
@@ -214,6 +219,7 @@ def test_status_reaches_the_display_and_the_record_holds_what_went_both_ways(ses
     assert decode(status.data, Status).weights_version == 7
 
 
+@pytest.mark.slow
 def test_a_device_that_cannot_start_leaves_no_token_and_the_command_says_why(sessions, hub, tmp_path) -> None:
     import pytest
 

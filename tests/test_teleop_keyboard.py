@@ -54,6 +54,7 @@ def test_a_key_press_takes_over_and_no_repeat_releases(keys) -> None:
     assert time.monotonic() - start >= FIRST_S * 0.9  # held through the terminal's repeat delay
 
 
+@pytest.mark.slow
 def test_key_repeats_keep_it_engaged_until_they_stop(keys) -> None:
     write, inbox = keys
     write("\x1b[D")  # left arrow: turn left

@@ -237,6 +237,7 @@ def test_without_pygame_the_gamepad_falls_back_to_the_linux_joystick(monkeypatch
     assert isinstance(make_device(cfg), gamepad.SdlGamepad)
 
 
+@pytest.mark.slow
 def test_the_linux_joystick_comes_back_when_the_pad_does(sessions, hub, tmp_path) -> None:
     pad = FifoPad(tmp_path, GamepadConfig())
     inbox = TakeoverInbox(sessions(listen=[hub]))
