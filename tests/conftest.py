@@ -93,9 +93,10 @@ def _private_state_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state-home"))
 
 
-@pytest.fixture(autouse=True)
+@pytest.fixture(autouse=True, scope="session")
 def _one_torch_thread() -> Iterator[None]:
-    """Small networks run faster on one thread, and far faster while other processes share the cores."""
+    """Small networks run faster on one thread, and far faster while other processes share the cores; for the
+    whole session, so that module- and session-scoped fixtures that train (`trained_run`) get it too."""
     import torch
 
     threads = torch.get_num_threads()
@@ -123,3 +124,12 @@ def sessions() -> Iterator[Callable[..., zenoh.Session]]:
     yield open_
     for session in reversed(opened):
         session.close()
+
+
+@pytest.fixture(scope="session")
+def trained_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run folder of PVP4Real trained briefly on the follow task (`policy_helpers`), trained once for every
+    test that only reads it (deploy and evaluation tests)."""
+    from tests.policy_helpers import train_follow_run
+
+    return train_follow_run(tmp_path_factory.mktemp("trained") / "run")

@@ -161,7 +161,7 @@ def test_learner_killed_ten_times_at_random_instants_every_step_once(hub: str, t
             wait_for(lambda: read_json(run_dir / "stats.json").get("transitions", 0) >= 10, 120, "a first run")
             for k in range(10):
                 wait_for(learner_up.alive, 60, "the learner serving again")
-                time.sleep(rng.uniform(0.0, 1.5))  # while it ingests, trains, checkpoints (every 5 transitions)
+                time.sleep(rng.uniform(0.0, 0.5))  # while it ingests, trains, checkpoints (every 5 transitions: 0.25 s)
                 kills.append(len(marks.seen))
                 kill(learner)
                 wait_for(lambda: not learner_up.alive(), 30, "the learner's token gone")
@@ -198,7 +198,7 @@ def test_actor_killed_and_restarted_its_spool_replayed_every_step_once(hub: str,
             wait_for(lambda: read_json(run_dir / "stats.json").get("transitions", 0) >= 10, 120, "a first run")
             for k in range(6):
                 wait_for(lambda k=k: has_steps(tmp_path / f"actor-{k}.mcap"), 90, "the actor driving")
-                time.sleep(rng.uniform(0.0, 2.0))
+                time.sleep(rng.uniform(0.0, 0.5))  # a random instant of its 20 Steps a second
                 kill(actor)
                 actor = start(actor_argv(hub, tmp_path, k + 1, spool), tmp_path / f"actor-{k + 1}.log")
             last_actor_delivering(session, tmp_path / "actor-6.mcap")
@@ -225,7 +225,7 @@ def test_learner_and_actor_killed_at_once_every_step_once(hub: str, tmp_path: Pa
             for k in range(5):
                 wait_for(lambda k=k: has_steps(tmp_path / f"actor-{k}.mcap") and learner_up.alive(), 90,
                          "both serving")
-                time.sleep(rng.uniform(0.0, 1.5))
+                time.sleep(rng.uniform(0.0, 0.5))
                 kill(actor)
                 kill(learner)
                 wait_for(lambda: not learner_up.alive(), 30, "the learner's token gone")
@@ -288,13 +288,15 @@ def test_the_robot_never_runs_far_ahead_of_ingestion_on_a_busy_machine(hub: str,
         lags: list[int] = []
         try:
             wait_for(lambda: marks.seen, 120, "a first watermark")
-            end = time.monotonic() + 15.0
-            seen = 0
-            while time.monotonic() < end:
-                time.sleep(0.1)
-                if len(status.history) > seen and marks.seen:
-                    seen = len(status.history)
+            seen = [0]
+
+            def sampled() -> bool:  # at each new Status (every 0.5 s): Steps made minus the newest watermark
+                if len(status.history) > seen[0]:
+                    seen[0] = len(status.history)
                     lags.append(status.latest.steps - marks.seen[-1])
+                return len(lags) >= 24  # 12 s of Status
+
+            wait_for(sampled, 120, "24 samples of the lag", poll=0.1)
             stats = settle(tmp_path, run_dir, actor, learner, teleop)
         finally:
             for proc in (actor, teleop, learner, *burners):

@@ -8,23 +8,17 @@ teleop is alive) and the Steps it drives wait in the spool for a later learner.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from pvp4real.common import topics, transport
 from pvp4real.common.protocol import Weights, decode, encode
-from tests.policy_helpers import VERSION, file_hash, train_follow_run
+from tests.policy_helpers import VERSION, file_hash
 from tests.system_helpers import StatusWatch, interrupt, read_json, simulated_teleop, start
 
 pytestmark = pytest.mark.slow
 WAIT_S = 120.0
-
-
-@pytest.fixture(scope="module")
-def trained_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    yield train_follow_run(tmp_path_factory.mktemp("trained") / "run")
 
 
 def _newer(run: Path) -> Weights:

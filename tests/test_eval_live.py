@@ -19,18 +19,13 @@ import pytest
 from pvp4real.common.config import ControlsConfig, JoystickConfig
 from pvp4real.common.recording import read_records
 from pvp4real.teleop.joystick import JS_EVENT_AXIS, JS_EVENT_BUTTON, js_event
-from tests.policy_helpers import file_hash, train_follow_run
+from tests.policy_helpers import file_hash
 from tests.system_helpers import CLI, interrupt, read_json, start, wait_for
 
 pytestmark = pytest.mark.slow
 WAIT_S = 120.0
 PRESS_EVERY_S = 1.0  # a press the session ignored (robot not held yet) is repeated this often
 JS, CONTROLS = JoystickConfig(), ControlsConfig()
-
-
-@pytest.fixture(scope="module")
-def trained_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    yield train_follow_run(tmp_path_factory.mktemp("trained") / "run")
 
 
 @pytest.fixture

@@ -55,13 +55,15 @@ def test_teleop_killed_while_engaged_stops_the_robot_within_the_deadline(hub: st
         teleop = start(teleop_argv(hub, "--epsilon", "1e9"), tmp_path / "teleop.log")
         try:
             status.wait(lambda s: s.mode == "human", 60, "the simulated human to take over")
-            time.sleep(0.5)
+            human = len(status.history)
+            status.wait(lambda s: len(status.history) > human and s.mode == "human", 10, "the takeover held")
             teleop.send_signal(signal.SIGKILL)
             killed_at = time.monotonic()
             teleop.wait(10)
             stopped = status.wait(lambda s: s.mode == "stopped", 10, "the robot to stop")
-            time.sleep(1.0)  # stays stopped: no fresh Takeover will come
-            assert status.latest.mode == "stopped"
+            since = len(status.history) - 1  # the Status that said stopped, or a later one
+            wait_for(lambda: len(status.history) >= since + 3, 10, "two more Status")  # 0.5 s apart
+            assert all(s.mode == "stopped" for _, s in status.history[since:])  # stays stopped: no fresh Takeover
         finally:
             assert interrupt(actor) == 0
             status.close()

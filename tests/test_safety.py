@@ -64,7 +64,7 @@ def test_second_teleop_is_ignored_and_killing_the_engaged_one_stops_the_robot(tm
         other.stdin.flush()
         wait_for(lambda: any(t > start for t, *_ in _rows(tmp_path / "other.log")), 30, "person-1 to send")
         contested = time.monotonic()
-        time.sleep(1.0)
+        _guard_past(rig, _nth_sent_after(tmp_path / "other.log", contested, 10))  # ten of person-1's Takeovers
         window = [c for c in rig.register.log(2000) if c[0] > contested]
         assert window and all(abs(lin - 0.6 * V_MAX) < 1e-6 for _, lin, _ in window)  # person-0 kept control
         seen = status.wait(lambda s: "person-1 ignored" in s.warning, 10, "Status to say person-1 is ignored")
@@ -74,17 +74,32 @@ def test_second_teleop_is_ignored_and_killing_the_engaged_one_stops_the_robot(tm
         rig.person.wait(10)
         zero = wait_for(lambda: rig._first_zero(killed - 0.05), 10, "zero velocity")
         assert zero - killed <= DEADLINE_S + MARGIN_S
-        time.sleep(1.0)  # stopped, and control does not jump to the ignored stick
-        assert all(lin == 0.0 and ang == 0.0 for t, lin, ang in rig.register.log(2000) if t >= zero)
-        for line in (b"release\n", b"engage -0.8 0.5\n"):  # person-1 engages anew: now it drives
-            other.stdin.write(line)
-            other.stdin.flush()
-            time.sleep(0.2)
+        _guard_past(rig, _nth_sent_after(tmp_path / "other.log", zero, 10))  # person-1 holds on, ten Takeovers
+        assert all(lin == 0.0 and ang == 0.0 for t, lin, ang in rig.register.log(2000) if t >= zero)  # stopped
+        released = time.monotonic()
+        other.stdin.write(b"release\n")  # person-1 engages anew: now it drives
+        other.stdin.flush()
+        wait_for(lambda: any(r[0] > released and r[2] == 0 for r in _rows(tmp_path / "other.log")), 30,
+                 "person-1's release to go out")
+        other.stdin.write(b"engage -0.8 0.5\n")
+        other.stdin.flush()
         wait_for(lambda: rig.moving_as(-0.8 * 0.5, zero), 30, "person-1 to take over")  # coco reverses at 0.5
     finally:
         status.close()
         stats = rig.close()
     assert stats["exit_code"] == 0 and stats["takeovers"].get("ignored", 0) > 0
+
+
+def _nth_sent_after(log: Path, since: float, n: int) -> float:
+    """When a person's `n`th Takeover after `since` went out (waits for it)."""
+    return wait_for(lambda: (sent := [r[0] for r in _rows(log) if r[0] > since])[n - 1:] and sent[n - 1], 30,
+                    f"{n} Takeovers from {log.stem}")
+
+
+def _guard_past(rig: Rig, t: float, margin: float = 0.1) -> None:
+    """Waits until the guard has written the register `margin` s after `t` (what was sent by `t` has been acted on,
+    or refused)."""
+    wait_for(lambda: rig.register.read()[0] > t + margin, 30, "the guard's commands after it")
 
 
 def _rows(path: Path) -> list[tuple[float, ...]]:
@@ -107,8 +122,9 @@ def test_a_takeover_composed_before_a_freeze_is_not_applied_after_it(tmp_path: P
         time.sleep(max(0.0, frozen + 0.5 - time.monotonic()))
         resumed = time.monotonic()  # before SIGCONT: the person may send before this process runs again
         os.kill(rig.person.pid, signal.SIGCONT)
-        wait_for(lambda: any(t > resumed for t, *_ in rig.sent()), 10, "the frozen message to go out")
-        time.sleep(1.0)
+        out = wait_for(lambda: max((t for t, _, engaged, composed in rig.sent() if t > resumed and engaged
+                                    and t - composed >= 0.5), default=None), 10, "the frozen message to go out")
+        _guard_past(rig, out, margin=0.3)  # the frozen message has reached the guard, and was not applied
         after = [c for c in rig.register.log(3000) if c[0] > resumed]
         assert after and not any(abs(lin - V_MAX) < 1e-6 and abs(ang + W_MAX) < 1e-6 for _, lin, ang in after)
         sent = [row for row in rig.sent() if row[0] > resumed]

@@ -60,18 +60,18 @@ def test_walking_into_a_person_is_a_collision() -> None:
     assert math.hypot(sim.robot.x - 4.0, sim.robot.y - MID_Y) == pytest.approx(0.3 + person.radius, abs=0.03)
 
 
-@pytest.mark.slow
 def test_standing_still_or_spinning_is_stuck_after_the_window() -> None:
     for action in ([0.0, 0.0], [0.0, 1.0]):
         sim = make_sim("nav", seed=0, **QUIET)
+        sim.camera = False  # no frames needed (test_sim_nav_world: the same episode without them)
         sim.load_world(world())
         run(sim, action)
         assert (sim.outcome, sim.steps) == ("stuck", STUCK_WINDOW_STEPS)
 
 
-@pytest.mark.slow
 def test_slow_progress_is_not_stuck_and_reaching_the_end_is_success() -> None:
     sim = make_sim("nav", seed=0, **QUIET)
+    sim.camera = False
     sim.load_world(world())
     run(sim, [0.6, 0.0])
     assert sim.outcome == "success" and sim.score == 1.0
@@ -133,16 +133,17 @@ def test_estop_person_appears_in_front_and_leaves_after_two_seconds() -> None:
     assert min(robot_v_there) < 0.05 and sim.outcome == "success"  # the expert stopped, then went on
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["straight", "static", "dynamic", "estop"])
 def test_expert_passes_and_straight_policy_fails_obstacles(scenario: str) -> None:
     expert = make_sim("nav", seed=0, scenario=scenario)
+    expert.camera = False
     expert.reset(seed=100)
     while not expert.done:
         expert.step(expert.expert_action())
     assert expert.outcome == "success" and expert.score == 1.0
     if scenario != "straight":
         blind = make_sim("nav", seed=0, scenario=scenario)
+        blind.camera = False
         blind.reset(seed=100)
         run(blind, [0.6, 0.0])
         assert blind.outcome == "collision" and blind.score < 1.0

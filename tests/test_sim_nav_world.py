@@ -57,12 +57,12 @@ def test_a_crossing_walker_walks_round_a_robot_in_its_way() -> None:
     assert person.y > 2.5  # reached the doorway across the corridor
 
 
-@pytest.mark.slow
 def test_the_expert_reads_motion_not_the_kind_of_a_person() -> None:
     actions = {}
     for kind in ("headon", "estop"):
         person = Walker(kind, 9.0, MID_Y - 0.3, [Waypoint(3.0, MID_Y - 0.3, 0.8)], trigger_x=2.0)
         sim = make_sim("nav", **QUIET)
+        sim.camera = False
         sim.load_world(world(walkers=[person], start=(1.0, MID_Y, 0.0)))
         actions[kind] = []
         while not sim.done:
@@ -74,6 +74,7 @@ def test_the_expert_reads_motion_not_the_kind_of_a_person() -> None:
 
 def _handed(scenario: str, seed: int, policy, steps: int):
     sim = make_sim("nav", scenario=scenario)
+    sim.camera = False  # nobody here reads the frames (test_no_camera_moves_nothing_differently)
     sim.reset(seed=seed)
     rng = np.random.default_rng(seed)
     for _ in range(steps):
@@ -90,6 +91,25 @@ HANDERS = {
     "straight": lambda sim, rng: np.array([0.6, 0.0]),
     "creep": lambda sim, rng: np.array([0.15, 0.0]),
 }
+
+
+def test_no_camera_moves_nothing_differently() -> None:
+    """A sim without its camera (no frames rendered) drives the same episode as one with it."""
+    runs = []
+    for camera in (True, False):
+        sim = make_sim("nav", scenario="dynamic")
+        sim.camera = camera
+        sim.reset(seed=101)
+        rng = np.random.default_rng(0)
+        poses = []
+        for step in range(60):
+            if sim.done:
+                break
+            sim.step(sim.expert_action() if step % 3 else rng.uniform(-1.0, 1.0, 2))
+            poses.append((*sim.robot.pose(), *(w.x for w in sim.world.walkers), sim.outcome))
+        runs.append(poses)
+        assert (sim.frame != {}) == camera
+    assert runs[0] == runs[1] and len(runs[0]) > 20
 
 
 @pytest.mark.slow

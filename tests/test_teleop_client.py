@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -13,6 +12,7 @@ import pytest
 from pvp4real.common import topics, transport
 from pvp4real.common.config import TeleopConfig
 from pvp4real.teleop.client import PrintSink
+from tests.system_helpers import wait_for
 from tests.teleop_helpers import WAIT_S, ClientThread, ScriptedDevice, TakeoverInbox
 
 
@@ -92,14 +92,11 @@ def test_stopping_sends_released_and_withdraws_the_liveliness_token(sessions, hu
     assert watch.wait(lambda alive: key in alive, WAIT_S)
     device.push(engaged=True, action=(0.2, 0.0))
     assert inbox.wait_for(lambda m: m.engaged).teleop == "pad-1"  # every Takeover names its teleop
-    client.stop()
+    stats = client.stop()
     assert device.closed.is_set()
     assert watch.wait(lambda alive: key not in alive, WAIT_S)
-    time.sleep(0.1)  # whatever is still in flight has arrived: the last word is "released"
-    last = None
-    while not inbox.messages.empty():
-        last = inbox.messages.get()[1]
-    assert last is not None and not last.engaged
+    last = inbox.wait_for(lambda m: m.seq == stats.last.seq)  # the last Takeover the client sent has arrived ...
+    assert not last.engaged and inbox.messages.empty()  # ... its last word is "released", and nothing after it
     watch.close()
 
 
@@ -108,7 +105,7 @@ def test_a_dry_run_prints_instead_of_publishing() -> None:
     device = ScriptedDevice()
     client = ClientThread(teleop_cfg(dry_run=True), None, device, sink=PrintSink(out, repeat_s=0.05))
     device.push(engaged=True, action=(0.5, 0.0))
-    time.sleep(0.3)
+    wait_for(lambda: "engaged=True" in out.getvalue() and "re-sent" in out.getvalue(), WAIT_S, "a re-sent engage")
     client.stop()
     text = out.getvalue()
     assert "engaged=True" in text and "a_h=(+0.500, +0.000)" in text and "(change)" in text
@@ -172,11 +169,14 @@ def test_the_teleop_command_drives_over_the_network_and_releases_on_sigterm(sess
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(30) == 0
         assert watch.wait(lambda alive: not alive, WAIT_S)
-        time.sleep(0.1)
-        last = None
-        while not inbox.messages.empty():
-            last = inbox.messages.get()[1]
-        assert last is not None and not last.engaged
+        newest: list = []  # the last word that arrives is "released"
+
+        def released() -> bool:
+            while not inbox.messages.empty():
+                newest[:] = [inbox.messages.get()[1]]
+            return bool(newest) and not newest[0].engaged
+
+        wait_for(released, WAIT_S, "the teleop's last Takeover, released")
     finally:
         proc.kill()
         out = proc.communicate()[0]
@@ -206,13 +206,11 @@ def test_status_reaches_the_display_and_the_record_holds_what_went_both_ways(ses
     inbox.wait_for(lambda m: not m.engaged)
     status_pub = transport.declare_publisher(listener, topics.status("r0"), transport.STATUS)
     assert transport.wait_matching(status_pub, WAIT_S)
-    deadline = time.monotonic() + WAIT_S
-    while not any(s is not None and s.weights_version == 7 for s in seen) and time.monotonic() < deadline:
-        status_pub.put(encode(Status(robot="r0", mode="agent", weights_version=7, steps=3)))
-        time.sleep(0.05)
+    status = encode(Status(robot="r0", mode="agent", weights_version=7, steps=3))
+    wait_for(lambda: status_pub.put(status) or any(s is not None and s.weights_version == 7 for s in seen), WAIT_S,
+             "the Status on the display")  # put again each poll until the display shows it
     client.stop()
     status_pub.undeclare()
-    assert any(s is not None and s.weights_version == 7 for s in seen)
     records = list(read_records([record]))
     assert {r.schema for r in records} == {"Takeover", "Status"}
     status = next(r for r in records if r.key == topics.status("r0"))
@@ -233,10 +231,14 @@ def test_a_device_that_cannot_start_leaves_no_token_and_the_command_says_why(ses
     watch = transport.LivelinessWatch(listener, topics.teleop_alive("r0", "*"))
     import threading
 
+    client_session = sessions(connect=[hub])
     with pytest.raises(DeviceUnavailableError, match="no-such-js"):
-        run_client(cfg, sessions(connect=[hub]), LinuxJoystick(cfg), threading.Event())
-    time.sleep(0.2)
-    assert not watch.alive()
+        run_client(cfg, client_session, LinuxJoystick(cfg), threading.Event())
+    # a token declared after it on the same session arrives after any the client declared: then only it is alive
+    probe = transport.declare_token(client_session, topics.teleop_alive("r0", "probe"))
+    assert watch.wait(lambda alive: topics.teleop_alive("r0", "probe") in alive, WAIT_S)
+    assert watch.alive() == {topics.teleop_alive("r0", "probe")}
+    probe.undeclare()
     watch.close()
     out = subprocess.run([sys.executable, "-m", "pvp4real.common.cli", "teleop", "--device", "joystick",
                           "--joystick.path", cfg.joystick.path, "--dry-run"], capture_output=True, text=True,

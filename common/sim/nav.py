@@ -31,6 +31,7 @@ class NavSim(BaseSim):
 
     task = "nav"
     max_steps = 300
+    camera = True  # False: no frames rendered (the dynamics and the expert, which reads privileged state, only)
 
     def __init__(self, embodiment="coco", seed: int = 0, scenario: str = "train", look: str = "building",
                  **overrides: float) -> None:
@@ -144,6 +145,8 @@ class NavSim(BaseSim):
 
     # ------------------------------------------------------------------ sensing
     def _observe(self) -> dict[str, np.ndarray]:
+        if not self.camera:  # frames draw only on sensor_rng: the world and the robot move the same without them
+            return {}
         rgb, depth = self.renderer.render(self.robot.pose(), self.world.scene(), self.world.look, self.sensor_rng)
         return {"rgb": rgb, "depth": depth}
 
