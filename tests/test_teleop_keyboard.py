@@ -49,9 +49,9 @@ def test_a_key_press_takes_over_and_no_repeat_releases(keys) -> None:
     write("w")
     msg = inbox.wait_for(lambda m: m.engaged)
     np.testing.assert_allclose(msg.a_h, [0.5, 0.0])
-    start = time.monotonic()
-    inbox.wait_for(lambda m: not m.engaged)
-    assert time.monotonic() - start >= FIRST_S * 0.9  # held through the terminal's repeat delay
+    released = inbox.wait_for(lambda m: not m.engaged)
+    # held through the terminal's repeat delay, by the client's reading times (not when this test got to read)
+    assert released.t - msg.t >= FIRST_S * 0.9
 
 
 @pytest.mark.slow
@@ -74,9 +74,9 @@ def test_space_latches_the_estop_and_c_clears_it(keys) -> None:
     write("w ")
     msg = inbox.wait_for(lambda m: m.estop)
     assert not msg.engaged
+    written = time.monotonic()
     write("w")
-    time.sleep(0.1)
-    assert inbox.next().estop
+    assert inbox.wait_for(lambda m: m.t > written).estop  # a reading after the key: still latched
     write("c")
     inbox.wait_for(lambda m: not m.estop)
 
@@ -93,8 +93,9 @@ def test_closed_input_counts_as_a_device_gone(keys) -> None:
 
 def test_an_arrow_split_across_two_reads_still_drives(keys) -> None:
     write, inbox = keys
+    written = time.monotonic()
     write("\x1b[")
-    time.sleep(0.1)  # read on its own
+    inbox.wait_for(lambda m: m.t > written)  # a reading after it: read on its own
     write("C")  # right arrow: turn clockwise
     msg = inbox.wait_for(lambda m: m.engaged)
     np.testing.assert_allclose(msg.a_h, [0.0, -0.4])

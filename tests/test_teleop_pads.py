@@ -16,6 +16,7 @@ import pytest
 
 from pvp4real.common.config import GamepadConfig, JoystickConfig, TeleopConfig
 from pvp4real.teleop.joystick import JS_EVENT_AXIS, JS_EVENT_BUTTON, LinuxJoystick, js_event
+from tests.system_helpers import wait_for
 from tests.teleop_helpers import ClientThread, TakeoverInbox
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -72,9 +73,8 @@ class SdlPad:
         # and release set back to back would never be seen (a USB pad queues its events): wait
         # until the device has taken this one
         name = {"deadman": "rightshoulder", "estop": "b", "clear": "start"}[role]
-        deadline = time.monotonic() + 10
-        while self.device.mapper.buttons.get(name, False) != pressed and time.monotonic() < deadline:
-            time.sleep(0.005)
+        wait_for(lambda: self.device.mapper.buttons.get(name, False) == pressed, 10, f"the pad to read {role}",
+                 poll=0.005)
 
     def axis(self, role: str, value: float) -> None:
         self.virtual.axis(self.numbers[role], value)
@@ -84,6 +84,13 @@ class SdlPad:
 
 
 PADS = {"joystick": FifoPad, "gamepad": SdlPad}
+
+
+def read_sticks(pad: FifoPad | SdlPad, linear: float, angular: float) -> None:
+    """Waits until the device holds both stick values (the events have been read)."""
+    axes = pad.device.mapper.axes
+    wait_for(lambda: all(any(abs(v - want) < 1e-3 for v in list(axes.values())) for want in (linear, angular)), 10,
+             "the device to read the sticks", poll=0.005)
 
 
 @pytest.fixture(params=sorted(PADS))
@@ -120,7 +127,7 @@ def test_the_sticks_move_nothing_without_the_deadman(rig) -> None:
     pad, inbox = rig()
     pad.axis("linear", -1.0)
     pad.axis("angular", 1.0)
-    time.sleep(0.15)
+    read_sticks(pad, -1.0, 1.0)
     assert not inbox.next().engaged and not inbox.next().engaged
     pad.button("deadman", True)
     msg = inbox.wait_for(lambda m: m.engaged)
@@ -132,7 +139,7 @@ def test_inside_the_deadzone_the_action_is_zero(rig) -> None:
     pad.button("deadman", True)
     pad.axis("linear", -0.08)
     pad.axis("angular", 0.09)
-    time.sleep(0.15)  # the stick events have been read: drop what was sent before them
+    read_sticks(pad, -0.08, 0.09)  # the stick events have been read: drop what was sent before them
     while not inbox.messages.empty():
         inbox.messages.get()
     msg = inbox.wait_for(lambda m: m.engaged)
@@ -188,7 +195,7 @@ def test_a_latched_estop_survives_unplugging(rig) -> None:
     pad.button("estop", True)
     inbox.wait_for(lambda m: m.estop)
     pad.unplug()
-    time.sleep(0.1)
+    wait_for(lambda: not pad.device.mapper.connected, 10, "the device to see the pad gone")
     for _ in range(3):
         msg = inbox.next()
         assert msg.estop and not msg.engaged
