@@ -168,7 +168,10 @@ def test_box_step_fuzz() -> None:
     run()
 
 
-@pytest.mark.parametrize("name", sorted(hostile.payloads()))
+HOSTILE = hostile.payloads()  # built once (a few seconds: the inflate bomb), at import
+
+
+@pytest.mark.parametrize("name", sorted(HOSTILE))
 def test_hostile_payloads_at_each_keys_limit_are_refused_without_building_them(name: str) -> None:
     cls, data = HOSTILE[name]
     assert len(data) <= cls.MAX_BYTES
@@ -182,6 +185,3 @@ def test_hostile_payloads_at_each_keys_limit_are_refused_without_building_them(n
     # proportional to what arrived, and never 4 MB: the 33 MB Weights bombs are not even copied whole
     # (an unbounded unpack of them built tens of millions of objects: gigabytes, seconds)
     assert peak <= min(4 * len(data) + 200_000, 4 << 20), (name, peak, len(data))
-
-
-HOSTILE = hostile.payloads()
