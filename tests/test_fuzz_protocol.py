@@ -142,6 +142,7 @@ TYPES = {"Step": p.Step, "StepBox": p.Step, "Takeover": p.Takeover, "Weights": p
          "Status": p.Status, "SimState": p.SimState}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["Step", "Takeover", "Weights", "Status", "SimState"])
 def test_decoder_raises_only_decode_error(name: str) -> None:
     cls = TYPES[name]
@@ -157,6 +158,7 @@ def test_decoder_raises_only_decode_error(name: str) -> None:
     assert len(runs) >= EXAMPLES_PER_TYPE, f"only {len(runs)} examples ran"
 
 
+@pytest.mark.slow
 def test_box_step_fuzz() -> None:
     @settings(max_examples=500, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
     @given(payloads("StepBox"))
@@ -166,7 +168,10 @@ def test_box_step_fuzz() -> None:
     run()
 
 
-@pytest.mark.parametrize("name", sorted(hostile.payloads()))
+HOSTILE = hostile.payloads()  # built once (a few seconds: the inflate bomb), at import
+
+
+@pytest.mark.parametrize("name", sorted(HOSTILE))
 def test_hostile_payloads_at_each_keys_limit_are_refused_without_building_them(name: str) -> None:
     cls, data = HOSTILE[name]
     assert len(data) <= cls.MAX_BYTES
@@ -180,6 +185,3 @@ def test_hostile_payloads_at_each_keys_limit_are_refused_without_building_them(n
     # proportional to what arrived, and never 4 MB: the 33 MB Weights bombs are not even copied whole
     # (an unbounded unpack of them built tens of millions of objects: gigabytes, seconds)
     assert peak <= min(4 * len(data) + 200_000, 4 << 20), (name, peak, len(data))
-
-
-HOSTILE = hostile.payloads()

@@ -79,6 +79,7 @@ def learner(hub: str, sessions: Any, tmp_path: Path) -> Any:
     service.close()
 
 
+@pytest.mark.slow
 def test_every_channel_carries_what_the_robots_sent(learner: Any, hub: str, sessions: Any) -> None:
     """The learner's view, a Foxglove protocol client subscribed to every channel, two robots (the box robot's
     Steps are the wrong task for this learner, which drops them; the view shows what every robot sends)."""
@@ -146,6 +147,7 @@ def check_follow(client: FoxgloveClient) -> None:
     assert outline["type"] == 2  # LINE_LOOP
 
 
+@pytest.mark.slow
 def test_the_picture_is_written_at_close(hub: str, sessions: Any, tmp_path: Path) -> None:
     cfg = LearnerConfig(view=True, view_port=0, listen=[hub])
     live = LiveView(sessions(listen=[hub]), cfg, run_dir=tmp_path)
@@ -180,15 +182,17 @@ def test_a_non_loopback_view_needs_insecure() -> None:
     check_host(LearnerConfig(view_host="::1"))
 
 
-def test_a_stalled_viewer_does_not_slow_or_lose_ingestion(capsys: Any) -> None:
+@pytest.mark.slow
+def test_a_stalled_viewer_does_not_slow_or_lose_ingestion(capsys: pytest.CaptureFixture[str]) -> None:
     """Ingest rate with the view off, on, and on with a client that never reads (one run); no Step lost."""
     from pvp4real.bench.view import print_report, run
 
     rows = run("follow", 200, 32, rounds=1, progress=lambda line: None)
-    with capsys.disabled():
-        print()
-        print_report(rows)
     assert [r["case"] for r in rows] == ["off", "on", "stalled"]
+    capsys.readouterr()
+    print_report(rows)
+    table = [line.split()[:2] for line in capsys.readouterr().out.splitlines()]  # the bench's report, not shown
+    assert all(["median", row["case"]] in table for row in rows), table
     for row in rows:
         assert (row["steps_ingested"], row["gaps"], row["missing_steps"], row["bad"]) == (200, 0, 0, 0), row
     for row in rows[1:]:  # the view kept showing while its one client was stalled

@@ -63,6 +63,7 @@ def test_walking_into_a_person_is_a_collision() -> None:
 def test_standing_still_or_spinning_is_stuck_after_the_window() -> None:
     for action in ([0.0, 0.0], [0.0, 1.0]):
         sim = make_sim("nav", seed=0, **QUIET)
+        sim.camera = False  # no frames needed (test_sim_nav_world: the same episode without them)
         sim.load_world(world())
         run(sim, action)
         assert (sim.outcome, sim.steps) == ("stuck", STUCK_WINDOW_STEPS)
@@ -70,6 +71,7 @@ def test_standing_still_or_spinning_is_stuck_after_the_window() -> None:
 
 def test_slow_progress_is_not_stuck_and_reaching_the_end_is_success() -> None:
     sim = make_sim("nav", seed=0, **QUIET)
+    sim.camera = False
     sim.load_world(world())
     run(sim, [0.6, 0.0])
     assert sim.outcome == "success" and sim.score == 1.0
@@ -98,11 +100,13 @@ def test_a_box_ahead_appears_in_the_middle_of_the_frame_and_nearer_than_the_wall
     assert near == pytest.approx(3.0 - 0.5 - sim.profile.nav_camera.forward_offset_m, abs=0.1)
 
 
+@pytest.mark.slow
 def test_random_looks_vary_lighting_and_colours_between_episodes() -> None:
     means = [make_sim("nav", seed=s, look="random").frame["rgb"].reshape(-1, 3).mean(axis=0) for s in range(4)]
     assert np.ptp(np.array(means), axis=0).max() > 15.0
 
 
+@pytest.mark.slow
 def test_estop_person_appears_in_front_and_leaves_after_two_seconds() -> None:
     sim = make_sim("nav", seed=0, scenario="estop")
     sim.reset(seed=3)
@@ -132,12 +136,14 @@ def test_estop_person_appears_in_front_and_leaves_after_two_seconds() -> None:
 @pytest.mark.parametrize("scenario", ["straight", "static", "dynamic", "estop"])
 def test_expert_passes_and_straight_policy_fails_obstacles(scenario: str) -> None:
     expert = make_sim("nav", seed=0, scenario=scenario)
+    expert.camera = False
     expert.reset(seed=100)
     while not expert.done:
         expert.step(expert.expert_action())
     assert expert.outcome == "success" and expert.score == 1.0
     if scenario != "straight":
         blind = make_sim("nav", seed=0, scenario=scenario)
+        blind.camera = False
         blind.reset(seed=100)
         run(blind, [0.6, 0.0])
         assert blind.outcome == "collision" and blind.score < 1.0

@@ -62,6 +62,7 @@ def test_the_expert_reads_motion_not_the_kind_of_a_person() -> None:
     for kind in ("headon", "estop"):
         person = Walker(kind, 9.0, MID_Y - 0.3, [Waypoint(3.0, MID_Y - 0.3, 0.8)], trigger_x=2.0)
         sim = make_sim("nav", **QUIET)
+        sim.camera = False
         sim.load_world(world(walkers=[person], start=(1.0, MID_Y, 0.0)))
         actions[kind] = []
         while not sim.done:
@@ -73,6 +74,7 @@ def test_the_expert_reads_motion_not_the_kind_of_a_person() -> None:
 
 def _handed(scenario: str, seed: int, policy, steps: int):
     sim = make_sim("nav", scenario=scenario)
+    sim.camera = False  # nobody here reads the frames (test_no_camera_moves_nothing_differently)
     sim.reset(seed=seed)
     rng = np.random.default_rng(seed)
     for _ in range(steps):
@@ -91,6 +93,26 @@ HANDERS = {
 }
 
 
+def test_no_camera_moves_nothing_differently() -> None:
+    """A sim without its camera (no frames rendered) drives the same episode as one with it."""
+    runs = []
+    for camera in (True, False):
+        sim = make_sim("nav", scenario="dynamic")
+        sim.camera = camera
+        sim.reset(seed=101)
+        rng = np.random.default_rng(0)
+        poses = []
+        for step in range(60):
+            if sim.done:
+                break
+            sim.step(sim.expert_action() if step % 3 else rng.uniform(-1.0, 1.0, 2))
+            poses.append((*sim.robot.pose(), *(w.x for w in sim.world.walkers), sim.outcome))
+        runs.append(poses)
+        assert (sim.frame != {}) == camera
+    assert runs[0] == runs[1] and len(runs[0]) > 20
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["static", "dynamic", "estop"])
 def test_the_expert_drives_on_from_states_where_other_policies_left_the_robot(scenario: str) -> None:
     """Nose to a box, facing a wall, stopped before a person: every state the robot can still stop in is solvable."""
@@ -137,6 +159,7 @@ def test_the_robot_reports_what_a_watching_person_sees() -> None:
     assert turned.watch(np.array([0.0, 1.0])).ttc_s == NOT_SEEN  # turning on the spot touches nothing
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ["nav", "follow"])
 def test_doing_nothing_costs_the_person_many_takeovers_and_the_expert_none(task: str) -> None:
     rates = {}
