@@ -284,7 +284,7 @@ def _sim_takeover(clock: Clock, seq: int, sim_seq: int, teleop: str = "sim-a", e
 
 
 def test_the_guard_hears_the_simulated_humans_answers_only_from_a_live_teleop_and_once_decided() -> None:
-    """A paced robot waits for `heard_sim_seq` (issue 13): the highest Takeover.sim_seq of a live teleop, taken
+    """A paced robot waits for `heard_sim_seq`: the highest Takeover.sim_seq of a live teleop, taken
     into account by a decision (update), so the command the world steps with reflects that answer."""
     arbiter, _, clock, _ = make()
     arbiter.propose((0.2, 0.0))

@@ -1,4 +1,4 @@
-"""Issue 15 point 1: every failure a user can cause is one line naming the thing and the fix, exit code 2.
+"""Every failure a user can cause is one line naming the thing and the fix, exit code 2.
 
 Each case runs the real `pvp4real` subcommand as a subprocess; a traceback, a second line or another exit
 code fails it. The network cases use real sockets and a real Zenoh peer on 127.0.0.1.

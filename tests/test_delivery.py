@@ -1,4 +1,4 @@
-"""Every Step reaches the buffers exactly once across any crash (issue 11), with real processes, real Zenoh
+"""Every Step reaches the buffers exactly once across any crash, with real processes, real Zenoh
 and real MCAP: the learner, the actor, or both killed with SIGKILL at random instants and restarted.
 
 Ground truth is the actor's own record (`--record`, written once a Step is in the spool): the learner's

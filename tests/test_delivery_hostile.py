@@ -1,4 +1,4 @@
-"""Sanity bounds of ingest with a real learner process, real Zenoh and real MCAP (issue 11 point 5): a forged
+"""Sanity bounds of ingest with a real learner process, real Zenoh and real MCAP: a forged
 huge index, a flood of re-sent big Steps, and one robot opening 1,024 episodes beside another's."""
 
 from __future__ import annotations

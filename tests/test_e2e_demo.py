@@ -26,7 +26,7 @@ def test_short_demo_writes_a_complete_run_folder(tmp_path: Path) -> None:
         capture_output=True, text=True, timeout=280)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "sub-task" in proc.stdout and "robot:" in proc.stdout  # the table, and progress while it ran
-    assert "live view: ws://127.0.0.1:" in proc.stdout  # the demo serves the Foxglove view (issue 16)
+    assert "live view: ws://127.0.0.1:" in proc.stdout  # the demo serves the Foxglove view
     results = json.loads((run_dir / "results.json").read_text())
     assert results["paced"] is False and "free clock:" in proc.stdout  # --realtime: today's free-running robot
     assert "--paced" not in json.loads((run_dir / "commands.json").read_text())["actor"]

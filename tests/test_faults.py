@@ -1,5 +1,5 @@
-"""Fault injection with real processes (design §7): teleop killed while engaged, learner killed and
-restarted, garbage on every key."""
+"""Fault injection with real processes: teleop killed while engaged, learner killed and restarted, garbage on
+every key (docs/how-it-works.md, "When something fails")."""
 
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ from tests.system_helpers import (
 )
 
 TASK = "follow"
+TELEOP_STOPS = ("takeover stale", "no fresh Takeover")  # the arbiter's reasons for a stale teleop
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
 
@@ -92,7 +93,9 @@ def test_learner_killed_and_restarted_actor_drives_on_spool_drains_exactly_once(
             during = status.wait(lambda s: s.spooled >= 10 and time.monotonic() > killed_at + 2.0, 60,
                                  "Steps to be spooled while no learner listens")
             outage = [s for t, s in status.history if t > killed_at + 0.5]
-            assert during.steps > before.steps and all(s.mode != "stopped" for s in outage)
+            # the robot drives on: no stop but a teleop's (a starved simulated human's Takeover can go stale)
+            assert during.steps > before.steps, (before, during)
+            assert all(s.mode != "stopped" or s.reason.startswith(TELEOP_STOPS) for s in outage), outage
             assert len({s.weights_version for s in outage}) == 1  # driving on with the last weights received
             assert outage[0].weights_version >= before.weights_version
             learner = start(learner_argv(hub, run_dir, "--resume"), tmp_path / "learner-2.log")

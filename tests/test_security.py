@@ -1,4 +1,4 @@
-"""Secure by default (issue 12, point 1): every process listens and connects on loopback unless told
+"""Secure by default: every process listens and connects on loopback unless told
 otherwise, and an endpoint beyond loopback without TLS + mTLS + user/password is refused at start
 (one line, exit 2) unless `--insecure`, which then warns at start and every minute."""
 

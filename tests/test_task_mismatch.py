@@ -1,4 +1,4 @@
-"""Issue 15 point 3: a learner and an actor of different tasks (or architectures) say so in those words, on
+"""A learner and an actor of different tasks (or architectures) say so in those words, on
 both sides. The message builders, the actor's holder (counted, logged once per learner start, held in the
 warning), and a real `pvp4real learner --task nav` with a real `pvp4real actor --task follow`."""
 
