@@ -37,7 +37,7 @@ class PVP4Real(TD3):
 
     Paper defaults: N = 1024, lr 1e-4, B = `proxy_value` = 1, λ_BC = `bc_weight` = 2 (see below), γ = 0.99,
     τ = 0.05, no exploration noise (the human is the exploration), training from the first step.
-    λ_BC weighs the BC error averaged over action dimensions, as the reference code does (so it no longer grows
+    λ_BC weighs the BC error averaged over action dimensions, as the reference code does (so it does not grow
     with the action size); its default 2 equals the paper's λ_BC = 1 on the sum over 2-D actions, the setting
     every follow result here was measured with: at 1 the mean form learned measurably worse (10 seeds of the
     CI learning run, takeover over the last 200 steps 0.104 ± 0.071 against 0.061 ± 0.046; docs/benchmarks.md).

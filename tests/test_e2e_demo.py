@@ -101,7 +101,7 @@ def test_a_fleet_shares_the_steps_each_robot_with_its_own_world_and_simulated_hu
     assert actor[actor.index("--seed") + 1] == "9" and actor[actor.index("--spool-dir") + 1].endswith("spool-r2")
     teleop = argv["teleop-r2"]
     assert teleop[teleop.index("--robot") + 1] == "r2" and teleop[teleop.index("--device") + 1] == "simulated"
-    assert [r.id for r in fleet(DemoConfig(steps=100))] == ["robot0"]  # one robot: named as before
+    assert [r.id for r in fleet(DemoConfig(steps=100))] == ["robot0"]  # one robot: named robot0, as a single actor is
     for bad, said in ((DemoConfig(robots=0), "robots: must be in"), (DemoConfig(robots=17), "robots: must be in"),
                       (DemoConfig(robots=4, steps=30), "steps: at least 10 per robot")):
         with pytest.raises(ConfigError, match=said):
