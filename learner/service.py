@@ -48,19 +48,8 @@ from pvp4real.learner.delivery import RobotInbox, Watermarks
 from pvp4real.learner.ingest import Ingest
 from pvp4real.learner.intake import IntakeCounts, IntakeParts, StepIntake
 from pvp4real.learner.labels import TakeoverLedger
-from pvp4real.learner.publication import (
-    COUNTER_BITS,
-    QueryDesk,
-    WeightsPublisher,
-    WeightsVersions,
-    weights_epoch,
-    weights_version,
-)
-from pvp4real.learner.training import Training, make_model, schedule_for, training_settings
-
-# what callers import from here: the entry point's names and the parts' most used ones
-__all__ = ["COUNTER_BITS", "LearnerService", "cli", "default_run_dir", "main", "make_model", "record_files",
-           "training_settings", "unwritable", "weights_epoch", "weights_version"]
+from pvp4real.learner.publication import QueryDesk, WeightsPublisher, WeightsVersions, weights_version
+from pvp4real.learner.training import Training, schedule_for, training_settings
 
 log = logging.getLogger("pvp4real.learner")
 STATS = "stats.json"

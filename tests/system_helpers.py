@@ -57,7 +57,7 @@ def read_json(path: Path) -> dict[str, Any]:
 
 
 def recorded_steps(run_dir: Path) -> list[Step]:
-    from pvp4real.learner.service import record_files
+    from pvp4real.common.recording import record_files
 
     return [decode(r.data, Step) for r in read_records(record_files(run_dir), schema="Step")]
 

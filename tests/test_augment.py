@@ -136,7 +136,7 @@ def test_offline_bc_trains_on_shifted_images() -> None:
 def test_the_learner_service_builds_its_model_with_the_option() -> None:
     from pvp4real.common.config import parse
     from pvp4real.learner.config import LearnerConfig
-    from pvp4real.learner.service import make_model
+    from pvp4real.learner.training import make_model
 
     cfg = parse(LearnerConfig, ["--task", "nav", "--device", "cpu", "--buffer-size", "10", "--augment"])
     assert cfg.augment is True and make_model(cfg).augment

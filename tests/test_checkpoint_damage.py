@@ -13,7 +13,7 @@ from pvp4real.common.policy_net import spec_hash
 from pvp4real.common.protocol import Weights
 from pvp4real.learner import checkpoint
 from pvp4real.learner.config import LearnerConfig
-from pvp4real.learner.service import make_model
+from pvp4real.learner.training import make_model
 
 
 @pytest.fixture(scope="module")

@@ -27,7 +27,7 @@ from pvp4real.learner.config import LearnerConfig
 from pvp4real.common.policy_net import spec_hash
 from pvp4real.common.protocol import Weights
 from pvp4real.learner import checkpoint
-from pvp4real.learner.service import make_model
+from pvp4real.learner.training import make_model
 
 root = Path(sys.argv[1])
 model = make_model(LearnerConfig(task="follow", batch_size=4, buffer_size=100, device="cpu"))

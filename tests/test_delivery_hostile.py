@@ -13,7 +13,7 @@ import pytest
 from pvp4real.common import topics, transport
 from pvp4real.common.config import NetConfig
 from pvp4real.common.protocol import Message, Step, decode, encode
-from pvp4real.learner.service import record_files
+from pvp4real.common.recording import record_files
 from tests.system_helpers import interrupt, read_json, recorded_steps, start, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]

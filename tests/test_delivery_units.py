@@ -75,7 +75,7 @@ def test_a_forged_jump_is_held_then_refused_and_a_real_long_stop_is_taken() -> N
 
 
 def test_weights_versions_only_go_up_across_restarts_even_with_the_clock_set_back() -> None:
-    from pvp4real.learner.service import COUNTER_BITS, weights_epoch, weights_version
+    from pvp4real.learner.publication import COUNTER_BITS, weights_epoch, weights_version
 
     first = weights_epoch(1_800_000_000.0, -1)
     last_of_first = weights_version(first, (1 << COUNTER_BITS) - 1)

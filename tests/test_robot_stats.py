@@ -12,8 +12,9 @@ import pytest
 from pvp4real.common import topics
 from pvp4real.common.protocol import Step, encode
 from pvp4real.learner.config import LearnerConfig
+from pvp4real.learner.publication import weights_version
 from pvp4real.learner.robot_stats import RobotStats
-from pvp4real.learner.service import LearnerService, weights_version
+from pvp4real.learner.service import LearnerService
 from tests.system_helpers import in_thread, wait_for
 
 V = [weights_version(7, c) for c in range(6)]  # one epoch's versions, counters 0..5

@@ -10,8 +10,8 @@ import pytest
 from pvp4real.bench import learning as bench_learning
 from pvp4real.common.config import UserError
 from pvp4real.learner.config import LearnerConfig
-from pvp4real.learner.service import make_model
 from pvp4real.learner.settings import CPU_NAV_BATCH, PAPER_BATCH, choose
+from pvp4real.learner.training import make_model
 
 
 def test_nav_on_a_cpu_gets_the_cpu_settings_and_says_why() -> None:
