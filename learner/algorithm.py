@@ -13,6 +13,7 @@ Two ways to use it:
 
 from __future__ import annotations
 
+import sys
 import time
 from typing import Any, ClassVar
 
@@ -20,6 +21,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import TD3
+from stable_baselines3.common.logger import HumanOutputFormat, Logger
 from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.common.utils import configure_logger, polyak_update
@@ -83,7 +85,7 @@ class PVP4Real(TD3):
         self.policy_kwargs = {**default_policy_kwargs(self.observation_space), **self.policy_kwargs}
         super()._setup_model()
         if not hasattr(self, "_logger"):  # fed or loaded models train without learn(), which sets one up
-            self.set_logger(configure_logger(self.verbose, self.tensorboard_log, "PVP4Real"))
+            self.set_logger(_logger(self.verbose, self.tensorboard_log))
 
     # ---------------------------------------------------------------- training
     def train(self, gradient_steps: int = 1, batch_size: int | None = None) -> None:
@@ -213,3 +215,10 @@ def _default_policy(space: spaces.Space) -> str:
     if isinstance(space, spaces.Dict):
         return "MultiInputPolicy"
     return "CnnPolicy" if is_image_space(space) else "MlpPolicy"
+
+
+def _logger(verbose: int, tensorboard_log: str | None) -> Logger:
+    """SB3's logger without a folder unless TensorBoard needs one (SB3's default makes a /tmp/SB3-* per model)."""
+    if tensorboard_log is not None:
+        return configure_logger(verbose, tensorboard_log, "PVP4Real")
+    return Logger(folder=None, output_formats=[HumanOutputFormat(sys.stdout)] if verbose >= 1 else [])
