@@ -118,8 +118,7 @@ class Arbiter:
         self._a_n: tuple[float, float] | None = None
         self._a_n_at = -math.inf
         self._a_n_finite = True
-        self._mode, self._reason, self._action = "stopped", "starting", ZERO
-        self._applied: Slot | None = None  # the owner's slot whose a_h is being applied
+        self._mode, self._reason = "stopped", "starting"
         self._applied_msg: TakeoverMsg | None = None
         self._commanded_at = -math.inf
         self._commanded: tuple[str, tuple[float, float]] | None = None
@@ -324,7 +323,7 @@ class Arbiter:
             changes.append((mode, reason))
         elif reason != self._reason:
             changes.append((mode, reason))
-        self._mode, self._reason, self._action = mode, reason, action
+        self._mode, self._reason = mode, reason
         self._applied_msg = applied.msg if applied is not None else None
 
     # ------------------------------------------------------------------ reading (any thread)

@@ -75,7 +75,6 @@ class StepSender:
         self._cursor = 0  # index in spool.inflight of the next Step to (re)send
         self._was_matching = False
         self._last_progress = time.monotonic()
-        self._closing = False
         self._sub = session.declare_subscriber(self.durable_key, self._on_watermark) if session is not None else None
         self._lost_pub = transport.declare_publisher(session, topics.lost(robot), transport.STEP) \
             if session is not None else None

@@ -192,7 +192,6 @@ class PolicyHolder:
         torch.manual_seed(seed)
         self._module = policy_net.build_policy(initial_spec(task))
         self.version = -1
-        self.locked_hash: str | None = None
         self.locked_spec: dict[str, Any] | None = None  # the architecture in use once weights arrived
         self._mismatch_logged: tuple[int, str] | None = None  # (learner epoch, reason) last logged
         self._spare: torch.nn.Module | None = None
@@ -205,7 +204,7 @@ class PolicyHolder:
     def install_saved(self, saved: SavedPolicy, frozen: bool) -> None:
         """Starts with a saved policy (before the loop runs); `frozen`: no Weights message replaces it."""
         with self.lock:
-            self._module, self.version, self.locked_hash = saved.module, saved.msg.version, saved.msg.spec_hash
+            self._module, self.version = saved.module, saved.msg.version
         self.locked_spec = policy_net.validate_spec(saved.msg.spec)
         self.source, self.policy_hash, self.frozen = str(saved.path), saved.digest, frozen
         self.stats.versions.append(saved.msg.version)
@@ -266,7 +265,7 @@ class PolicyHolder:
             return False
         with self.lock:
             previous = self._module
-            self._module, self.version, self.locked_hash = module, msg.version, msg.spec_hash
+            self._module, self.version = module, msg.version
         self.locked_spec, self.stats.mismatch = policy_net.validate_spec(msg.spec), ""
         self.source, self.policy_hash = "learner", ""  # the caller, who holds the payload, sets the hash
         # double buffer: the module just retired (no tick uses it once the lock is released) takes the next weights

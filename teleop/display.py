@@ -25,7 +25,6 @@ from pvp4real.teleop.peers import presence_text
 
 CLEAR_LINE = "\r\x1b[2K"
 STATUS_STALE_S = 2.0
-NARROW = 80
 WIDE = 120  # from this width on, the robot's mode is said in full words
 SEP = " | "
 ROBOT_MODES = {"agent": "policy", "human": "human", "stopped": "STOPPED"}

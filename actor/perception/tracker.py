@@ -50,10 +50,6 @@ class PersonTracker:
         self._kf: cv2.KalmanFilter | None = None
         self.missed = 0
 
-    @property
-    def tracking(self) -> bool:
-        return self._kf is not None
-
     def reset(self) -> None:
         self._kf = None
         self.missed = 0

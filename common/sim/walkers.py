@@ -12,7 +12,6 @@ import math
 
 import numpy as np
 
-KINDS = ("crossing", "headon", "estop")
 IN_FRONT_GAP_M = 0.4  # a person stops this much farther off when the robot stands straight ahead of them
 SIDESTEP_SPEED = 0.7  # of their walking speed, while stepping round the robot
 GIVE_UP_M = 0.5  # a waypoint blocked by the robot within this much more than the keep-clear distance is skipped
