@@ -1,4 +1,4 @@
-"""The laptop side: PVP4Real on stable-baselines3, buffers, the training service, evaluation, benchmarks.
+"""The laptop side: PVP4Real on stable-baselines3, buffers, the training service, evaluation.
 
 `PVP4Real` is loaded on first use (`from pvp4real.learner import PVP4Real`), so importing this package
 stays cheap (no torch or SB3) for code that only needs a submodule.
