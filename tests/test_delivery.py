@@ -158,7 +158,9 @@ def test_learner_killed_ten_times_at_random_instants_every_step_once(hub: str, t
         marks = Marks(session)
         kills: list[int] = []
         try:
-            wait_for(lambda: read_json(run_dir / "stats.json").get("transitions", 0) >= 10, 120, "a first run")
+            # a first checkpoint set before any kill: each life may be killed before it makes one of its own
+            wait_for(lambda: read_json(run_dir / "stats.json").get("transitions", 0) >= 10
+                     and (run_dir / "checkpoint.json").is_file(), 120, "a first run and checkpoint")
             for k in range(10):
                 wait_for(learner_up.alive, 60, "the learner serving again")
                 time.sleep(rng.uniform(0.0, 0.5))  # while it ingests, trains, checkpoints (every 5 transitions: 0.25 s)
