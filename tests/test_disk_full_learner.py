@@ -37,6 +37,8 @@ def test_a_full_run_folder_stops_acknowledgements_until_space_returns(hub: str, 
                         "more Steps kept while the disk is full")
             ballast.unlink()
             status.wait(lambda s: s.spooled <= 3, 90, "the spool drained once there is space")
+            # the trouble ends (one line) once no write has failed for a while and there is headroom
+            wait_for(lambda: "can be written again" in log.read_text(), 60, "the learner to say it can write again")
             assert learner.poll() is None  # no restart
             assert interrupt(actor) == 0
             expected = {(s.episode, s.index) for s in actor_steps(tmp_path)}
