@@ -210,7 +210,7 @@ class Client:
         self.stats.sent += 1
         self.stats.changes += int(changed)
         self.stats.last = msg
-        self._next_send = msg.t + self.period
+        self._next_send = time.monotonic() + self.period  # from the send, not the reading: an old one never floods
 
     def _take_status(self, now: float) -> None:
         if self._status_sub is None:

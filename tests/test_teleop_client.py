@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -263,9 +264,14 @@ def test_takeover_t_is_the_reading_time_and_an_old_reading_is_never_sent_engaged
     client = ClientThread(teleop_cfg(), sessions(connect=[hub]), device)
     assert device.connected.wait(WAIT_S)
     inbox.wait_for(lambda m: True)  # the link is up
+    pushed = time.monotonic()
     device.push(engaged=True, action=(0.5, 0.5))
-    for _ in range(10):
+    arrivals = []
+    while not arrivals or arrivals[-1] < pushed + 1.0:  # a second of engaged readings, each 1 s old
         arrived, msg = inbox.messages.get(timeout=WAIT_S)
         assert not msg.engaged and arrived - msg.t >= 1.0  # released, stamped with the old reading's time
+        arrivals.append(arrived)
     stats = client.stop()
-    assert stats.stale_readings >= 1 and stats.last is not None and not stats.last.engaged
+    assert stats.stale_readings >= 10 and stats.last is not None and not stats.last.engaged
+    # re-sent at the rate from each send: an old reading's time never makes the client send without pause
+    assert len([a for a in arrivals if a >= pushed]) <= 1.0 * teleop_cfg().rate_hz + 3
