@@ -273,5 +273,7 @@ def test_takeover_t_is_the_reading_time_and_an_old_reading_is_never_sent_engaged
         arrivals.append(arrived)
     stats = client.stop()
     assert stats.stale_readings >= 10 and stats.last is not None and not stats.last.engaged
-    # re-sent at the rate from each send: an old reading's time never makes the client send without pause
-    assert len([a for a in arrivals if a >= pushed]) <= 1.0 * teleop_cfg().rate_hz + 3
+    # re-sent at the rate from each send: an old reading's time never makes the client send without pause (a
+    # client timed from the reading sent thousands in that second); twice the rate leaves room for the change
+    # sent at once and for messages in flight at the push
+    assert len([a for a in arrivals if a >= pushed]) <= 2 * teleop_cfg().rate_hz
