@@ -32,7 +32,8 @@ def test_nav_scores_per_obstacle_and_expert_passes_all() -> None:
     assert all(r["success_rate"] == 1.0 for r in expert["subtasks"].values())
     creep = evaluate(lambda obs: np.array([0.6, 0.0], np.float32), "nav", trials=2, subtasks=["static"])
     row = creep["subtasks"]["static"]
-    assert row["success_rate"] < 0.5 and row["reasons"] == {"collision": 2}
+    # each corridor ends at its first box: one failed trial a corridor, two corridors for two trials
+    assert row["success_rate"] == 0.0 and row["reasons"] == {"collision": 2} and row["episodes"] == 2
 
 
 def test_eval_seeds_are_fixed_and_distinct() -> None:

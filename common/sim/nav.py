@@ -1,8 +1,9 @@
 """Safe navigation (docs/how-it-works.md): traverse the corridor on RGB-D camera frames without hitting anything.
 
 Ends with `success` at x ≥ 19 m, `collision` on contact with a wall, an obstacle or a person, `stuck` when the
-robot made less than 0.3 m of progress in 6 s, `timeout` after 300 steps. `score` counts the hazard zones passed
-(the paper's per-obstacle success for the static and dynamic sub-tasks).
+robot made less than 0.3 m of progress in 6 s, `timeout` after 300 steps. `hazard_verdicts()` scores the hazards
+one at a time, the paper's trials of the static and dynamic sub-tasks ("the robot succeeds each time it passes an
+obstacle without collision"); `score` is the fraction of the corridor's hazards passed.
 """
 
 from __future__ import annotations
@@ -24,6 +25,17 @@ STUCK_WINDOW_STEPS = 30
 STUCK_MIN_PROGRESS_M = 0.3
 KEEP_CLEAR_M = 0.05  # people stop walking this far from touching the robot
 TTC_DT, TTC_HORIZON_S = 0.1, 1.5
+
+
+def hazard_verdicts(hazards: int, passed: int, outcome: str | None) -> list[str]:
+    """The trials of one corridor of `hazards` hazards, of which the robot passed the first `passed` before its
+    episode ended with `outcome`: "success" for each hazard passed, then the end reason (collision, stuck,
+    timeout, ...) for the hazard it failed at; the hazards never reached after that failure are no trials, nor
+    is a hazard still ahead of an episode not ended (`outcome` None)."""
+    verdicts = ["success"] * passed
+    if passed < hazards and outcome not in (None, "success"):
+        verdicts.append(outcome)
+    return verdicts
 
 
 class NavSim(BaseSim):
@@ -135,6 +147,10 @@ class NavSim(BaseSim):
         elif self.steps >= STUCK_WINDOW_STEPS and x - self._x_history[-1 - STUCK_WINDOW_STEPS] < STUCK_MIN_PROGRESS_M:
             self.outcome = "stuck"
             self.last_reward -= 5.0
+
+    def hazard_verdicts(self) -> list[str]:
+        """One verdict per hazard met, in the order met (`hazard_verdicts` below)."""
+        return hazard_verdicts(len(self.passed), sum(self.passed), self.outcome)
 
     @property
     def score(self) -> float:
