@@ -4,9 +4,10 @@ For each seed: PVP4Real, PVP (λ_BC = 0) and the online `bc` variant (HG-DAgger-
 env steps with the simulated human taking over, from scratch, no reward; the paper's BC baseline gets
 the same number of steps of the expert driving alone, then MSE training offline (`--bc-epochs`; the
 paper used 5,000). Each final policy, as exported to the robot (`common.policy_net`), is evaluated on
-every sub-task (`--trials` each). Prints the paper-style table, the takeover rates, the checks
-against the paper's and this repository's targets (docs/benchmarks.md), and writes the figures (`--json`)
-and a PNG of the takeover-rate and success curves.
+every sub-task (`--trials` each, counted as the paper counts them: nav's static and dynamic sub-tasks one trial
+per hazard met, `common.sim.evaluate`; the stricter whole-corridor rate in a second table). Prints the
+paper-style table, the takeover rates, the checks against the paper's and this repository's targets
+(docs/benchmarks.md), and writes the figures (`--json`) and a PNG of the takeover-rate and success curves.
 
 `--obs state` trains and evaluates every method on nav's privileged state vector (`common.sim.state_obs`, a
 256-256 MLP) instead of the camera's frames: an upper bound that tells perception from the task
@@ -17,6 +18,7 @@ randomly shifted images (DrQ's random shift, `learner.augment`).
 from __future__ import annotations
 
 import dataclasses
+import textwrap
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -31,7 +33,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from pvp4real.bench.common import Column, json_option, learner_option, options, print_table, read_json, write_json
 from pvp4real.common.config import ConfigError, UserError, option, resolve_device
 from pvp4real.common.policy_net import build_policy, load_params
-from pvp4real.common.sim.evaluate import SUBTASKS, evaluate
+from pvp4real.common.sim.evaluate import PER_HAZARD, SUBTASKS, evaluate, scoring_note
 from pvp4real.learner.algorithm import PVP4Real
 from pvp4real.learner.baselines import collect_expert, make_env, offline_bc, reward_td3
 from pvp4real.learner.config import LearnerConfig
@@ -273,10 +275,13 @@ def summarize(results: list[RunResult], task: str) -> dict[str, Any]:
     for method in dict.fromkeys(r.method for r in results):
         runs = [r for r in results if r.method == method]
         per_sub = {s: [r.final[s] for r in runs] for s in SUBTASKS[task]}
+        whole = {s: [r.eval_detail[s]["whole_rate"] for r in runs] for s in SUBTASKS[task]}
         stats = [takeover_stats(r.takeovers) for r in runs if r.takeovers]
         summary[method] = {
             "success_mean": {s: float(np.mean(v)) for s, v in per_sub.items()},
             "success_std": {s: float(np.std(v)) for s, v in per_sub.items()},
+            "whole_mean": {s: float(np.mean(v)) for s, v in whole.items()},
+            "whole_std": {s: float(np.std(v)) for s, v in whole.items()},
             "takeover": {k: float(np.mean([s[k] for s in stats])) for k in stats[0]} if stats else {},
             "wall_s": float(np.mean([r.wall_s for r in runs])),
             "seeds": len(runs),
@@ -303,11 +308,14 @@ def target_checks(summary: dict[str, Any], args: LearningBench) -> list[tuple[st
     return checks
 
 
-def success_rows(summary: dict[str, Any], args: LearningBench) -> list[dict[str, Any]]:
-    """Each method's success per sub-task (mean ± std over seeds), then the paper's rows."""
+def success_rows(summary: dict[str, Any], args: LearningBench, figure: str = "success") -> list[dict[str, Any]]:
+    """Each method's per-trial success (`figure` "whole": whole-corridor rate) per sub-task, mean ± std over
+    seeds; then, for the per-trial rates, the paper's rows."""
     subs = SUBTASKS[args.task]
-    rows = [{"method": LABELS[method], **{s: f"{row['success_mean'][s]:.2f}±{row['success_std'][s]:.2f}" for s in subs}}
-            for method, row in summary.items()]
+    rows = [{"method": LABELS[method], **{s: f"{row[figure + '_mean'][s]:.2f}±{row[figure + '_std'][s]:.2f}"
+                                          for s in subs}} for method, row in summary.items()]
+    if figure != "success":
+        return rows
     rows += [{"method": f"paper {name}", **{s: f"{row[s]:.2f}" for s in subs if s in row}}
              for name, row in PAPER.get((args.task, args.embodiment), {}).items()]
     return rows
@@ -327,10 +335,16 @@ TAKEOVER_COLUMNS = (Column("method", "method"), Column("overall", "overall", ".3
 
 
 def print_report(summary: dict[str, Any], args: LearningBench) -> list[tuple[str, bool]]:
-    print(f"\nSuccess rate, {args.task} / {args.embodiment}: {args.steps} steps, {args.seeds} seeds (mean ± std), "
-          f"{args.trials} trials per sub-task, N = {args.batch_size}, {observed(args)}")
+    print(f"\nSuccess rate per trial, {args.task} / {args.embodiment}: {args.steps} steps, {args.seeds} seeds "
+          f"(mean ± std), {args.trials} trials per sub-task, N = {args.batch_size}, {observed(args)}")
     columns = [Column("", "method", width=30), *(Column(s, s) for s in SUBTASKS[args.task])]
     print_table(columns, success_rows(summary, args))
+    for note in scoring_note(args.task)[:1]:
+        print(textwrap.fill(note, 116, subsequent_indent="  "))
+    if args.task in PER_HAZARD:
+        print("\n" + textwrap.fill("Whole corridors (stricter): the fraction of the corridors run that reached the end "
+                                   "with every hazard passed in a row (mean ± std over seeds)", 116))
+        print_table(columns, success_rows(summary, args, "whole"))
     print("\nTakeover rate during training (mean over seeds), by steps")
     print_table(TAKEOVER_COLUMNS, takeover_rows(summary))
     checks = target_checks(summary, args)
@@ -430,6 +444,9 @@ def finished_runs(args: LearningBench) -> list[RunResult]:
     if differ:
         raise UserError(f"--resume: {args.json} was written with other settings ({', '.join(differ)}); "
                         "use another --json file or the same settings")
+    if any("trial_unit" not in row for r in data.get("rows", []) for row in r["eval_detail"].values()):
+        raise UserError(f"--resume: {args.json} scored a corridor as one trial (an older pvp4real); its runs do not "
+                        "compare with trials per hazard: use another --json file")
     planned = set(plan(args))
     return [RunResult(**r) for r in data.get("rows", []) if (r["method"], r["seed"]) in planned]
 

@@ -55,7 +55,7 @@ class DemoConfig(Section):
     utd: float = option(1.0, "learner updates per transition: exactly this many when paced (a fixed ratio keeps "
                         "a seed's run reproducible), at most this many with --realtime")
     variant: Literal["pvp4real", "pvp", "bc"] = option("pvp4real", "learning method")
-    eval_trials: int = option(20, "evaluation trials per sub-task")
+    eval_trials: int = option(20, "evaluation trials per sub-task (nav static and dynamic: hazards met, the paper's)")
     seed: int = option(0, "seed of the world and the networks")
     run_dir: str = option("", "run folder (empty: runs/<time>-<task>)")
     device: str = option("auto", "learner's torch device")
@@ -331,6 +331,7 @@ def _exit(codes: dict[str, int | None]) -> int | None:
 
 def run(cfg: DemoConfig) -> dict[str, Any]:
     from pvp4real.common.recording import record_files
+    from pvp4real.common.sim.evaluate import PER_HAZARD
     from pvp4real.learner.curves import curves_from_records, plot
     from pvp4real.learner.policy_file import evaluate_policy_file
     from pvp4real.learner.service import default_run_dir
@@ -350,7 +351,9 @@ def run(cfg: DemoConfig) -> dict[str, Any]:
                                       progress=lambda line: print("  " + line, flush=True))
     table = {name: row["success_rate"] for name, row in evaluation["subtasks"].items()}
     results = _results(cfg, run_dir, timing, curves, table, time.monotonic() - started)
-    results["eval_detail"] = evaluation["subtasks"]
+    results["eval_detail"], results["eval_scoring"] = evaluation["subtasks"], evaluation["scoring"]
+    if cfg.task in PER_HAZARD:  # the stricter figure beside the paper's per-trial one
+        results["eval_whole_corridor"] = {name: row["whole_rate"] for name, row in evaluation["subtasks"].items()}
     (run_dir / "results.json").write_text(json.dumps(results, indent=1))
     print(format_table(results))
     print(f"run folder: {run_dir}  (results.json, curves.png, view.png, policy.zip, policy.weights, record-*.mcap)")

@@ -9,8 +9,11 @@
 A run folder of `pvp4real learner` / `pvp4real demo` evaluates its `policy.weights` (the file the actor runs),
 else its `policy.zip` (the SB3 model). The task comes from the run's `checkpoint.json`, or from the policy's
 input shape; `--task` is needed only for the built-in policies and must agree with a saved one. The table is
-`pvp4real demo`'s (a row per sub-task, the paper's PVP4Real column); `--json FILE` also writes {"task",
-"embodiment", "policy", "subtasks": {name: {"success_rate", "trials", "reasons": {reason: count}, ...}}}.
+`pvp4real demo`'s (a row per sub-task, the paper's PVP4Real column). Trials are the paper's: nav's static and
+dynamic sub-tasks count one trial per hazard met and run corridors until `--trials` are scored, beside the
+stricter whole-corridor rate (`common.sim.evaluate`). `--json FILE` also writes {"task", "embodiment", "policy",
+"scoring", "subtasks": {name: {"success_rate", "trials", "trial_unit", "reasons": {reason: count}, "episodes",
+"whole_rate", ...}}}.
 """
 
 from __future__ import annotations
@@ -135,7 +138,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--task", choices=tuple(SUBTASKS), default=None,
                         help="needed for a built-in policy; a saved policy's run says its own")
     parser.add_argument("--embodiment", choices=("coco", "go2"), default="coco", help="fake robot's profile")
-    parser.add_argument("--trials", type=int, default=20, help="episodes per sub-task (the paper: 20)")
+    parser.add_argument("--trials", type=int, default=20,
+                        help="trials per sub-task (the paper: 20); nav static and dynamic: hazards met")
     parser.add_argument("--subtasks", default="", help="comma-separated subset (empty: all of the task's)")
     parser.add_argument("--json", type=Path, default=None, help="also write the table's figures to this file")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random policy")

@@ -3,6 +3,8 @@ corridor simulator; the whole-corridor score beside it."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -86,3 +88,18 @@ def test_the_table_prints_the_stricter_corridor_column_and_the_papers_sentence()
     assert line.split()[:6] == ["static", "0.45", "0.85", "20", "0.15", "13"]
     assert " ".join(ev.PAPER_TRIAL.split()) in " ".join(table.split())
     assert "fraction of the corridors run that reached the end with every hazard passed" in " ".join(table.split())
+
+
+def test_bench_learning_refuses_to_resume_a_file_of_whole_corridor_trials(tmp_path) -> None:
+    from pvp4real.bench import learning as bench_learning
+    from pvp4real.bench.common import write_json
+    from pvp4real.common.config import UserError
+
+    args = bench_learning.parse(["--task", "nav", "--obs", "state", "--device", "cpu", "--json",
+                                 str(tmp_path / "old.json"), "--resume"])
+    old_row = {"success_rate": 0.33, "trials": 20, "reasons": {"collision": 20}, "episodes_succeeded": 0,
+               "mean_steps": 40.0}  # a corridor scored as the fraction of its hazards passed
+    run = bench_learning.RunResult("pvp4real", 0, {"static": 0.33}, {"static": old_row})
+    write_json(args.json, "learning", args, [dataclasses.asdict(run)], partial=True)
+    with pytest.raises(UserError, match="scored a corridor as one trial"):
+        bench_learning.finished_runs(args)
