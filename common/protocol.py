@@ -228,6 +228,8 @@ class SceneEnd(Message):
     score: float = 0.0  # the sub-task's score of the episode (nav static/dynamic: the share of hazards passed)
     steps: int = 0  # control periods the episode lasted
     episode: str = ""  # the actor's episode id
+    hazards: int = 0  # nav: the hazards of the corridor (the trials of static and dynamic are one per hazard met)
+    passed: int = 0  # nav: of them, those passed before the episode ended (the first ones, in the order met)
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {

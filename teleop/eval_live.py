@@ -6,6 +6,13 @@ the session holds the robot stopped (an e-stop; holding the deadman drives it in
 the robot runs its frozen policy, and the person presses *success* or *failure*. A takeover or an e-stop
 during a trial ends it as a failure, recorded as such. After the last trial it prints the paper's table.
 
+Trials are the paper's ("We place static obstacles at an interval of 5 m along the path, and the robot succeeds
+each time it passes an obstacle without collision"): in nav's static and dynamic sub-tasks one *start* runs a
+corridor and each hazard met is a trial of its own. The person presses *success* as the robot passes each
+obstacle or person (the robot drives on to the next), *failure* at a collision or stall (which ends the
+corridor: the hazards not reached are no trials), and *start* again at the corridor's end; the sub-task runs
+corridors until its trials are scored. Every other sub-task scores one trial per corridor.
+
 `--score world` (fake robot only) runs the same session with nobody at the pad: each trial asks the fake
 robot for the sub-task's world with `pvp4real eval`'s seeds (a Scene) and is scored by how that world ended
 the episode (its SceneEnd), so the table compares with `pvp4real eval` of the same policy. A person-scored
@@ -35,7 +42,8 @@ from pvp4real.common.config import UserError, parse_or_exit
 from pvp4real.common.protocol import DecodeError, M, Scene, SceneEnd, Status, decode, encode
 from pvp4real.common.ratelog import RateLimitedLog
 from pvp4real.common.recording import Recorder
-from pvp4real.common.sim.evaluate import eval_seed
+from pvp4real.common.sim.evaluate import eval_seed, per_hazard
+from pvp4real.common.sim.nav import hazard_verdicts
 from pvp4real.teleop.client import ZenohSink, load_devices, run_client
 from pvp4real.teleop.device import DeviceInput, DeviceUnavailableError, InputDevice, make_device
 from pvp4real.teleop.eval_config import EvalLiveConfig
@@ -130,6 +138,9 @@ class Running:
     started: float = 0.0  # monotonic, when the robot began to drive it
     steps0: int = 0
     episode0: str = ""  # the robot's episode when the trial began (a fake robot starts a new one for its Scene)
+    corridor: int = 0  # the sub-task's run it is (its seed's index): one per trial, or several trials in one
+    hazard: int = 0  # the corridor's hazard in progress, in the order met (verdicts so far in this corridor)
+    by_hazard: bool = False  # a trial per hazard met (nav static, dynamic), else one per corridor
 
 
 class Scorer:
@@ -208,15 +219,21 @@ class Scorer:
             self.say(f"the robot does not drive its policy yet ({why})")
 
     def _begin(self, subtask: str, trial: int, now: float, status: Status) -> None:
-        seed = eval_seed(self.cfg.task, subtask, trial)
-        request = f"{self._session_id}-{subtask}-{trial}"
-        self.running = Running(subtask, trial, request, seed, now, status.steps, status.episode)
+        by_hazard = per_hazard(self.cfg.task, subtask)
+        corridor = self.results.next_corridor(subtask) if by_hazard else trial
+        seed = eval_seed(self.cfg.task, subtask, corridor)
+        request = f"{self._session_id}-{subtask}-{corridor}"
+        self.running = Running(subtask, trial, request, seed, now, status.steps, status.episode, corridor,
+                               by_hazard=by_hazard)
         self.link.send_scene(Scene(robot=self.cfg.robot, t=time.monotonic(), seq=len(self.results.trials) + 1,
-                                   request=request, subtask=subtask, trial=trial,
+                                   request=request, subtask=subtask, trial=corridor,
                                    world_seed=eval_seed(self.cfg.task, subtask, 0), episode_seed=seed))
         self.phase = "running"
         if not self.world:
-            self.say(f"{subtask} trial {trial + 1}: running; press success or failure ({self._names()})")
+            how = (f" (corridor {corridor + 1}): press success as it passes each obstacle or person, failure at a "
+                   f"collision or stall, start at the corridor's end ({self._names()})" if by_hazard else
+                   f"; press success or failure ({self._names()})")
+            self.say(f"{subtask} trial {trial + 1}: running{how}")
 
     def _running(self, state: DeviceInput, presses: list[str], now: float) -> None:
         if self._taken_over(state):
@@ -228,9 +245,23 @@ class Scorer:
         elif state.estop:
             self._score("failure", "e-stop", 0.0, now)
         else:
-            verdicts = [p for p in presses if p in ("success", "failure")]
-            if verdicts:
-                self._score(verdicts[0], verdicts[0], float(verdicts[0] == "success"), now)
+            pressed = [p for p in presses if p in ("success", "failure", "start")]
+            if pressed and pressed[0] == "start":
+                self._corridor_end()
+            elif pressed:
+                self._score(pressed[0], pressed[0], float(pressed[0] == "success"), now)
+
+    def _corridor_end(self) -> None:
+        """*start* while a corridor of several trials runs: the robot passed its last hazard."""
+        run = self.running
+        assert run is not None
+        if not run.by_hazard:
+            return
+        if run.hazard == 0:
+            self.say("start ignored: score the hazard in progress first (success or failure)")
+            return
+        self.say(f"{run.subtask} corridor {run.corridor + 1} ended: {run.hazard} trials scored")
+        self._close_run()
 
     def _taken_over(self, state: DeviceInput) -> bool:
         """The person holds the deadman, or the robot says a person drives it (another teleop, too)."""
@@ -243,23 +274,53 @@ class Scorer:
         assert run is not None
         end = self.link.ends.get(run.request)
         if end is not None:
-            self._score("success" if end.outcome == "success" else "failure", end.outcome, end.score, now,
-                        steps=end.steps)
+            if run.by_hazard:  # the corridor's verdicts, as `pvp4real eval` counts them, up to the trials still due
+                verdicts = [(v, float(v == "success")) for v in hazard_verdicts(end.hazards, end.passed, end.outcome)]
+            else:
+                verdicts = [(end.outcome, end.score)]
+            due = self.cfg.trials - sum(t.subtask == run.subtask for t in self.results.trials)
+            trials = [self._trial("success" if v == "success" else "failure", v, score, now, i, steps=end.steps,
+                                  episode_end=end.outcome) for i, (v, score) in enumerate(verdicts[:max(due, 1)])]
+            self._record(trials)
+            self._close_run()
         elif now - run.started > SCENE_TIMEOUT_S and status is not None and status.episode == run.episode0:
             raise SessionError(f"robot {self.cfg.robot} started no scene in {SCENE_TIMEOUT_S:.0f} s: --score world "
                                "needs a fake robot (--driver fake); a real one is scored by a person")
 
-    def _score(self, outcome: str, reason: str, score: float, now: float, takeovers: int = 0,
-               steps: int | None = None) -> None:
+    def _score(self, outcome: str, reason: str, score: float, now: float, takeovers: int = 0) -> None:
+        """The person's verdict (or a takeover, an e-stop, a lost pad) on the trial in progress. In a corridor of
+        several trials a success lets the robot drive on to the next hazard; anything else ends the corridor."""
+        run = self.running
+        assert run is not None
+        self._record([self._trial(outcome, reason, score, now, 0, takeovers)])
+        upcoming = self.results.next_trial()
+        if run.by_hazard and outcome == "success" and upcoming is not None and upcoming[0] == run.subtask:
+            run.trial, run.hazard = upcoming[1], run.hazard + 1
+            self.say(f"{run.subtask} trial {run.trial + 1}: running (hazard {run.hazard + 1} of corridor "
+                     f"{run.corridor + 1}; start at the corridor's end)")
+        else:
+            self._close_run()
+
+    def _trial(self, outcome: str, reason: str, score: float, now: float, offset: int, takeovers: int = 0,
+               steps: int | None = None, episode_end: str = "") -> Trial:
+        """A Trial of the run in progress: its `offset`-th verdict from the hazard in progress."""
         run, status = self.running, self.link.status
         assert run is not None
         if steps is None:
             steps = max(0, (status.steps if status is not None else run.steps0) - run.steps0)
-        trial = Trial(run.subtask, run.trial, outcome, reason, score, takeovers, round(now - run.started, 3), steps,
-                      run.seed, self.results.policy.get("hash", ""))
-        self.results.add(trial)
-        self.recorder.write_json("pvp4real/eval/trial", "pvp4real.Trial", TRIAL_SCHEMA, dataclasses.asdict(trial))
-        self.say(f"{run.subtask} trial {run.trial + 1}: {outcome} ({reason}, {trial.duration_s:.1f} s, {steps} steps)")
+        return Trial(run.subtask, run.trial + offset, outcome, reason, score, takeovers, round(now - run.started, 3),
+                     steps, run.seed, self.results.policy.get("hash", ""), corridor=run.corridor,
+                     hazard=run.hazard + offset, episode_end=episode_end)
+
+    def _record(self, trials: list[Trial]) -> None:
+        self.results.add(*trials)
+        for trial in trials:
+            self.recorder.write_json("pvp4real/eval/trial", "pvp4real.Trial", TRIAL_SCHEMA, dataclasses.asdict(trial))
+            self.say(f"{trial.subtask} trial {trial.trial + 1}: {trial.outcome} ({trial.reason}, "
+                     f"{trial.duration_s:.1f} s, {trial.steps} steps)")
+
+    def _close_run(self) -> None:
+        """The corridor is over: the robot is held for the next scene."""
         self.running = None
         self.phase = "arming" if self.world else "setup"
         if self._upcoming() is None:

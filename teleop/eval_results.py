@@ -2,8 +2,13 @@
 
 A session that is interrupted (Ctrl-C, a crash, a kill) loses at most the trial it was running: the next
 start with the same results folder reads the file back and goes on from the first trial not scored. The
-summary has the keys of `pvp4real eval --json` per sub-task (success_rate, trials, reasons,
-episodes_succeeded, mean_steps), so a world-scored session on the fake robot compares with it directly.
+summary has the keys of `pvp4real eval --json` per sub-task (success_rate, trials, reasons, episodes,
+episodes_succeeded, whole_rate, mean_steps), so a world-scored session on the fake robot compares with it directly.
+
+Trials are the paper's: in nav's static and dynamic sub-tasks a trial is one hazard met (a verdict per obstacle
+or person), and the corridors its trials came from give the stricter whole-corridor rate. A results.json of an
+older pvp4real, which scored a whole corridor as one trial, resumes only where that meant the same (no static or
+dynamic trial in it); otherwise it is refused with a line that says so.
 """
 
 from __future__ import annotations
@@ -18,12 +23,13 @@ import numpy as np
 
 from pvp4real.common.config import UserError
 from pvp4real.common.files import write_json_atomic
-from pvp4real.common.sim.evaluate import SUBTASKS, format_table, paper_column
+from pvp4real.common.sim.evaluate import SUBTASKS, format_table, paper_column, per_hazard, scoring_note, trial_row
 from pvp4real.teleop.eval_config import EvalLiveConfig
 
 RESULTS = "results.json"
 LETTERS = {"takeover": "T", "e-stop": "E"}  # a failure's letter by its reason (else F)
 SETTINGS = ("task", "embodiment", "robot", "score", "trials")
+FORMAT = 2  # results.json's layout: 2 counts static and dynamic per hazard (absent: one trial per corridor)
 
 
 @dataclasses.dataclass
@@ -36,11 +42,14 @@ class Trial:
     reason: str  # success | failure (the person's buttons) | takeover | e-stop | the fake world's end reason
     score: float  # 1 / 0, or the fake world's sub-task score
     takeovers: int
-    duration_s: float
-    steps: int
-    seed: int
+    duration_s: float  # from the start of its corridor (episode) to the verdict
+    steps: int  # control periods, likewise
+    seed: int  # its corridor's episode seed
     policy_hash: str
     at: float = dataclasses.field(default_factory=time.time)  # wall clock when it was scored
+    corridor: int = 0  # the run of the sub-task it was scored in (a static or dynamic one holds several trials)
+    hazard: int = 0  # the hazard of that corridor it scores, in the order met (0 for one trial per corridor)
+    episode_end: str = ""  # how the corridor ended when the world scored it ("" when a person did)
 
     def letter(self) -> str:
         if self.outcome == "success":
@@ -63,7 +72,8 @@ class Results:
     def _load(self) -> None:
         try:
             data = json.loads(self.path.read_text())
-            trials = [Trial(**t) for t in data["trials"]]
+            old = data.get("format") != FORMAT  # one trial per corridor, its `trial` the corridor's number
+            trials = [Trial(**({"corridor": t["trial"]} if old else {}), **t) for t in data["trials"]]
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise UserError(f"--results-dir {self.path.parent}: cannot resume from {RESULTS} ({exc}): give "
                             "another --results-dir") from None
@@ -72,6 +82,10 @@ class Results:
             diff = next(k for k in self.settings if theirs[k] != self.settings[k])
             raise UserError(f"--results-dir {self.path.parent}: its session ran with {diff} {theirs[diff]!r}, this "
                             f"one with {self.settings[diff]!r}: use the same settings to resume, or another folder")
+        if old and any(per_hazard(self.cfg.task, t.subtask) for t in trials):
+            raise UserError(f"--results-dir {self.path.parent}: its {RESULTS} scored a whole corridor as one trial "
+                            "(an older pvp4real); static and dynamic now score one trial per hazard met: give "
+                            "another --results-dir")
         self.policy, self.trials = data.get("policy", {}), trials
 
     @property
@@ -89,8 +103,13 @@ class Results:
         done = {(t.subtask, t.trial) for t in self.trials}
         return next(((s, i) for s in self.order for i in range(self.cfg.trials) if (s, i) not in done), None)
 
-    def add(self, trial: Trial) -> None:
-        self.trials.append(trial)
+    def next_corridor(self, subtask: str) -> int:
+        """The number of the sub-task's next corridor (its seed's index): one past the last scored."""
+        return 1 + max((t.corridor for t in self.trials if t.subtask == subtask), default=-1)
+
+    def add(self, *trials: Trial) -> None:
+        """Records trials (a corridor's verdicts together: one write)."""
+        self.trials += trials
         self.save()
 
     def save(self) -> None:
@@ -98,7 +117,8 @@ class Results:
 
     def document(self) -> dict[str, Any]:
         trials = [dataclasses.asdict(t) for t in self.trials]
-        return {"settings": self.settings, "policy": self.policy, "trials": trials,
+        return {"format": FORMAT, "scoring": scoring_note(self.cfg.task), "settings": self.settings,
+                "policy": self.policy, "trials": trials,
                 "summary": self.summary(), "paper": paper_column(self.cfg.task, self.cfg.embodiment),
                 "complete": self.next_trial() is None}
 
@@ -108,7 +128,7 @@ class Results:
         for name in self.order:
             trials = [t for t in self.trials if t.subtask == name]
             if trials:
-                rows[name] = _row(trials)
+                rows[name] = _row(trials, "hazard" if per_hazard(self.cfg.task, name) else "episode")
         label = f"{self.policy.get('source', '?')} ({self.policy.get('hash', '?')}, frozen) on {self.cfg.robot}"
         return {"task": self.cfg.task, "embodiment": self.cfg.embodiment, "policy": label, "subtasks": rows}
 
@@ -117,20 +137,45 @@ class Results:
         summary = self.summary()
         if not summary["subtasks"]:
             return "no trial scored yet"
-        lines = [format_table(summary), "per trial (S success, F failure, T takeover, E e-stop; seconds):"]
+        lines = [format_table(summary), "per trial (S success, F failure, T takeover, E e-stop; seconds from the start "
+                 "of its corridor; | between corridors):"]
         width = max(14, *(len(s) + 2 for s in summary["subtasks"]))
         for name, row in summary["subtasks"].items():
             trials = sorted((t for t in self.trials if t.subtask == name), key=lambda t: t.trial)
-            cells = "  ".join(f"{t.letter()} {t.duration_s:.1f}" for t in trials)
+            cells = _cells(trials, row["trial_unit"] == "hazard")
             lines.append(f"{name:<{width}}{cells}  (takeovers {row['takeovers']})")
         return "\n".join(lines)
 
 
-def _row(trials: list[Trial]) -> dict[str, Any]:
-    reasons: dict[str, int] = {}
-    for t in trials:
-        reasons[t.reason] = reasons.get(t.reason, 0) + 1
-    return {"success_rate": float(np.mean([t.score for t in trials])), "trials": len(trials),
-            "reasons": dict(sorted(reasons.items())), "episodes_succeeded": sum(t.outcome == "success" for t in trials),
-            "mean_steps": float(np.mean([t.steps for t in trials])), "takeovers": sum(t.takeovers for t in trials),
+def _cells(trials: list[Trial], by_hazard: bool) -> str:
+    """E.g. "S 4.1  S 9.8  F 12.0  |  S 4.3" (corridors marked off where a corridor holds several trials)."""
+    out = ""
+    for i, t in enumerate(trials):
+        if i:
+            out += "  |  " if by_hazard and t.corridor != trials[i - 1].corridor else "  "
+        out += f"{t.letter()} {t.duration_s:.1f}"
+    return out
+
+
+def _row(trials: list[Trial], unit: str) -> dict[str, Any]:
+    """`pvp4real eval`'s row of these trials (`common.sim.evaluate.trial_row`), with the takeovers and durations."""
+    corridors: dict[int, list[Trial]] = {}
+    for t in sorted(trials, key=lambda t: t.trial):
+        corridors.setdefault(t.corridor, []).append(t)
+    ends: dict[str, int] = {}
+    for scored in corridors.values():
+        end = _corridor_end(scored)
+        ends[end] = ends.get(end, 0) + 1
+    row = trial_row([(t.score, t.reason) for t in trials], ends, [max(t.steps for t in c) for c in corridors.values()],
+                    unit)
+    return {**row, "takeovers": sum(t.takeovers for t in trials),
             "mean_duration_s": round(float(np.mean([t.duration_s for t in trials])), 2)}
+
+
+def _corridor_end(trials: list[Trial]) -> str:
+    """How a corridor ended: the world's end reason when it scored it, else its failed verdict's reason, else
+    "success" (a person scored every hazard of it passed)."""
+    if trials[-1].episode_end:
+        return trials[-1].episode_end
+    failed = [t.reason for t in trials if t.outcome != "success"]
+    return failed[0] if failed else "success"

@@ -3,7 +3,8 @@
 The session (`pvp4real eval --live --score world`) asks for one trial at a time: a sub-task's scenario and the
 seeds `pvp4real eval` uses for it. At the next tick the driver ends the episode in progress (reason `reset`,
 which the learner treats as a cut, not a terminal state) and starts the requested one; when that episode ends
-by the world's own rules, a SceneEnd says how (outcome, score, steps). The world of each sub-task is made
+by the world's own rules, a SceneEnd says how (outcome, score, steps; for nav the hazards of the corridor and how
+many it passed, from which the session scores one trial per hazard met). The world of each sub-task is made
 once with its first trial's seed and reset per trial, exactly as `common.sim.evaluate` does, so the same
 policy meets the same episodes. After a scene the robot goes back to the training world.
 """
@@ -78,9 +79,10 @@ class Scenes:
             return
         self._seq += 1
         outcome = world.outcome or RESET
+        passed = getattr(world, "passed", [])  # nav's hazards, in the order met
         msg = SceneEnd(robot=self.robot, t=time.monotonic(), seq=self._seq, request=scene.request,
                        subtask=scene.subtask, outcome=outcome, score=float(world.score) if world.outcome else 0.0,
-                       steps=int(world.steps), episode=episode[:200])
+                       steps=int(world.steps), episode=episode[:200], hazards=len(passed), passed=sum(passed))
         self._pub.put(encode(msg))
 
     def close(self) -> None:
