@@ -48,7 +48,7 @@ class EvalLiveConfig(TeleopConfig):
         "gamepad", "the person's pad (takeovers and the trial buttons); unused with --score world")
     task: Literal["nav", "follow"] = option("follow", "the robot's task: which sub-tasks are run")
     embodiment: Literal["coco", "go2"] = option("coco", "the robot: which column of the paper's figures is shown")
-    trials: int = option(20, "trials per sub-task (the paper: 20)", ge=1)
+    trials: int = option(20, "trials per sub-task (the paper: 20; nav static and dynamic: hazards met)", ge=1)
     subtasks: list[str] = option([], "sub-tasks to run, in order (empty: all of the task's)")
     score: Literal["person", "world"] = option("person", "who scores each trial: the person's buttons, or (fake "
                                                "robot only) the fake world's own outcome")

@@ -35,6 +35,10 @@ def test_short_demo_writes_a_complete_run_folder(tmp_path: Path) -> None:
     assert training["gaps"] == 0 and training["duplicates"] == 0 and training["weights_version_at_robot"] >= 1
     assert set(results["eval"]) >= {"straight", "sudden_stop"}
     assert all(0.0 <= v <= 1.0 for v in results["eval"].values())
+    # follow: one trial per episode, so each row's trials are its episodes; no whole-corridor figure
+    assert all(row["trials"] == row["episodes"] == 1 and row["trial_unit"] == "episode"
+               for row in results["eval_detail"].values())
+    assert "eval_whole_corridor" not in results and results["eval_scoring"]
     for name in ("policy.zip", "checkpoint.json", "policy.weights", "curves.png", "demo.toml", "learner.toml",
                  "view.png"):
         assert (run_dir / name).is_file(), name

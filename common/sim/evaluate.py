@@ -163,20 +163,21 @@ def paper_column(task: str, embodiment: str) -> dict[str, float]:
 def format_table(result: dict[str, Any]) -> str:
     """The one table of `pvp4real eval` and `pvp4real demo`: a row per sub-task, its per-trial success rate, the
     paper's PVP4Real figure beside it ("-": the paper did not run it), the trials and how they ended; for nav
-    also the stricter whole-corridor score and the corridors run; then how trials are counted."""
+    also the stricter whole-corridor score and the corridors run, and a footnote on how trials are counted."""
     subs = result["subtasks"]
     paper = paper_column(result["task"], result["embodiment"])
     corridors = result["task"] in PER_HAZARD
     width = max(14, *(len(s) + 2 for s in subs))
-    extra = f"{'corridor':>10}{'corridors':>11}" if corridors else ""
+    extra = f"{'corridor':>10}{'corridors':>11}  how the trials ended" if corridors else "  how the episodes ended"
     lines = [f"{result['task']} / {result['embodiment']} / policy {result['policy']}",
-             f"{'sub-task':<{width}}{'success':>8}{'paper':>7}{'trials':>8}{extra}  how the trials ended"]
+             f"{'sub-task':<{width}}{'success':>8}{'paper':>7}{'trials':>8}{extra}"]
     for name, row in subs.items():
         ref = f"{paper[name]:.2f}" if name in paper else "-"
         whole = _whole_cells(row) if corridors else ""
         lines.append(f"{name:<{width}}{row['success_rate']:>8.2f}{ref:>7}{row['trials']:>8d}{whole}  "
                      f"{_reasons_text(row['reasons'])}")
-    lines += [textwrap.fill(note, 116, subsequent_indent="  ") for note in scoring_note(result["task"])]
+    if corridors:  # a trial is an episode elsewhere: nothing to explain
+        lines += [textwrap.fill(note, 116, subsequent_indent="  ") for note in scoring_note(result["task"])]
     return "\n".join(lines)
 
 
