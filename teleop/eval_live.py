@@ -54,7 +54,8 @@ PAD_WAIT_S = 3.0  # a pad must report its state this soon after it is opened
 SLOW_START_S = 5.0  # after *start*, say why the robot does not drive yet once this has passed
 SCENE_TIMEOUT_S = 30.0  # world scoring: a robot that starts no new episode this long after a Scene is no fake one
 TRIAL_SCHEMA = {"type": "object", "properties": {"subtask": {"type": "string"}, "trial": {"type": "integer"},
-                                                 "outcome": {"type": "string"}, "reason": {"type": "string"}}}
+                                                 "outcome": {"type": "string"}, "reason": {"type": "string"},
+                                                 "corridor": {"type": "integer"}, "hazard": {"type": "integer"}}}
 
 
 class SessionError(UserError):
@@ -183,8 +184,9 @@ class Scorer:
             return
         if self.prompted != upcoming:
             self.prompted = upcoming
-            self.say(f"{upcoming[0]} trial {upcoming[1] + 1}/{self.cfg.trials}: set the scene, then press start "
-                     f"({self._names()})")
+            corridor = " (a new corridor: a trial per hazard met)" if per_hazard(self.cfg.task, upcoming[0]) else ""
+            self.say(f"{upcoming[0]} trial {upcoming[1] + 1}/{self.cfg.trials}{corridor}: set the scene, then press "
+                     f"start ({self._names()})")
         if "start" not in presses:
             return
         why = self._not_ready(state)
