@@ -119,6 +119,7 @@ class ActorConfig(NetConfig):
 
     def rules(self) -> None:
         super().rules()
+        self.check_reachable_peer("actor")
         check_id("robot", self.robot)
         check_id("policy", self.policy)
         if self.paced and self.driver != "fake":

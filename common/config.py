@@ -79,6 +79,18 @@ class NetConfig(Section):
             for i, endpoint in enumerate(getattr(self, name)):
                 check_endpoint(f"{name}[{i}]", endpoint)
 
+    def check_reachable_peer(self, who: str) -> None:
+        """Refuses a peer that dials another machine but listens on loopback only: across machines a peer meets
+        only those it dials itself, and neither a peer nor a router between routes one peer to another, so the
+        robot and the teleop would never see each other. A client is routed by whatever it connects to."""
+        if self.mode != "peer" or self.zenoh_config:
+            return
+        remote = [e for e in self.connect if not endpoint_is_loopback(e)]
+        if remote and all(endpoint_is_loopback(e) for e in self.listen):
+            raise ConfigError(f"mode: this {who} is a peer that connects to {remote[0]} but listens on loopback only: "
+                              "across machines nothing routes the teleop and the actor to each other; add --mode "
+                              "client (or --listen on an address the others reach)")
+
     def check_environment(self) -> None:
         """What `validate` cannot see from the text alone: the files named exist (checked before a start)."""
         if not self.zenoh_config:
@@ -117,6 +129,16 @@ def check_id(name: str, value: str) -> None:
     if not value or any(c in "/*$?#@" or c.isspace() for c in value):
         raise ConfigError(f"{name}: {value!r} must be one non-empty word without spaces, '/', '*', '$', '?', '#' "
                           "or '@', e.g. coco1")
+
+
+def endpoint_is_loopback(endpoint: str) -> bool:
+    """True for an endpoint only this machine can reach: 127.0.0.0/8, ::1, localhost, a Unix socket."""
+    proto, _, rest = str(endpoint).partition("/")
+    if proto.startswith("unixsock") or proto == "unixpipe":
+        return True
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    host = address.rsplit(":", 1)[0] if ":" in address else address
+    return is_loopback(host.strip("[]").lower())
 
 
 def is_loopback(host: str) -> bool:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 import threading
 import time
 from dataclasses import dataclass
@@ -18,8 +17,7 @@ from typing import Any
 
 import zenoh
 
-from pvp4real.common.config import ConfigError, NetConfig
-from pvp4real.common.config import is_loopback as is_loopback_host
+from pvp4real.common.config import ConfigError, NetConfig, endpoint_is_loopback
 
 log = logging.getLogger("pvp4real.transport")
 DEFAULT_LISTEN = ["tcp/127.0.0.1:0"]
@@ -80,14 +78,7 @@ class InsecureEndpointError(ConfigError):
     """A non-loopback endpoint without TLS + mTLS + user/password, and no `--insecure`."""
 
 
-def is_loopback(endpoint: str) -> bool:
-    """True for an endpoint only this machine can reach: 127.0.0.0/8, ::1, localhost, a Unix socket."""
-    proto, _, rest = str(endpoint).partition("/")
-    if proto.startswith("unixsock") or proto == "unixpipe":
-        return True
-    address = re.split(r"[?#]", rest, maxsplit=1)[0]
-    host = address.rsplit(":", 1)[0] if ":" in address else address
-    return is_loopback_host(host.strip("[]").lower())
+is_loopback = endpoint_is_loopback  # True for an endpoint only this machine can reach
 
 
 def _json(conf: zenoh.Config, key: str) -> Any:

@@ -97,6 +97,7 @@ class TeleopConfig(NetConfig):
 
     def rules(self) -> None:
         super().rules()
+        self.check_reachable_peer("teleop")
         if self.teleop_id and (len(self.teleop_id) > 64 or any(c in self.teleop_id for c in "/*$?#@ ")):
             raise ConfigError(f"teleop_id: at most 64 characters, without '/', '*', '$', '?', '#', '@' or spaces, "
                               f"got {self.teleop_id!r}")

@@ -22,10 +22,21 @@ def test_defaults_are_documented_and_valid() -> None:
 
 def test_toml_then_flags_override(tmp_path: Path) -> None:
     toml = tmp_path / "actor.toml"
-    toml.write_text('robot = "coco1"\nrate_hz = 10\nconnect = ["tcp/10.0.0.2:7447"]\nmulticast_scouting = true\n')
+    toml.write_text('robot = "coco1"\nrate_hz = 10\nmode = "client"\nconnect = ["tcp/10.0.0.2:7447"]\n'
+                    'multicast_scouting = true\n')
     cfg = c.parse(ActorConfig, ["--config", str(toml), "--rate-hz", "2.5", "--no-multicast-scouting"])
     assert cfg.robot == "coco1" and cfg.rate_hz == 2.5 and cfg.connect == ["tcp/10.0.0.2:7447"]
     assert cfg.multicast_scouting is False
+
+
+@pytest.mark.parametrize("cls", [ActorConfig, TeleopConfig])
+def test_a_peer_dialling_another_machine_from_loopback_is_refused_naming_client_mode(cls: type) -> None:
+    with pytest.raises(c.ConfigError, match="add --mode client") as err:
+        c.parse(cls, ["--connect", "tcp/10.0.0.2:7447"])
+    assert "\n" not in str(err.value)
+    for ok in (["--mode", "client", "--connect", "tcp/10.0.0.2:7447"], ["--connect", "tcp/127.0.0.1:7447"],
+               ["--connect", "tcp/10.0.0.2:7447", "--listen", "tcp/0.0.0.0:7448"]):
+        assert c.parse(cls, ok).connect
 
 
 def test_list_flags_take_commas() -> None:

@@ -27,9 +27,9 @@ def refused(argv: list[str]) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize("argv", [
     ["learner", "--listen", "tcp/0.0.0.0:{port}"],
     ["learner", "--mode", "client", "--connect", f"tcp/{UNREACHABLE}:{{port}}"],
-    ["actor", "--connect", f"tcp/{UNREACHABLE}:{{port}}", "--max-steps", "3"],
+    ["actor", "--mode", "client", "--connect", f"tcp/{UNREACHABLE}:{{port}}", "--max-steps", "3"],
     ["actor", "--listen", "tcp/[::]:{port}", "--max-steps", "3"],
-    ["teleop", "--device", "simulated", "--connect", f"tcp/{UNREACHABLE}:{{port}}"],
+    ["teleop", "--device", "simulated", "--mode", "client", "--connect", f"tcp/{UNREACHABLE}:{{port}}"],
     ["teleop", "--device", "simulated", "--multicast-scouting"],
     ["router", "--listen", "tcp/0.0.0.0:{port}"],
     ["learner", "--mode", "client", "--connect", f"tls/{UNREACHABLE}:{{port}}"],  # TLS alone is not enough
@@ -47,8 +47,10 @@ def test_an_exposed_endpoint_without_tls_and_auth_is_refused_in_one_line(argv: l
 
 @pytest.mark.slow
 def test_the_actor_with_insecure_runs_and_warns(tmp_path: Path) -> None:
-    """A peer's connect endpoint is retried in the background: the actor runs its steps and says it is exposed."""
+    """A peer's connect endpoint is retried in the background: the actor runs its steps and says it is exposed
+    (a peer dialling another machine must listen beyond loopback, or nothing routes the teleop to it)."""
     run = subprocess.run([*CLI, "actor", "--connect", f"tcp/{UNREACHABLE}:{free_port()}", "--insecure",
+                                "--listen", f"tcp/0.0.0.0:{free_port()}",
                                 "--max-steps", "3", "--speedup", "5"],
                          capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
     assert run.returncode == 0, run.stderr[-2000:]
