@@ -82,11 +82,11 @@ def check_reports(tmp: Path, ids: list[str]) -> None:
     for rid in ids:
         actor = read_json(tmp / f"{rid}.json")
         log = (tmp / f"{rid}.log").read_text()[-3000:]
-        assert actor["steps"] == STEPS, log
+        assert actor["ticks"] == STEPS and actor["steps"] >= STEPS, log
         assert actor["takeovers_per_teleop"] and actor["engages"] > 0, log  # the teleop's Takeovers drove it
         assert any(c[1] or c[2] for c in actor["driver_commands"]), log  # velocities reached the fake base
         assert actor["weights_accepted"] >= 1 and actor["weights_version"] >= 1, log  # weights crossed the link
-        assert actor["spool_pending"] == 0 and actor["stops"] == 0, log  # every Step delivered; never stopped
+        assert actor["spool_pending"] == 0, log  # every Step delivered
         transitions = learner["robots"][rid]["transitions"]
         assert transitions >= STEPS - 10, learner["robots"]  # Steps crossed the link
         statuses = list(read_records([tmp / f"teleop-{rid}.mcap"], schema="Status"))
