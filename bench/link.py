@@ -40,6 +40,7 @@ from pvp4real.bench.common import (
     stop_process,
     write_json,
 )
+from pvp4real.bench.latency import Teleop
 from pvp4real.bench.netns import LaptopAndRobots, RobotHost, why_unavailable
 from pvp4real.common.config import option
 
@@ -53,9 +54,16 @@ class LinkBench:
 
     task: Literal["follow", "nav"] = option("follow", "task (nav: the CNN policy's 4.3 MB Weights)")
     rate_mbit: list[float] = option([0.0], "link rate both ways in Mbit/s, one run each (0: unshaped)")
-    queue: Literal["fifo", "fq_codel"] = option("fq_codel", "the link's queue under tbf")
+    queue: Literal["fifo", "fq_codel"] = option("fifo", "the link's queue under tbf (fq_codel: where the kernel "
+                                                "has it)")
     queue_ms: float = option(100.0, "fifo: tbf's queue in ms at the rate", gt=0)
     duration: float = option(60.0, "seconds of driving per run", gt=0)
+    teleop: Literal["simulated", "scripted"] = option(
+        "simulated", "simulated: the simulated human as a process (the demo's); scripted: this process engages and "
+        "releases every --period-s (bench latency's probe: many engages, for the engage tail)")
+    period_s: float = option(0.25, "scripted: mean time between engage and release", gt=0)
+    sndbuf_kb: int = option(0, "the learner's TCP send buffer per link, KiB (Zenoh's so_sndbuf; 0: the system's)",
+                            ge=0)
     publish_every_s: float = learner_option("publish_every_s")
     batch_size: int = learner_option("batch_size", default=16, doc="learner minibatch (CPU: small)")
     keep: str = option("", "keep logs and stats in this folder (empty: a temporary one)")
@@ -113,24 +121,30 @@ def start_actor(host: RobotHost, cfg: LinkBench, hub: str, tmp: Path) -> subproc
 
 def one_run(cfg: LinkBench, rate: float, tmp: Path) -> dict[str, Any]:
     from pvp4real.common.config import NetConfig
-    from pvp4real.common.transport import open_session
 
     with LaptopAndRobots() as hosts:
         host = hosts.add_robot()
         hosts.shape(rate, cfg.queue, cfg.queue_ms)
         hub = f"tcp/{host.laptop}:{PORT}"
         client = ["--mode", "client", "--connect", hub, "--insecure"]
-        learner = launch(["learner", "--task", cfg.task, "--listen", hub, "--insecure", "--run-dir",
+        listen = f"{hub}#so_sndbuf={cfg.sndbuf_kb * 1024}" if cfg.sndbuf_kb else hub
+        learner = launch(["learner", "--task", cfg.task, "--listen", listen, "--insecure", "--run-dir",
                           str(tmp / "run"), "--batch-size", str(cfg.batch_size), "--publish-every-s",
                           str(cfg.publish_every_s), "--device", "cpu"], tmp / "learner.log", background=True)
         teleop = actor = None
         try:
-            time.sleep(0.5)
-            with open_session(NetConfig(mode="client", connect=[hub], insecure=True)) as session:
+            with _open_when_listening(NetConfig(mode="client", connect=[hub], insecure=True), learner) as session:
                 watch = LaptopWatch(session)
-                teleop = launch(["teleop", "--robot", ROBOT, "--device", "simulated", *client], tmp / "teleop.log")
+                scripted = Teleop(session, ROBOT, cfg.period_s) if cfg.teleop == "scripted" else None
+                if scripted is None:
+                    teleop = launch(["teleop", "--robot", ROBOT, "--device", "simulated", *client],
+                                    tmp / "teleop.log")
                 actor = start_actor(host, cfg, hub, tmp)
+                if scripted is not None:
+                    scripted.thread.start()
                 _drive(cfg.duration, tmp, actor)
+                if scripted is not None:
+                    scripted.close()
                 stop_process(actor, timeout=60)
                 watch.close()
         finally:
@@ -140,6 +154,20 @@ def one_run(cfg: LinkBench, rate: float, tmp: Path) -> dict[str, Any]:
             stop_process(learner, timeout=120)
     return figures(json.loads((tmp / "actor.json").read_text()),
                    json.loads((tmp / "run" / "stats.json").read_text()), watch, rate, cfg)
+
+
+def _open_when_listening(net: Any, learner: subprocess.Popen, timeout: float = 120.0) -> Any:
+    """A client session to the learner, once it listens (it imports torch first)."""
+    from pvp4real.common.transport import open_session
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return open_session(net)
+        except Exception:
+            if learner.poll() is not None or time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
 
 
 def _drive(duration: float, tmp: Path, actor: subprocess.Popen) -> None:
@@ -164,7 +192,8 @@ def figures(actor: dict[str, Any], learner: dict[str, Any], watch: LaptopWatch, 
             cfg: LinkBench) -> dict[str, Any]:
     received = learner.get("robots", {}).get(ROBOT, {}).get("steps", 0)
     sizes = watch.sizes
-    return {"rate_mbit": rate or None, "queue": cfg.queue if rate else "-", "task": cfg.task,
+    return {"rate_mbit": rate or None, "queue": cfg.queue if rate else "-", "task": cfg.task, "teleop": cfg.teleop,
+            "sndbuf_kb": cfg.sndbuf_kb or None,
             **_p(actor["engage_latency_ms"], "engage"), **_p(actor["weights_latency_ms"], "weights"),
             **_p(watch.ages_ms(), "age"), "stops": actor["stops"], "steps_published": actor["steps"],
             "steps_received": received, "steps_lost": actor["steps"] - received,
@@ -175,7 +204,9 @@ def figures(actor: dict[str, Any], learner: dict[str, Any], watch: LaptopWatch, 
 
 
 COLUMNS = (Column("rate", "rate_mbit", "g"), Column("queue", "queue", align="<"), Column("task", "task", align="<"),
-           Column("engage p50", "engage_p50_ms", ".1f"), Column("p99", "engage_p99_ms", ".1f"),
+           Column("teleop", "teleop", align="<"), Column("sndbuf", "sndbuf_kb"),
+           Column("engages", "engage_n"), Column("engage p50", "engage_p50_ms", ".1f"),
+           Column("p99", "engage_p99_ms", ".1f"),
            Column("max", "engage_max_ms", ".1f"), Column("weights p50", "weights_p50_ms", ".0f"),
            Column("p99", "weights_p99_ms", ".0f"), Column("max", "weights_max_ms", ".0f"),
            Column("age p50", "age_p50_ms", ".0f"), Column("p99", "age_p99_ms", ".0f"),

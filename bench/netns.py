@@ -106,7 +106,10 @@ class LaptopAndRobots:
                 sh(*prefix, "tc", "qdisc", "replace", "dev", dev, "root", "handle", "1:", "tbf", "rate",
                    f"{rate_mbit}mbit", "burst", str(burst), "latency", f"{latency_ms}ms")
                 if queue == "fq_codel":
-                    sh(*prefix, "tc", "qdisc", "add", "dev", dev, "parent", "1:1", "handle", "10:", "fq_codel")
+                    try:
+                        sh(*prefix, "tc", "qdisc", "add", "dev", dev, "parent", "1:1", "handle", "10:", "fq_codel")
+                    except RuntimeError as exc:
+                        raise RuntimeError(f"this kernel has no fq_codel qdisc (sch_fq_codel): {exc}") from None
 
     def close(self) -> None:
         for host in self.robots:
