@@ -6,17 +6,28 @@ from __future__ import annotations
 
 import logging
 import subprocess
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
+from pvp4real.bench.netns import LaptopAndRobots, why_unavailable
 from pvp4real.common import transport
 from pvp4real.common.config import NetConfig
 from pvp4real.common.router import router_config
 from tests.conftest import free_port
 from tests.system_helpers import CLI, interrupt, start, wait_for
 
-UNREACHABLE = "192.0.2.1"  # TEST-NET-1 (RFC 5737): never routed, so nothing is ever reached there
+
+@pytest.fixture
+def far() -> Iterator[str]:
+    """A non-loopback address that is this test's own: a network namespace's end of a veth pair, removed after
+    (no other address is ever a target)."""
+    why = why_unavailable()
+    if why:
+        pytest.skip(f"cannot make network namespaces: {why}")
+    with LaptopAndRobots() as hosts:
+        yield hosts.add_robot().addr
 
 
 def refused(argv: list[str]) -> subprocess.CompletedProcess:
@@ -26,17 +37,18 @@ def refused(argv: list[str]) -> subprocess.CompletedProcess:
 @pytest.mark.slow
 @pytest.mark.parametrize("argv", [
     ["learner", "--listen", "tcp/0.0.0.0:{port}"],
-    ["learner", "--mode", "client", "--connect", f"tcp/{UNREACHABLE}:{{port}}"],
-    ["actor", "--mode", "client", "--connect", f"tcp/{UNREACHABLE}:{{port}}", "--max-steps", "3"],
+    ["learner", "--mode", "client", "--connect", "tcp/{far}:{port}"],
+    ["actor", "--mode", "client", "--connect", "tcp/{far}:{port}", "--max-steps", "3"],
     ["actor", "--listen", "tcp/[::]:{port}", "--max-steps", "3"],
-    ["teleop", "--device", "simulated", "--mode", "client", "--connect", f"tcp/{UNREACHABLE}:{{port}}"],
+    ["teleop", "--device", "simulated", "--mode", "client", "--connect", "tcp/{far}:{port}"],
     ["teleop", "--device", "simulated", "--multicast-scouting"],
     ["router", "--listen", "tcp/0.0.0.0:{port}"],
-    ["learner", "--mode", "client", "--connect", f"tls/{UNREACHABLE}:{{port}}"],  # TLS alone is not enough
+    ["learner", "--mode", "client", "--connect", "tls/{far}:{port}"],  # TLS alone is not enough
 ], ids=lambda a: " ".join(a[:3]))
-def test_an_exposed_endpoint_without_tls_and_auth_is_refused_in_one_line(argv: list[str], tmp_path: Path) -> None:
+def test_an_exposed_endpoint_without_tls_and_auth_is_refused_in_one_line(argv: list[str], tmp_path: Path,
+                                                                        far: str) -> None:
     port = free_port()
-    run = refused([a.format(port=port) for a in argv] + (["--run-dir", str(tmp_path / "run")]
+    run = refused([a.format(port=port, far=far) for a in argv] + (["--run-dir", str(tmp_path / "run")]
                                                           if argv[0] == "learner" else []))
     lines = run.stderr.strip().splitlines()
     assert run.returncode == 2, run.stderr[-2000:]
@@ -46,16 +58,16 @@ def test_an_exposed_endpoint_without_tls_and_auth_is_refused_in_one_line(argv: l
 
 
 @pytest.mark.slow
-def test_the_actor_with_insecure_runs_and_warns(tmp_path: Path) -> None:
+def test_the_actor_with_insecure_runs_and_warns(tmp_path: Path, far: str) -> None:
     """A peer's connect endpoint is retried in the background: the actor runs its steps and says it is exposed
     (a peer dialling another machine must listen beyond loopback, or nothing routes the teleop to it)."""
-    run = subprocess.run([*CLI, "actor", "--connect", f"tcp/{UNREACHABLE}:{free_port()}", "--insecure",
+    run = subprocess.run([*CLI, "actor", "--connect", f"tcp/{far}:{free_port()}", "--insecure",
                                 "--listen", f"tcp/0.0.0.0:{free_port()}",
                                 "--max-steps", "3", "--speedup", "5"],
                          capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
     assert run.returncode == 0, run.stderr[-2000:]
     warnings = [line for line in run.stderr.splitlines() if "INSECURE" in line]
-    assert len(warnings) >= 1 and f"connects to tcp/{UNREACHABLE}" in warnings[0], run.stderr[-2000:]
+    assert len(warnings) >= 1 and f"connects to tcp/{far}" in warnings[0], run.stderr[-2000:]
 
 
 @pytest.mark.slow
