@@ -19,7 +19,10 @@ Rules, in order:
 4. the policy's a_n drives, unless it is non-finite (zero for that tick, counted) or older than
    `proposal_timeout_s` (a stalled actor: zero, never its old command repeated).
 A Takeover counts as fresh while `now - sent_at <= deadline_s`, with `sent_at` its arrival corrected by the
-sender's clock (`takeovers.SenderClock`); one that arrives already older is not applied.
+sender's clock (`takeovers.SenderClock`: its arrival against the smallest offset of that teleop's messages of
+the last 10 s); one that arrives already older is not applied (`stale`), nor an engage before the sender's
+clock is known (`unjudged`: fewer than 3 earlier messages). A seq that goes back is a restarted sender: its
+old message and clock are forgotten.
 """
 
 from __future__ import annotations
@@ -152,14 +155,9 @@ class Arbiter:
         slot = self._slots.get(msg.teleop) or self._new_slot(msg.teleop)
         if slot is None:
             return "no_slot"
-        if slot.msg is not None and msg.seq <= slot.msg.seq:
-            return "old"  # replayed or out of order
-        critical = slot.msg is None or (msg.engaged, msg.estop) != (slot.msg.engaged, slot.msg.estop)
-        if not slot.rate.take(now) and not critical:
-            return "rate_limited"
-        age = slot.clock.age(now, msg.t)
-        if age > self.deadline_s:
-            return "stale"  # composed long before it arrived (a frozen sender): never applied
+        age = self._admit(slot, msg, now)
+        if isinstance(age, str):
+            return age
         self._accepted += 1
         if msg.engaged and not (slot.msg is not None and slot.msg.engaged):
             slot.engaged_since, slot.engaged_order = now, self._accepted
@@ -171,6 +169,28 @@ class Arbiter:
             return "unannounced"
         self._routed_sim_seq = max(self._routed_sim_seq, msg.sim_seq)
         return "accepted"
+
+    def _admit(self, slot: Slot, msg: TakeoverMsg, now: float) -> float | str:
+        """The message's estimated age on arrival (`SenderClock`), or why it is refused."""
+        if slot.msg is not None and msg.seq == slot.msg.seq:
+            return "old"  # a duplicate or a replay
+        critical = slot.msg is None or (msg.engaged, msg.estop) != (slot.msg.engaged, slot.msg.estop)
+        if slot.msg is not None and msg.seq < slot.msg.seq:
+            self._restarted(slot)  # its seq counts from 0 again: a restarted sender, a new clock
+        if not slot.rate.take(now) and not critical:
+            return "rate_limited"
+        age = slot.clock.age(now, msg.t)
+        if age > self.deadline_s:
+            return "stale"  # arrived later than the window's best by more than the deadline: never applied
+        if msg.engaged and not slot.clock.judged():
+            return "unjudged"  # an engage before its sender's clock is known (its first messages)
+        return age
+
+    def _restarted(self, slot: Slot) -> None:
+        log.warning("teleop %s restarted (its seq went back): its clock is judged anew", slot.teleop)
+        slot.clock.restart()
+        slot.msg, slot.sent_at = None, -math.inf  # its old messages neither drive nor count as fresh any more
+        slot.engaged_since, slot.engaged_order = math.inf, 0
 
     def _new_slot(self, teleop: str) -> Slot | None:
         if len(self._slots) >= MAX_SLOTS:

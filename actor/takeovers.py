@@ -5,18 +5,21 @@ import OpenCV or torch. `decode_takeover` accepts exactly what `protocol.encode(
 checks the size before unpacking and msgpack's container limits while unpacking, so nothing large is
 ever allocated.
 
-Freshness by the sender's clock: per teleop, `offset = arrival - t_sender` (clock offset plus
-this message's delay). `SenderClock` keeps a reference, the smallest offset seen, allowed to rise by at
-most `RISE_PER_S` seconds per second (so a permanent change of route or a drifting clock is forgotten
-slowly); a message's estimated age on arrival is `offset - reference`. A message composed before a freeze
-and sent after it has an offset larger by the freeze, so it arrives already old.
-Bound: the estimate is at most `d_min + RISE_PER_S * gap` below the true age (`d_min` the smallest delay
-seen, `gap` the time since that teleop's previous message), never above it; the first message of a new
-teleop is judged by arrival alone (its estimated age is 0).
+Freshness by the sender's clock (`SenderClock`): per teleop, `offset = arrival - t_sender` (the two clocks'
+offset plus this message's delay). The reference is the smallest offset among that teleop's earlier messages
+that arrived in the last `WINDOW_S` seconds; a message's estimated age on arrival is `offset - reference`:
+how much later it arrived than the best of them. A message composed (or read) before its sender paused and
+sent after it carries its old `t`, so its offset is larger by the pause, whatever the sender checked first.
+Bound: the estimate is at most `d_ref + skew x WINDOW_S` below the true age, `d_ref` the delay of the
+reference message (the smallest of the window's) and `skew` the clocks' rate difference (100 ppm: 1 ms).
+A teleop's first messages, and the first after a `t` that went back (a restarted or reset clock) or a window
+left empty (a sender silent for `WINDOW_S`), have no reference: judged by arrival alone, and `judged()` is
+False until `MIN_HISTORY` earlier messages are in the window (the guard accepts no engage before).
 """
 
 from __future__ import annotations
 
+import collections
 import math
 import struct
 from dataclasses import dataclass
@@ -27,7 +30,9 @@ TAKEOVER_MAX_BYTES = 1024  # protocol.Takeover.MAX_BYTES
 MAX_STRING = 256
 PROTOCOL_VERSION = 1
 FIELDS = frozenset({"k", "v", "robot", "t", "seq", "engaged", "a_h", "device", "estop", "teleop", "sim_seq"})
-RISE_PER_S = 0.01  # the reference offset may rise 10 ms per second: forgets a slower route in ~30 s per 0.3 s
+WINDOW_S = 10.0  # the reference is the best offset of this long: its drift error is skew x 10 s (1 ms at 100 ppm)
+BUCKET_S = 1.0  # the window moves in steps of this (WINDOW_S / BUCKET_S numbers kept per teleop)
+MIN_HISTORY = 3  # earlier messages in the window before an engage is judged (0.1 s of a 20 Hz stream)
 
 
 class TakeoverError(ValueError):
@@ -96,19 +101,42 @@ def decode_takeover(data: bytes) -> TakeoverMsg:
 
 
 class SenderClock:
-    """One teleop's clock against ours: the estimated age of each of its messages on arrival."""
+    """One teleop's clock against ours: each message's estimated age on arrival, against the smallest offset
+    of its earlier messages in the last `window_s` (kept as the smallest per `bucket_s`: bounded memory)."""
 
-    def __init__(self, rise_per_s: float = RISE_PER_S) -> None:
-        self.rise_per_s = rise_per_s
-        self.reference = math.inf
-        self.last_arrival = -math.inf
+    def __init__(self, window_s: float = WINDOW_S, bucket_s: float = BUCKET_S) -> None:
+        self.window_s, self.bucket_s = window_s, bucket_s
+        self._buckets: collections.deque[list] = collections.deque()  # [index, smallest offset, count], oldest first
+        self.last_t = -math.inf
+        self.history = 0  # how many earlier messages the last age was judged against (0: none, by arrival alone)
+
+    def restart(self) -> None:
+        """A new clock (a restarted sender): nothing it said before is a reference any more."""
+        self._buckets.clear()
+        self.last_t = -math.inf
 
     def age(self, arrival: float, t_sender: float) -> float:
+        """The message's age on arrival (0 without a reference); then it joins the window."""
+        if t_sender < self.last_t:
+            self.restart()  # the sender's clock went back: a restart or a reset, a new clock
+        index = math.floor(arrival / self.bucket_s)
+        keep = int(self.window_s / self.bucket_s)
+        while self._buckets and self._buckets[0][0] <= index - keep:
+            self._buckets.popleft()
         offset = arrival - t_sender
-        allowed = self.reference + self.rise_per_s * max(0.0, arrival - self.last_arrival)
-        self.reference = min(offset, allowed)
-        self.last_arrival = arrival
-        return offset - self.reference
+        self.history = sum(b[2] for b in self._buckets)
+        estimate = max(0.0, offset - min(b[1] for b in self._buckets)) if self._buckets else 0.0
+        if self._buckets and self._buckets[-1][0] == index:
+            self._buckets[-1][1] = min(self._buckets[-1][1], offset)
+            self._buckets[-1][2] += 1
+        else:
+            self._buckets.append([index, offset, 1])
+        self.last_t = t_sender
+        return estimate
+
+    def judged(self) -> bool:
+        """Whether the last age had enough history behind it for an engage (`MIN_HISTORY` earlier messages)."""
+        return self.history >= MIN_HISTORY
 
 
 class RateLimit:

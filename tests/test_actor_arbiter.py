@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pvp4real.actor.arbiter import Arbiter
-from pvp4real.actor.takeovers import SenderClock, TakeoverError, decode_takeover
+from pvp4real.actor.takeovers import MIN_HISTORY, WINDOW_S, SenderClock, TakeoverError, decode_takeover
 from pvp4real.common.protocol import Takeover, encode
 
 
@@ -63,7 +63,9 @@ def attended(teleops: tuple[str, ...] = ("pad-a",)) -> tuple[Arbiter, RecordingR
     arbiter, robot, clock, modes = make()
     arbiter.set_alive(set(teleops))
     pad = Teleop(clock, teleops[0])
-    assert arbiter.offer(pad.msg(False)) == "accepted"
+    for _ in range(MIN_HISTORY):  # a teleop's released stream from its start: its clock is known before it engages
+        assert arbiter.offer(pad.msg(False)) == "accepted"
+        clock.now += 0.05
     arbiter.propose((0.1, 0.0))
     arbiter.update()
     return arbiter, robot, clock, modes, pad
@@ -144,16 +146,101 @@ def test_a_message_composed_long_before_it_arrived_is_not_applied() -> None:
     assert arbiter.mode == "human"
 
 
-def test_sender_clock_bound_frozen_sender_and_slow_route() -> None:
+def _stream(clock: SenderClock, sent: float, seconds: float, delay: float = 0.002, offset: float = 5.0,
+            hz: float = 20.0) -> tuple[float, list[float]]:
+    """A sender's messages at `hz` for `seconds` from `sent` (its clock: ours minus `offset`), each arriving
+    `delay` after it was sent; returns the next send instant and each message's estimated age."""
+    ages = []
+    for _ in range(round(seconds * hz)):
+        ages.append(clock.age(sent + offset + delay, sent))
+        sent += 1.0 / hz
+    return sent, ages
+
+
+def test_sender_clock_a_paused_sender_is_seen_as_late_as_its_pause_whatever_its_own_clock_says() -> None:
+    rng = np.random.default_rng(1)
+    clock, sent = SenderClock(), 100.0
+    for _ in range(200):  # 10 s at 20 Hz, 1-20 ms late each (a busy box, a WiFi link)
+        delay = float(rng.uniform(0.001, 0.02))
+        assert clock.age(sent + 5.0 + delay, sent) <= delay  # never older than it is
+        sent += 0.05
+    for pause in (0.31, 0.5, 2.0, 8.0):  # composed (after its own checks), paused, then sent: its old t
+        estimate = clock.age(sent + 5.0 + pause, sent)
+        assert pause - 0.02 <= estimate <= pause and clock.judged()  # short by at most the reference's delay
+        sent += 0.05
+    assert len(clock._buckets) <= WINDOW_S + 1  # bounded memory: one number per second of the window
+
+
+def test_sender_clock_forgets_a_slower_route_after_the_window_and_reads_skew_within_its_bound() -> None:
     clock = SenderClock()
-    assert clock.age(10.0, 3.0) == 0.0  # the first message: judged by arrival only
-    assert clock.age(10.05, 3.05) == pytest.approx(0.0)
-    # composed, then frozen 1.95 s before it was sent: seen at most RISE_PER_S x gap (2 s) short of its true age
-    assert 1.95 - 0.01 * 2.0 - 1e-9 <= clock.age(12.05, 3.1) <= 1.95
-    # the route gets 0.1 s slower for good: the excess is forgotten at 10 ms a second, never faster
-    ages = [clock.age(13.0 + k, 13.0 + k - 7.1) for k in range(20)]
-    # (the reference rose 10 ms/s since its last minimum, at 10.05 s)
-    assert ages[0] == pytest.approx(0.1 - 0.01 * (13.0 - 10.05)) and ages[-1] < ages[0] and min(ages) >= 0
+    sent, _ = _stream(clock, 100.0, 5.0)
+    _, ages = _stream(clock, sent, 12.0, delay=0.402)  # the route gets 0.4 s slower for good
+    assert ages[0] == pytest.approx(0.4) and ages[-1] == pytest.approx(0.0)
+    held = ages[:int((WINDOW_S - 1.5) * 20)]  # the old best stays in the window 9-10 s after it arrived
+    assert all(a == pytest.approx(0.4) for a in held)
+    for ppm in (100.0, -100.0):  # the sender's clock runs fast / slow: 10 minutes at 20 Hz, 2 ms late each
+        clock, worst = SenderClock(), 0.0
+        for k in range(12_000):
+            ours = 0.05 * k
+            worst = max(worst, abs(clock.age(ours + 0.002, ours * (1 + ppm * 1e-6))))
+        assert worst <= abs(ppm) * 1e-6 * WINDOW_S + 1e-9
+
+
+def test_sender_clock_a_clock_that_goes_back_or_a_silent_window_is_judged_anew() -> None:
+    clock = SenderClock()
+    sent, _ = _stream(clock, 100.0, 1.0)
+    now = sent + 5.002
+    assert clock.age(now, sent) == pytest.approx(0.0) and clock.judged()
+    assert clock.age(now + 0.05, 3.0) == 0.0 and not clock.judged()  # t went back: a restarted clock, no reference
+    for k in range(1, MIN_HISTORY + 1):
+        clock.age(now + 0.05 * (k + 1), 3.0 + 0.05 * k)
+    assert clock.judged()
+    assert clock.age(now + 0.5, 1000.0) == 0.0  # jumped ahead: a smaller offset, the new reference at once
+    assert clock.age(now + 0.55, 1000.05) == pytest.approx(0.0)
+    assert clock.age(now + 0.55 + WINDOW_S + 1.0, 1000.1) == 0.0 and not clock.judged()  # silent a window: unknown
+
+
+def test_an_engage_needs_its_senders_clock_known_and_any_delay_past_the_deadline_is_refused() -> None:
+    arbiter, robot, clock, _ = make()
+    arbiter.set_alive({"pad-a"})
+    pad = Teleop(clock)
+    outcomes = []
+    for _ in range(MIN_HISTORY + 1):  # a teleop that starts with its deadman down
+        outcomes.append(arbiter.offer(pad.msg(True, (1.0, 1.0))))
+        arbiter.update()
+        clock.now += 0.05
+    assert outcomes == ["unjudged"] * MIN_HISTORY + ["accepted"] and arbiter.mode == "human"
+    rng = np.random.default_rng(2)
+    for _ in range(50):  # pauses between compose and send, each past the deadline, the stream busy between them
+        for _ in range(5):
+            arbiter.offer(pad.msg(True, (0.5, 0.0), composed_ago=float(rng.uniform(0.0, 0.02))))
+            clock.now += 0.05
+        pause = float(rng.uniform(0.301, 3.0))
+        clock.now += pause
+        assert arbiter.offer(pad.msg(True, (1.0, -1.0), composed_ago=pause)) == "stale"
+        arbiter.update()
+        assert arbiter.mode == "stopped" and (2.0, -1.0) not in robot.sent
+        clock.now += 0.05
+        arbiter.offer(pad.msg(False))
+        arbiter.update()
+
+
+def test_a_restarted_sender_is_a_new_clock_its_engage_waits_for_its_history() -> None:
+    arbiter, robot, clock, _, pad = attended()
+    arbiter.offer(pad.msg(True, (0.5, 0.0)))
+    arbiter.update()
+    assert arbiter.mode == "human"
+    pad.seq, pad.offset = 0, -40.0  # restarted with the same id: seq from 0 again, another clock
+    assert arbiter.offer(pad.msg(True, (0.25, 0.0))) == "unjudged"
+    arbiter.update()
+    assert arbiter.mode == "stopped" and robot.sent[-1] == (0.0, 0.0)  # its old message no longer drives
+    for _ in range(MIN_HISTORY):
+        clock.now += 0.05
+        arbiter.offer(pad.msg(False))
+    clock.now += 0.05
+    assert arbiter.offer(pad.msg(True, (0.25, 0.0))) == "accepted"
+    arbiter.update()
+    assert arbiter.mode == "human" and robot.sent[-1] == (0.5, 0.0)
 
 
 def test_teleop_gone_while_engaged_stops_and_the_policy_does_not_take_over() -> None:
