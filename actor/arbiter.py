@@ -20,7 +20,7 @@ Rules, in order:
    `proposal_timeout_s` (a stalled actor: zero, never its old command repeated).
 A Takeover counts as fresh while `now - sent_at <= deadline_s`, with `sent_at` its arrival corrected by the
 sender's clock (`takeovers.SenderClock`: its arrival against the smallest offset of that teleop's messages of
-the last 10 s); one that arrives already older is not applied (`stale`), nor an engage before the sender's
+the last 30 s); one that arrives already older is not applied (`stale`), nor an engage before the sender's
 clock is known (`unjudged`: fewer than 3 earlier messages). A seq that goes back is a restarted sender: its
 old message and clock are forgotten.
 """

@@ -11,7 +11,9 @@ that arrived in the last `WINDOW_S` seconds; a message's estimated age on arriva
 how much later it arrived than the best of them. A message composed (or read) before its sender paused and
 sent after it carries its old `t`, so its offset is larger by the pause, whatever the sender checked first.
 Bound: the estimate is at most `d_ref + skew x WINDOW_S` below the true age, `d_ref` the delay of the
-reference message (the smallest of the window's) and `skew` the clocks' rate difference (100 ppm: 1 ms).
+reference message (the smallest of the window's) and `skew` the clocks' rate difference (100 ppm: 3 ms).
+So a pause of any length is seen whole, as long as one message of the window was timely; a delay that
+creeps up by less than the deadline over the window (10 ms/s) is judged against its own recent best.
 A teleop's first messages, and the first after a `t` that went back (a restarted or reset clock) or a window
 left empty (a sender silent for `WINDOW_S`), have no reference: judged by arrival alone, and `judged()` is
 False until `MIN_HISTORY` earlier messages are in the window (the guard accepts no engage before).
@@ -30,7 +32,7 @@ TAKEOVER_MAX_BYTES = 1024  # protocol.Takeover.MAX_BYTES
 MAX_STRING = 256
 PROTOCOL_VERSION = 1
 FIELDS = frozenset({"k", "v", "robot", "t", "seq", "engaged", "a_h", "device", "estop", "teleop", "sim_seq"})
-WINDOW_S = 10.0  # the reference is the best offset of this long: its drift error is skew x 10 s (1 ms at 100 ppm)
+WINDOW_S = 30.0  # the reference is the best offset of this long: its drift error is skew x 30 s (3 ms at 100 ppm)
 BUCKET_S = 1.0  # the window moves in steps of this (WINDOW_S / BUCKET_S numbers kept per teleop)
 MIN_HISTORY = 3  # earlier messages in the window before an engage is judged (0.1 s of a 20 Hz stream)
 

@@ -198,11 +198,14 @@ def hostile(args: argparse.Namespace) -> int:
     return 0
 
 
-def busy(_args: argparse.Namespace) -> int:
-    """Keeps one core busy until killed."""
+def busy(args: argparse.Namespace) -> int:
+    """Keeps one core busy until killed, or for `--seconds` (> 0)."""
+    end = time.monotonic() + args.seconds if args.seconds > 0 else float("inf")
     x = 0
-    while True:
-        x = (x * 31 + 7) % 1_000_003
+    while time.monotonic() < end:
+        for _ in range(10_000):
+            x = (x * 31 + 7) % 1_000_003
+    return 0
 
 
 def role_main(argv: list[str]) -> int:
@@ -214,6 +217,7 @@ def role_main(argv: list[str]) -> int:
     parser.add_argument("--log", default=os.devnull)
     parser.add_argument("--kinds", default=",".join(HOSTILE_KINDS))
     parser.add_argument("--bomb-cap", type=int, default=1 << 21)
+    parser.add_argument("--seconds", type=float, default=0.0, help="busy: stop after this long (0: when killed)")
     args = parser.parse_args(argv)
     return {"person": person, "hostile": hostile, "busy": busy}[args.role](args)
 

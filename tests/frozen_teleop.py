@@ -4,7 +4,9 @@ can freeze itself (SIGSTOP) between reading its device and sending the Takeover.
 `python -m tests.frozen_teleop HUB TELEOP_ID`; stdin lines: `engage X Y`, `release`, `freeze-read X Y` (the
 next reading is engaged with X Y; the process stops right after reading it, before the client composes the
 Takeover; later readings are released), `freeze-send X Y` (the same, but it stops inside the sink, after the
-client's own freshness check, just before the put). Before each freeze it prints `frozen READ_AT` (monotonic)."""
+client's own freshness check, just before the put). Before each freeze it prints `frozen READ_AT` (monotonic);
+a `freeze-send` also prints `last-put T` (when the Takeover before it was put: the last one before the freeze)
+and, once resumed, `put-frozen T` (when the frozen one was put)."""
 
 from __future__ import annotations
 
@@ -72,12 +74,18 @@ class FreezingSink(ZenohSink):
     """Stops the process just before putting the armed reading (after the client's freshness check)."""
 
     armed: np.ndarray | None = None  # the action of the reading to freeze on
+    last_put = -1.0
 
     def send(self, msg: Takeover, changed: bool) -> None:
-        if self.armed is not None and msg.engaged and np.array_equal(msg.a_h, self.armed):
+        frozen = self.armed is not None and msg.engaged and np.array_equal(msg.a_h, self.armed)
+        if frozen:
             self.armed = None
+            print(f"last-put {self.last_put:.9f}", flush=True)
             os.kill(os.getpid(), signal.SIGSTOP)
         super().send(msg, changed)
+        self.last_put = time.monotonic()
+        if frozen:
+            print(f"put-frozen {self.last_put:.9f}", flush=True)
 
 
 SINK: FreezingSink

@@ -174,10 +174,14 @@ def test_sender_clock_a_paused_sender_is_seen_as_late_as_its_pause_whatever_its_
 def test_sender_clock_forgets_a_slower_route_after_the_window_and_reads_skew_within_its_bound() -> None:
     clock = SenderClock()
     sent, _ = _stream(clock, 100.0, 5.0)
-    _, ages = _stream(clock, sent, 12.0, delay=0.402)  # the route gets 0.4 s slower for good
+    _, ages = _stream(clock, sent, WINDOW_S + 2.0, delay=0.402)  # the route gets 0.4 s slower for good
     assert ages[0] == pytest.approx(0.4) and ages[-1] == pytest.approx(0.0)
-    held = ages[:int((WINDOW_S - 1.5) * 20)]  # the old best stays in the window 9-10 s after it arrived
+    held = ages[:int((WINDOW_S - 1.5) * 20)]  # the old best stays in the window 29-30 s after it arrived
     assert all(a == pytest.approx(0.4) for a in held)
+    clock = SenderClock()
+    sent, _ = _stream(clock, 100.0, 5.0)
+    creep = [clock.age(sent + 0.05 * k + 5.002 + 0.012 * 0.05 * k, sent + 0.05 * k) for k in range(40 * 20)]
+    assert max(creep) > 0.3  # a delay creeping up 12 ms a second: past the deadline within the window
     for ppm in (100.0, -100.0):  # the sender's clock runs fast / slow: 10 minutes at 20 Hz, 2 ms late each
         clock, worst = SenderClock(), 0.0
         for k in range(12_000):
