@@ -10,13 +10,17 @@ offset plus this message's delay). The reference is the smallest offset among th
 that arrived in the last `WINDOW_S` seconds; a message's estimated age on arrival is `offset - reference`:
 how much later it arrived than the best of them. A message composed (or read) before its sender paused and
 sent after it carries its old `t`, so its offset is larger by the pause, whatever the sender checked first.
-Bound: the estimate is at most `d_ref + skew x WINDOW_S` below the true age, `d_ref` the delay of the
-reference message (the smallest of the window's) and `skew` the clocks' rate difference (100 ppm: 3 ms).
-So a pause of any length is seen whole, as long as one message of the window was timely; a delay that
-creeps up by less than the deadline over the window (10 ms/s) is judged against its own recent best.
+The reference message's own delay `d_ref` is unknown (it is mixed with the clocks' offset): it is taken to be
+`ASSUMED_DELAY_S`, so the age judged is `offset - reference + ASSUMED_DELAY_S`.
+Bound: the age judged is at most `max(0, d_ref + skew x WINDOW_S - ASSUMED_DELAY_S)` below the true age
+(`skew` the clocks' rate difference: 3 ms at 100 ppm): never below it while the sender's best delay of the
+window and the drift stay within 5 ms (one host, a LAN). So a pause of any length is seen whole, as long as
+one message of the window was timely; a delay that creeps up by less than the deadline over the window
+(10 ms/s) is judged against its own recent best.
 A teleop's first messages, and the first after a `t` that went back (a restarted or reset clock) or a window
-left empty (a sender silent for `WINDOW_S`), have no reference: judged by arrival alone, and `judged()` is
-False until `MIN_HISTORY` earlier messages are in the window (the guard accepts no engage before).
+left empty (a sender silent for `WINDOW_S`), have no reference: judged by arrival alone (`ASSUMED_DELAY_S`),
+and `judged()` is False until `MIN_HISTORY` earlier messages are in the window (the guard accepts no engage
+before).
 """
 
 from __future__ import annotations
@@ -35,6 +39,10 @@ FIELDS = frozenset({"k", "v", "robot", "t", "seq", "engaged", "a_h", "device", "
 WINDOW_S = 30.0  # the reference is the best offset of this long: its drift error is skew x 30 s (3 ms at 100 ppm)
 BUCKET_S = 1.0  # the window moves in steps of this (WINDOW_S / BUCKET_S numbers kept per teleop)
 MIN_HISTORY = 3  # earlier messages in the window before an engage is judged (0.1 s of a 20 Hz stream)
+# the window's best message is taken to have been this late (its true delay cannot be told from the clocks'
+# offset): loopback's or a LAN's best case plus 3 ms of drift over the window; a sender whose best delay is
+# larger is judged younger than it is by the excess
+ASSUMED_DELAY_S = 0.005
 
 
 class TakeoverError(ValueError):
@@ -106,8 +114,9 @@ class SenderClock:
     """One teleop's clock against ours: each message's estimated age on arrival, against the smallest offset
     of its earlier messages in the last `window_s` (kept as the smallest per `bucket_s`: bounded memory)."""
 
-    def __init__(self, window_s: float = WINDOW_S, bucket_s: float = BUCKET_S) -> None:
-        self.window_s, self.bucket_s = window_s, bucket_s
+    def __init__(self, window_s: float = WINDOW_S, bucket_s: float = BUCKET_S,
+                 assumed_delay_s: float = ASSUMED_DELAY_S) -> None:
+        self.window_s, self.bucket_s, self.assumed_delay_s = window_s, bucket_s, assumed_delay_s
         self._buckets: collections.deque[list] = collections.deque()  # [index, smallest offset, count], oldest first
         self.last_t = -math.inf
         self.history = 0  # how many earlier messages the last age was judged against (0: none, by arrival alone)
@@ -118,7 +127,8 @@ class SenderClock:
         self.last_t = -math.inf
 
     def age(self, arrival: float, t_sender: float) -> float:
-        """The message's age on arrival (0 without a reference); then it joins the window."""
+        """The message's age on arrival: its delay beyond the window's best, plus the best's assumed delay
+        (without a reference: the assumed delay alone, judged by arrival); then it joins the window."""
         if t_sender < self.last_t:
             self.restart()  # the sender's clock went back: a restart or a reset, a new clock
         index = math.floor(arrival / self.bucket_s)
@@ -134,7 +144,7 @@ class SenderClock:
         else:
             self._buckets.append([index, offset, 1])
         self.last_t = t_sender
-        return estimate
+        return estimate + self.assumed_delay_s
 
     def judged(self) -> bool:
         """Whether the last age had enough history behind it for an engage (`MIN_HISTORY` earlier messages)."""

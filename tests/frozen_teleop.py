@@ -4,7 +4,8 @@ can freeze itself (SIGSTOP) between reading its device and sending the Takeover.
 `python -m tests.frozen_teleop HUB TELEOP_ID`; stdin lines: `engage X Y`, `release`, `freeze-read X Y` (the
 next reading is engaged with X Y; the process stops right after reading it, before the client composes the
 Takeover; later readings are released), `freeze-send X Y` (the same, but it stops inside the sink, after the
-client's own freshness check, just before the put). Before each freeze it prints `frozen READ_AT` (monotonic);
+client's own freshness check, just before the put; that reading is taken at least 30 ms after the previous put).
+Before each freeze it prints `frozen READ_AT` (monotonic);
 a `freeze-send` also prints `last-put T` (when the Takeover before it was put: the last one before the freeze)
 and, once resumed, `put-frozen T` (when the frozen one was put)."""
 
@@ -24,6 +25,8 @@ from pvp4real.common.transport import open_session
 from pvp4real.teleop.client import ZenohSink, run_client
 from pvp4real.teleop.config import TeleopConfig
 from pvp4real.teleop.device import DeviceInput, InputDevice
+
+SEND_GAP_S = 0.03
 
 
 class StdinDevice(InputDevice):
@@ -57,10 +60,12 @@ class StdinDevice(InputDevice):
         with self.lock:
             pending, self.pending = self.pending, None
             state = self.state
-        now = time.monotonic()
         if pending is None:
-            return DeviceInput(state.engaged, state.action, read_at=now)
+            return DeviceInput(state.engaged, state.action, read_at=time.monotonic())
         mode, reading = pending
+        if mode == "freeze-send":  # read SEND_GAP_S after the previous put at the earliest: that one goes stale first
+            time.sleep(max(0.0, SINK.last_put + SEND_GAP_S - time.monotonic()))
+        now = time.monotonic()
         reading = DeviceInput(True, reading.action, read_at=now)
         print(f"frozen {now:.9f}", flush=True)
         if mode == "freeze-read":

@@ -10,7 +10,14 @@ import numpy as np
 import pytest
 
 from pvp4real.actor.arbiter import Arbiter
-from pvp4real.actor.takeovers import MIN_HISTORY, WINDOW_S, SenderClock, TakeoverError, decode_takeover
+from pvp4real.actor.takeovers import (
+    ASSUMED_DELAY_S,
+    MIN_HISTORY,
+    WINDOW_S,
+    SenderClock,
+    TakeoverError,
+    decode_takeover,
+)
 from pvp4real.common.protocol import Takeover, encode
 
 
@@ -162,28 +169,33 @@ def test_sender_clock_a_paused_sender_is_seen_as_late_as_its_pause_whatever_its_
     clock, sent = SenderClock(), 100.0
     for _ in range(200):  # 10 s at 20 Hz, 1-20 ms late each (a busy box, a WiFi link)
         delay = float(rng.uniform(0.001, 0.02))
-        assert clock.age(sent + 5.0 + delay, sent) <= delay  # never older than it is
+        assert clock.age(sent + 5.0 + delay, sent) <= delay + ASSUMED_DELAY_S  # older by the assumption at most
         sent += 0.05
-    for pause in (0.31, 0.5, 2.0, 8.0):  # composed (after its own checks), paused, then sent: its old t
+    for pause in (0.301, 0.31, 0.5, 2.0, 8.0):  # composed (after its own checks), paused, then sent: its old t
         estimate = clock.age(sent + 5.0 + pause, sent)
-        assert pause - 0.02 <= estimate <= pause and clock.judged()  # short by at most the reference's delay
+        # the window's best was under 5 ms late: never judged younger than it is
+        assert pause <= estimate <= pause + ASSUMED_DELAY_S and clock.judged()
         sent += 0.05
+    bare = SenderClock(assumed_delay_s=0.0)  # the offsets alone: short by the reference's own delay
+    sent, _ = _stream(bare, 100.0, 1.0, delay=0.004)
+    assert bare.age(sent + 5.0 + 0.004 + 0.5, sent) == pytest.approx(0.5)  # 0.504 s old: 4 ms of it unseen
+    assert bare.age(sent + 0.05 + 5.0 + 1.0, sent + 0.05) == pytest.approx(1.0 - 0.004)
     assert len(clock._buckets) <= WINDOW_S + 1  # bounded memory: one number per second of the window
 
 
 def test_sender_clock_forgets_a_slower_route_after_the_window_and_reads_skew_within_its_bound() -> None:
-    clock = SenderClock()
+    clock = SenderClock(assumed_delay_s=0.0)
     sent, _ = _stream(clock, 100.0, 5.0)
     _, ages = _stream(clock, sent, WINDOW_S + 2.0, delay=0.402)  # the route gets 0.4 s slower for good
     assert ages[0] == pytest.approx(0.4) and ages[-1] == pytest.approx(0.0)
     held = ages[:int((WINDOW_S - 1.5) * 20)]  # the old best stays in the window 29-30 s after it arrived
     assert all(a == pytest.approx(0.4) for a in held)
-    clock = SenderClock()
+    clock = SenderClock(assumed_delay_s=0.0)
     sent, _ = _stream(clock, 100.0, 5.0)
     creep = [clock.age(sent + 0.05 * k + 5.002 + 0.012 * 0.05 * k, sent + 0.05 * k) for k in range(40 * 20)]
     assert max(creep) > 0.3  # a delay creeping up 12 ms a second: past the deadline within the window
     for ppm in (100.0, -100.0):  # the sender's clock runs fast / slow: 10 minutes at 20 Hz, 2 ms late each
-        clock, worst = SenderClock(), 0.0
+        clock, worst = SenderClock(assumed_delay_s=0.0), 0.0
         for k in range(12_000):
             ours = 0.05 * k
             worst = max(worst, abs(clock.age(ours + 0.002, ours * (1 + ppm * 1e-6))))
@@ -191,7 +203,7 @@ def test_sender_clock_forgets_a_slower_route_after_the_window_and_reads_skew_wit
 
 
 def test_sender_clock_a_clock_that_goes_back_or_a_silent_window_is_judged_anew() -> None:
-    clock = SenderClock()
+    clock = SenderClock(assumed_delay_s=0.0)
     sent, _ = _stream(clock, 100.0, 1.0)
     now = sent + 5.002
     assert clock.age(now, sent) == pytest.approx(0.0) and clock.judged()

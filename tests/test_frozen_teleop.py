@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import queue
+import random
 import signal
 import subprocess
 import time
@@ -103,18 +104,19 @@ def _say(proc: subprocess.Popen, line: str | None) -> None:
 
 
 DELAYED_TRIALS = int(os.environ.get("DELAYED_TRIALS", "100"))  # the acceptance asks for 100
-DELAYED_S = 0.4  # the pause between the client's check and the put: past the 0.3 s deadline, within the lease
 DEADLINE_S, MARGIN_S = 0.3, 0.05
+PAST_S = (0.0005, 0.004)  # the teleop resumes this long past the deadline (uniform): just late, the hardest case
 BUSY_S = 240.0  # the load ends by itself even if this test does not
 
 
 def test_an_engaged_takeover_delayed_by_its_own_sender_on_a_busy_box_is_never_applied(tmp_path: Path,
                                                                                        sessions) -> None:
     """The real client frozen (SIGSTOP) after composing an engaged Takeover and passing its own age check, just
-    before the put, while two busy loops keep both cores loaded; released after the deadline: it goes out
-    engaged with its old `t`, the newest its sender has. The guard must refuse every one (judged against the
-    smallest offset of that sender's recent messages), and the robot must stop within the deadline + 50 ms of
-    the last Takeover put before the freeze, and stay stopped until the sender resumes."""
+    before the put, while two busy loops keep both cores loaded; resumed 0.5-4 ms after its reading turned
+    older than the deadline: it goes out engaged with its old `t`, the newest its sender has, just late. The
+    guard must refuse every one (judged against the smallest offset of that sender's recent messages), and the
+    robot must stop within the deadline + 50 ms of the last Takeover put before the freeze and stay stopped
+    until the late one was put."""
     rig = Rig(tmp_path)
     rig.person.kill()
     rig.person.wait(10)
@@ -122,11 +124,13 @@ def test_an_engaged_takeover_delayed_by_its_own_sender_on_a_busy_box_is_never_ap
     teleop = spawn(["-m", "tests.frozen_teleop", rig.hub, "frozen-0"], log, stdin=subprocess.PIPE)
     rig.procs += [role("busy", rig.hub, tmp_path / f"busy-{i}.log", "--seconds", str(BUSY_S)) for i in range(2)]
     inbox = TakeoverInbox(sessions(connect=[rig.hub]), robot="robot0")
-    applied, latencies, seen = 0, [], 0
+    applied, latencies, seen, late = 0, [], 0, []
+    rng = random.Random(28)
     try:
         wait_for(lambda: "ready" in log.read_text(), 60, "the teleop")
         for k in range(DELAYED_TRIALS):
-            drove, latency, went_out = _delayed_trial(rig, teleop, inbox, log, k)
+            drove, latency, went_out, put_age = _delayed_trial(rig, teleop, inbox, log, k, rng.uniform(*PAST_S))
+            late.append(put_age - DEADLINE_S)
             applied += drove
             latencies.append(latency)
             seen += went_out
@@ -135,18 +139,20 @@ def test_an_engaged_takeover_delayed_by_its_own_sender_on_a_busy_box_is_never_ap
         _say(teleop, None)
         stats = rig.close()
     stale = stats["takeovers"].get("stale", 0)
-    print(f"{DELAYED_TRIALS} engaged Takeovers delayed {DELAYED_S} s by their sender on a busy box: {applied} "
-          f"applied; stop after the last put: max {max(latencies) * 1000:.1f} ms, p50 "
+    print(f"{DELAYED_TRIALS} engaged Takeovers put {min(late) * 1000:.1f}-{max(late) * 1000:.1f} ms past the "
+          f"deadline (p50 {sorted(late)[len(late) // 2] * 1000:.1f}) by their frozen sender on a busy box: "
+          f"{applied} applied; stop after the last put: max {max(latencies) * 1000:.1f} ms, p50 "
           f"{sorted(latencies)[len(latencies) // 2] * 1000:.1f} ms; guard stale {stale}; seen going out engaged {seen}")
+    assert min(late) > 0  # every one was older than the deadline when it was put
     assert applied == 0
     assert max(latencies) <= DEADLINE_S + MARGIN_S
     assert stale >= DELAYED_TRIALS
 
 
-def _delayed_trial(rig: Rig, teleop: subprocess.Popen, inbox: TakeoverInbox, log: Path,
-                   k: int) -> tuple[bool, float, bool]:
+def _delayed_trial(rig: Rig, teleop: subprocess.Popen, inbox: TakeoverInbox, log: Path, k: int,
+                   past_s: float) -> tuple[bool, float, bool, float]:
     """One trial: (the robot drove the delayed Takeover's action, last put before the freeze → the robot's stop,
-    the delayed Takeover was seen going out engaged by another session)."""
+    the delayed Takeover was seen going out engaged by another session, its reading's age when it was put)."""
     a_h = (round(0.3 + 0.004 * k, 3), -0.5)  # this trial's delayed action: never sent in time
     start = time.monotonic()
     _say(teleop, "engage 0.6 0.2")
@@ -155,23 +161,22 @@ def _delayed_trial(rig: Rig, teleop: subprocess.Popen, inbox: TakeoverInbox, log
     wait_for(lambda: _stopped(teleop.pid), 30, "the teleop to freeze")
     read_at = wait_for(lambda: len(_frozen_reads(log)) > k and _frozen_reads(log)[k], 10, "the reading time")
     last_put = _lines(log, "last-put")[k]
-    time.sleep(max(0.0, read_at + DELAYED_S - time.monotonic()))
-    resumed = time.monotonic()
+    while time.monotonic() < read_at + DEADLINE_S + past_s:  # to the 0.1 ms: a sleep oversleeps by more
+        time.sleep(max(0.0, read_at + DEADLINE_S + past_s - time.monotonic() - 0.002))
     os.kill(teleop.pid, signal.SIGCONT)
     put = wait_for(lambda: len(_lines(log, "put-frozen")) > k and _lines(log, "put-frozen")[k], 30, "the put")
-    assert put - read_at > DELAYED_S  # it went out older than the deadline
     wait_for(lambda: rig.register.read()[0] > put + 0.15, 30, "the guard's commands after it")
     try:  # another session saw it go out engaged (Takeovers are dropped, not queued, on a congested link)
         seen = inbox.wait_for(lambda m: abs(m.t - read_at) < 1e-6, 2.0).engaged
     except queue.Empty:
         seen = False
     zero = rig._first_zero(last_put)
-    assert zero is not None and zero < resumed, "the robot did not stop while the teleop was frozen"
-    held = [c for c in rig.register.log(3000) if zero <= c[0] <= resumed]
-    assert all(lin == 0.0 and ang == 0.0 for _, lin, ang in held)  # stopped until the teleop resumed
+    assert zero is not None, "the robot did not stop while the teleop was frozen"
+    held = [c for c in rig.register.log(3000) if zero <= c[0] <= put]
+    assert all(lin == 0.0 and ang == 0.0 for _, lin, ang in held)  # stopped until the late one went out
     drove = _drove(rig, a_h, start)
     _say(teleop, "release")
-    return drove, zero - last_put, seen
+    return drove, zero - last_put, seen, put - read_at
 
 
 def _lines(log: Path, word: str) -> list[float]:
