@@ -10,6 +10,7 @@ action."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import queue
 import random
@@ -105,18 +106,31 @@ def _say(proc: subprocess.Popen, line: str | None) -> None:
 
 DELAYED_TRIALS = int(os.environ.get("DELAYED_TRIALS", "100"))  # the acceptance asks for 100
 DEADLINE_S, MARGIN_S = 0.3, 0.05
-PAST_S = (0.0005, 0.004)  # the teleop resumes this long past the deadline (uniform): just late, the hardest case
+LATE_S = (0.0, 0.004)  # each Takeover is put this long past the deadline (uniform): just late, the hardest case
 BUSY_S = 240.0  # the load ends by itself even if this test does not
+
+
+@dataclasses.dataclass
+class Delayed:
+    """One trial's outcome."""
+
+    drove: bool  # the robot drove the late Takeover's action
+    moved: bool  # the robot moved at all between its stop and the late put
+    stop_s: float  # the last put before the freeze → the robot's stop
+    seen: bool  # another session saw the late one go out engaged
+    put_age_s: float  # the late one's reading age when it was put
+    wake_s: float  # SIGCONT → the put
 
 
 def test_an_engaged_takeover_delayed_by_its_own_sender_on_a_busy_box_is_never_applied(tmp_path: Path,
                                                                                        sessions) -> None:
     """The real client frozen (SIGSTOP) after composing an engaged Takeover and passing its own age check, just
-    before the put, while two busy loops keep both cores loaded; resumed 0.5-4 ms after its reading turned
-    older than the deadline: it goes out engaged with its old `t`, the newest its sender has, just late. The
-    guard must refuse every one (judged against the smallest offset of that sender's recent messages), and the
-    robot must stop within the deadline + 50 ms of the last Takeover put before the freeze and stay stopped
-    until the late one was put."""
+    before the put, while two busy loops keep both cores loaded, and resumed so that it puts it 0-4 ms after
+    its reading turned older than the deadline: it goes out engaged with its old `t`, the newest its sender
+    has, just late. The guard must refuse every one (judged against the smallest offset of that sender's
+    recent messages), and the robot must stop within the deadline + 50 ms of the last Takeover put before the
+    freeze and stay stopped until the late one is put. A trial whose put came before the deadline (the resume
+    is aimed by the wake-up times seen so far) is not one of the delayed ones: run again, at most 2x."""
     rig = Rig(tmp_path)
     rig.person.kill()
     rig.person.wait(10)
@@ -124,36 +138,36 @@ def test_an_engaged_takeover_delayed_by_its_own_sender_on_a_busy_box_is_never_ap
     teleop = spawn(["-m", "tests.frozen_teleop", rig.hub, "frozen-0"], log, stdin=subprocess.PIPE)
     rig.procs += [role("busy", rig.hub, tmp_path / f"busy-{i}.log", "--seconds", str(BUSY_S)) for i in range(2)]
     inbox = TakeoverInbox(sessions(connect=[rig.hub]), robot="robot0")
-    applied, latencies, seen, late = 0, [], 0, []
+    trials: list[Delayed] = []
     rng = random.Random(28)
     try:
         wait_for(lambda: "ready" in log.read_text(), 60, "the teleop")
-        for k in range(DELAYED_TRIALS):
-            drove, latency, went_out, put_age = _delayed_trial(rig, teleop, inbox, log, k, rng.uniform(*PAST_S))
-            late.append(put_age - DEADLINE_S)
-            applied += drove
-            latencies.append(latency)
-            seen += went_out
+        while sum(t.put_age_s > DEADLINE_S for t in trials) < DELAYED_TRIALS and len(trials) < 2 * DELAYED_TRIALS:
+            wake = sorted(t.wake_s for t in trials)[len(trials) // 2] if trials else 0.001
+            trials.append(_delayed_trial(rig, teleop, inbox, log, len(trials), rng.uniform(*LATE_S) - wake))
     finally:
         inbox.close()
         _say(teleop, None)
         stats = rig.close()
-    stale = stats["takeovers"].get("stale", 0)
-    print(f"{DELAYED_TRIALS} engaged Takeovers put {min(late) * 1000:.1f}-{max(late) * 1000:.1f} ms past the "
-          f"deadline (p50 {sorted(late)[len(late) // 2] * 1000:.1f}) by their frozen sender on a busy box: "
-          f"{applied} applied; stop after the last put: max {max(latencies) * 1000:.1f} ms, p50 "
-          f"{sorted(latencies)[len(latencies) // 2] * 1000:.1f} ms; guard stale {stale}; seen going out engaged {seen}")
-    assert min(late) > 0  # every one was older than the deadline when it was put
-    assert applied == 0
-    assert max(latencies) <= DEADLINE_S + MARGIN_S
-    assert stale >= DELAYED_TRIALS
+    late = [t for t in trials if t.put_age_s > DEADLINE_S]
+    past = sorted(1000 * (t.put_age_s - DEADLINE_S) for t in late)
+    stops = sorted(1000 * t.stop_s for t in trials)
+    print(f"{len(late)} engaged Takeovers put {past[0]:.1f}-{past[-1]:.1f} ms past the deadline (p50 "
+          f"{past[len(past) // 2]:.1f}) by their frozen sender on a busy box ({len(trials) - len(late)} more put "
+          f"before it): {sum(t.drove for t in late)} applied, {sum(t.moved for t in trials)} times moving while "
+          f"frozen; stop after the last put: p50 {stops[len(stops) // 2]:.1f} ms, max {stops[-1]:.1f} ms; "
+          f"seen going out engaged {sum(t.seen for t in late)}; guard stale {stats['takeovers'].get('stale', 0)}")
+    assert len(late) == DELAYED_TRIALS
+    assert not any(t.drove or t.moved for t in late)
+    assert stops[-1] <= 1000 * (DEADLINE_S + MARGIN_S)
+    assert stats["takeovers"].get("stale", 0) >= DELAYED_TRIALS
 
 
 def _delayed_trial(rig: Rig, teleop: subprocess.Popen, inbox: TakeoverInbox, log: Path, k: int,
-                   past_s: float) -> tuple[bool, float, bool, float]:
-    """One trial: (the robot drove the delayed Takeover's action, last put before the freeze → the robot's stop,
-    the delayed Takeover was seen going out engaged by another session, its reading's age when it was put)."""
-    a_h = (round(0.3 + 0.004 * k, 3), -0.5)  # this trial's delayed action: never sent in time
+                   resume_after_s: float) -> Delayed:
+    """One trial: engaged, then frozen just before putting the engaged Takeover of a new reading; SIGCONT
+    `resume_after_s` after that reading turned older than the deadline."""
+    a_h = (round(0.3 + 0.002 * k, 3), -0.5)  # this trial's late action: never sent in time
     start = time.monotonic()
     _say(teleop, "engage 0.6 0.2")
     wait_for(lambda: rig.moving_as(0.6 * V_MAX, start), 60, "the robot to follow the teleop")
@@ -161,8 +175,10 @@ def _delayed_trial(rig: Rig, teleop: subprocess.Popen, inbox: TakeoverInbox, log
     wait_for(lambda: _stopped(teleop.pid), 30, "the teleop to freeze")
     read_at = wait_for(lambda: len(_frozen_reads(log)) > k and _frozen_reads(log)[k], 10, "the reading time")
     last_put = _lines(log, "last-put")[k]
-    while time.monotonic() < read_at + DEADLINE_S + past_s:  # to the 0.1 ms: a sleep oversleeps by more
-        time.sleep(max(0.0, read_at + DEADLINE_S + past_s - time.monotonic() - 0.002))
+    resume = read_at + DEADLINE_S + resume_after_s
+    while time.monotonic() < resume:  # to the 0.1 ms: a sleep alone oversleeps by more
+        time.sleep(max(0.0, resume - time.monotonic() - 0.002))
+    resumed = time.monotonic()
     os.kill(teleop.pid, signal.SIGCONT)
     put = wait_for(lambda: len(_lines(log, "put-frozen")) > k and _lines(log, "put-frozen")[k], 30, "the put")
     wait_for(lambda: rig.register.read()[0] > put + 0.15, 30, "the guard's commands after it")
@@ -173,10 +189,10 @@ def _delayed_trial(rig: Rig, teleop: subprocess.Popen, inbox: TakeoverInbox, log
     zero = rig._first_zero(last_put)
     assert zero is not None, "the robot did not stop while the teleop was frozen"
     held = [c for c in rig.register.log(3000) if zero <= c[0] <= put]
-    assert all(lin == 0.0 and ang == 0.0 for _, lin, ang in held)  # stopped until the late one went out
+    moved = not all(lin == 0.0 and ang == 0.0 for _, lin, ang in held)
     drove = _drove(rig, a_h, start)
     _say(teleop, "release")
-    return drove, zero - last_put, seen, put - read_at
+    return Delayed(drove, moved, zero - last_put, seen, put - read_at, put - resumed)
 
 
 def _lines(log: Path, word: str) -> list[float]:
