@@ -4,10 +4,10 @@ can freeze itself (SIGSTOP) between reading its device and sending the Takeover.
 `python -m tests.frozen_teleop HUB TELEOP_ID`; stdin lines: `engage X Y`, `release`, `freeze-read X Y` (the
 next reading is engaged with X Y; the process stops right after reading it, before the client composes the
 Takeover; later readings are released), `freeze-send X Y` (the same, but it stops inside the sink, after the
-client's own freshness check, just before the put; that reading is taken at least 30 ms after the previous put).
-Before each freeze it prints `frozen READ_AT` (monotonic);
-a `freeze-send` also prints `last-put T` (when the Takeover before it was put: the last one before the freeze)
-and, once resumed, `put-frozen T` (when the frozen one was put)."""
+client's own freshness check, just before the put; that reading is taken at least 30 ms after the previous put,
+so the previous Takeover goes stale before this one can arrive). Before each freeze it prints `frozen READ_AT`
+(monotonic); a `freeze-send` also prints `last-put T` (when the Takeover before it was put: the last one
+before the freeze) and, once resumed, `put-frozen T` (when the frozen one was put)."""
 
 from __future__ import annotations
 
@@ -63,7 +63,7 @@ class StdinDevice(InputDevice):
         if pending is None:
             return DeviceInput(state.engaged, state.action, read_at=time.monotonic())
         mode, reading = pending
-        if mode == "freeze-send":  # read SEND_GAP_S after the previous put at the earliest: that one goes stale first
+        if mode == "freeze-send":  # SEND_GAP_S after the previous put at the earliest: that one goes stale first
             time.sleep(max(0.0, SINK.last_put + SEND_GAP_S - time.monotonic()))
         now = time.monotonic()
         reading = DeviceInput(True, reading.action, read_at=now)

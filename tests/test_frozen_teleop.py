@@ -6,7 +6,11 @@ Each trial engages, then freezes the teleop right after a reading with an action
 longer than the deadline, and resumes it. Half the trials freeze before the client composes the Takeover
 (the client itself then sends it released), half inside the sink after the client's check (it goes out
 engaged, stamped with its reading time, and the guard finds it stale). The register must never hold that
-action."""
+action.
+
+The second test is the hardest case of the second kind, on a busy box: the sender frozen after its own check
+and resumed just past the deadline, so that only the guard, from what it observes of that sender's clock,
+can tell the Takeover is late."""
 
 from __future__ import annotations
 
