@@ -5,18 +5,27 @@ import OpenCV or torch. `decode_takeover` accepts exactly what `protocol.encode(
 checks the size before unpacking and msgpack's container limits while unpacking, so nothing large is
 ever allocated.
 
-Freshness by the sender's clock: per teleop, `offset = arrival - t_sender` (clock offset plus
-this message's delay). `SenderClock` keeps a reference, the smallest offset seen, allowed to rise by at
-most `RISE_PER_S` seconds per second (so a permanent change of route or a drifting clock is forgotten
-slowly); a message's estimated age on arrival is `offset - reference`. A message composed before a freeze
-and sent after it has an offset larger by the freeze, so it arrives already old.
-Bound: the estimate is at most `d_min + RISE_PER_S * gap` below the true age (`d_min` the smallest delay
-seen, `gap` the time since that teleop's previous message), never above it; the first message of a new
-teleop is judged by arrival alone (its estimated age is 0).
+Freshness by the sender's clock (`SenderClock`): per teleop, `offset = arrival - t_sender` (the two clocks'
+offset plus this message's delay). The reference is the smallest offset among that teleop's earlier messages
+that arrived in the last `WINDOW_S` seconds; a message's estimated age on arrival is `offset - reference`:
+how much later it arrived than the best of them. A message composed (or read) before its sender paused and
+sent after it carries its old `t`, so its offset is larger by the pause, whatever the sender checked first.
+The reference message's own delay `d_ref` is unknown (it is mixed with the clocks' offset): it is taken to be
+`ASSUMED_DELAY_S`, so the age judged is `offset - reference + ASSUMED_DELAY_S`.
+Bound: the age judged is at most `max(0, d_ref + skew x WINDOW_S - ASSUMED_DELAY_S)` below the true age
+(`skew` the clocks' rate difference: 3 ms at 100 ppm): never below it while the sender's best delay of the
+window and the drift stay within 5 ms (one host, a LAN). So a pause of any length is seen whole, as long as
+one message of the window was timely; a delay that creeps up by less than the deadline over the window
+(10 ms/s) is judged against its own recent best.
+A teleop's first messages, and the first after a `t` that went back (a restarted or reset clock) or a window
+left empty (a sender silent for `WINDOW_S`), have no reference: judged by arrival alone (`ASSUMED_DELAY_S`),
+and `judged()` is False until `MIN_HISTORY` earlier messages are in the window (the guard accepts no engage
+before).
 """
 
 from __future__ import annotations
 
+import collections
 import math
 import struct
 from dataclasses import dataclass
@@ -27,7 +36,13 @@ TAKEOVER_MAX_BYTES = 1024  # protocol.Takeover.MAX_BYTES
 MAX_STRING = 256
 PROTOCOL_VERSION = 1
 FIELDS = frozenset({"k", "v", "robot", "t", "seq", "engaged", "a_h", "device", "estop", "teleop", "sim_seq"})
-RISE_PER_S = 0.01  # the reference offset may rise 10 ms per second: forgets a slower route in ~30 s per 0.3 s
+WINDOW_S = 30.0  # the reference is the best offset of this long: its drift error is skew x 30 s (3 ms at 100 ppm)
+BUCKET_S = 1.0  # the window moves in steps of this (WINDOW_S / BUCKET_S numbers kept per teleop)
+MIN_HISTORY = 3  # earlier messages in the window before an engage is judged (0.1 s of a 20 Hz stream)
+# the window's best message is taken to have been this late (its true delay cannot be told from the clocks'
+# offset): loopback's or a LAN's best case plus 3 ms of drift over the window; a sender whose best delay is
+# larger is judged younger than it is by the excess
+ASSUMED_DELAY_S = 0.005
 
 
 class TakeoverError(ValueError):
@@ -96,19 +111,44 @@ def decode_takeover(data: bytes) -> TakeoverMsg:
 
 
 class SenderClock:
-    """One teleop's clock against ours: the estimated age of each of its messages on arrival."""
+    """One teleop's clock against ours: each message's estimated age on arrival, against the smallest offset
+    of its earlier messages in the last `window_s` (kept as the smallest per `bucket_s`: bounded memory)."""
 
-    def __init__(self, rise_per_s: float = RISE_PER_S) -> None:
-        self.rise_per_s = rise_per_s
-        self.reference = math.inf
-        self.last_arrival = -math.inf
+    def __init__(self, window_s: float = WINDOW_S, bucket_s: float = BUCKET_S,
+                 assumed_delay_s: float = ASSUMED_DELAY_S) -> None:
+        self.window_s, self.bucket_s, self.assumed_delay_s = window_s, bucket_s, assumed_delay_s
+        self._buckets: collections.deque[list] = collections.deque()  # [index, smallest offset, count], oldest first
+        self.last_t = -math.inf
+        self.history = 0  # how many earlier messages the last age was judged against (0: none, by arrival alone)
+
+    def restart(self) -> None:
+        """A new clock (a restarted sender): nothing it said before is a reference any more."""
+        self._buckets.clear()
+        self.last_t = -math.inf
 
     def age(self, arrival: float, t_sender: float) -> float:
+        """The message's age on arrival: its delay beyond the window's best, plus the best's assumed delay
+        (without a reference: the assumed delay alone, judged by arrival); then it joins the window."""
+        if t_sender < self.last_t:
+            self.restart()  # the sender's clock went back: a restart or a reset, a new clock
+        index = math.floor(arrival / self.bucket_s)
+        keep = int(self.window_s / self.bucket_s)
+        while self._buckets and self._buckets[0][0] <= index - keep:
+            self._buckets.popleft()
         offset = arrival - t_sender
-        allowed = self.reference + self.rise_per_s * max(0.0, arrival - self.last_arrival)
-        self.reference = min(offset, allowed)
-        self.last_arrival = arrival
-        return offset - self.reference
+        self.history = sum(b[2] for b in self._buckets)
+        estimate = max(0.0, offset - min(b[1] for b in self._buckets)) if self._buckets else 0.0
+        if self._buckets and self._buckets[-1][0] == index:
+            self._buckets[-1][1] = min(self._buckets[-1][1], offset)
+            self._buckets[-1][2] += 1
+        else:
+            self._buckets.append([index, offset, 1])
+        self.last_t = t_sender
+        return estimate + self.assumed_delay_s
+
+    def judged(self) -> bool:
+        """Whether the last age had enough history behind it for an engage (`MIN_HISTORY` earlier messages)."""
+        return self.history >= MIN_HISTORY
 
 
 class RateLimit:

@@ -4,7 +4,10 @@ can freeze itself (SIGSTOP) between reading its device and sending the Takeover.
 `python -m tests.frozen_teleop HUB TELEOP_ID`; stdin lines: `engage X Y`, `release`, `freeze-read X Y` (the
 next reading is engaged with X Y; the process stops right after reading it, before the client composes the
 Takeover; later readings are released), `freeze-send X Y` (the same, but it stops inside the sink, after the
-client's own freshness check, just before the put). Before each freeze it prints `frozen READ_AT` (monotonic)."""
+client's own freshness check, just before the put; that reading is taken at least 30 ms after the previous put,
+so the previous Takeover goes stale before this one can arrive). Before each freeze it prints `frozen READ_AT`
+(monotonic); a `freeze-send` also prints `last-put T` (when the Takeover before it was put: the last one
+before the freeze) and, once resumed, `put-frozen T` (when the frozen one was put)."""
 
 from __future__ import annotations
 
@@ -22,6 +25,8 @@ from pvp4real.common.transport import open_session
 from pvp4real.teleop.client import ZenohSink, run_client
 from pvp4real.teleop.config import TeleopConfig
 from pvp4real.teleop.device import DeviceInput, InputDevice
+
+SEND_GAP_S = 0.03
 
 
 class StdinDevice(InputDevice):
@@ -55,10 +60,12 @@ class StdinDevice(InputDevice):
         with self.lock:
             pending, self.pending = self.pending, None
             state = self.state
-        now = time.monotonic()
         if pending is None:
-            return DeviceInput(state.engaged, state.action, read_at=now)
+            return DeviceInput(state.engaged, state.action, read_at=time.monotonic())
         mode, reading = pending
+        if mode == "freeze-send":  # SEND_GAP_S after the previous put at the earliest: that one goes stale first
+            time.sleep(max(0.0, SINK.last_put + SEND_GAP_S - time.monotonic()))
+        now = time.monotonic()
         reading = DeviceInput(True, reading.action, read_at=now)
         print(f"frozen {now:.9f}", flush=True)
         if mode == "freeze-read":
@@ -72,12 +79,18 @@ class FreezingSink(ZenohSink):
     """Stops the process just before putting the armed reading (after the client's freshness check)."""
 
     armed: np.ndarray | None = None  # the action of the reading to freeze on
+    last_put = -1.0
 
     def send(self, msg: Takeover, changed: bool) -> None:
-        if self.armed is not None and msg.engaged and np.array_equal(msg.a_h, self.armed):
+        frozen = self.armed is not None and msg.engaged and np.array_equal(msg.a_h, self.armed)
+        if frozen:
             self.armed = None
+            print(f"last-put {self.last_put:.9f}", flush=True)
             os.kill(os.getpid(), signal.SIGSTOP)
         super().send(msg, changed)
+        self.last_put = time.monotonic()
+        if frozen:
+            print(f"put-frozen {self.last_put:.9f}", flush=True)
 
 
 SINK: FreezingSink
