@@ -136,7 +136,7 @@ class Actor:
             start = time.perf_counter()
             self.stats.jitter_ms.append((start - max(next_t, self._ready_at)) * 1000.0)
             self.tick()
-            if start >= next_status:
+            if start >= next_status or self.status.weights_changed():
                 self.status.publish()
                 next_status = start + STATUS_PERIOD_S
             # after an overrun, don't burst; paced: a tick starts at least a period after the last one began
@@ -168,7 +168,7 @@ class Actor:
         if repeat is not None and now - self._sim_repeated_at >= SIM_REPEAT_S:
             repeat()
             self._sim_repeated_at = now
-        if now - self.status.sent_at >= STATUS_PERIOD_S:
+        if now - self.status.sent_at >= STATUS_PERIOD_S or self.status.weights_changed():
             self.status.publish(reason=self.pacer.waiting if self.pacer is not None and self.pacer.waiting else None)
 
     def _start_threads(self) -> None:

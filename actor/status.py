@@ -22,7 +22,8 @@ TEXT_LIMIT = 200  # bytes of each free-text field
 
 
 class StatusReporter:
-    """Publishes Status (every STATUS_PERIOD_S from the loop, at once on a mode change) and records it."""
+    """Publishes Status (every STATUS_PERIOD_S from the loop, at once on a mode change or when other weights are
+    in use: the learner publishes the next weights once the last are reported in use) and records it."""
 
     def __init__(self, cfg: ActorConfig, pub: Any, guard: GuardClient, policy: PolicyHolder, sender: StepSender,
                  stats: LoopStats, episode: Callable[[], str], recorder: Recorder | None, open_link: str) -> None:
@@ -30,6 +31,11 @@ class StatusReporter:
         self.stats, self.episode, self.recorder, self.open_link = stats, episode, recorder, open_link
         self.seq = 0
         self.sent_at = -math.inf  # monotonic time of the last Status
+        self.reported_version = -1  # the weights version the last Status named
+
+    def weights_changed(self) -> bool:
+        """Other weights are in use than the last Status said."""
+        return self.policy.version != self.reported_version
 
     def publish(self, mode: str | None = None, reason: str | None = None) -> None:
         ticks = list(self.stats.tick_ms)
@@ -37,10 +43,11 @@ class StatusReporter:
         self.seq += 1
         self.sent_at = time.monotonic()
         snap = self.guard.snapshot
+        self.reported_version = self.policy.version
         msg = Status(robot=self.cfg.robot, t=time.monotonic(), seq=self.seq,
                      mode=mode or snap["mode"], reason=(snap["reason"] if reason is None else reason)[:TEXT_LIMIT],
                      owner=snap.get("owner", "")[:TEXT_LIMIT], warning=self._warning()[:TEXT_LIMIT],
-                     weights_version=self.policy.version, weights_refused=self.policy.weights_refused,
+                     weights_version=self.reported_version, weights_refused=self.policy.weights_refused,
                      takeover_rate=float(np.mean(recent)) if recent else 0.0,
                      tick_hz=self.cfg.rate_hz * self.cfg.speedup,
                      tick_p99_ms=float(np.percentile(ticks, 99)) if ticks else 0.0,

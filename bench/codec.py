@@ -1,7 +1,9 @@
 """`pvp4real bench codec`: bytes on the wire and encode/decode time of every message type.
 
 The RGB-D Step is measured on frames rendered by the fake world along a driven episode (not a blank
-image), since JPEG and PNG sizes depend on what the picture holds.
+image), since JPEG and PNG sizes depend on what the picture holds. Weights are measured in each wire form
+(`bench/weights_wire.py`): bytes, the largest action error of the decoded policy on fake-robot observations,
+and the link budget they make, for 1 and 4 robots.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pvp4real.bench import weights_wire
 from pvp4real.bench.common import Column, json_option, options, print_table, write_json
 from pvp4real.common import protocol as p
 from pvp4real.common.config import option
@@ -26,6 +29,10 @@ class CodecBench:
     seed: int = option(0, "seed of the fake world")
     jpeg_quality: int = option(90, "JPEG quality of the RGB frame")
     repeat: int = option(200, "timing repetitions per message type")
+    observations: int = option(2000, "fake-robot observations per task the Weights forms' actions are compared on",
+                               ge=1)
+    nav_weights: str = option("", "the nav policy.weights file to measure (empty: random weights, actions spread)")
+    follow_weights: str = option("", "the follow policy.weights file to measure (empty: random, actions spread)")
     json: str = json_option()
 
 
@@ -89,10 +96,31 @@ COLUMNS = (Column("message", "message"), Column("mean B", "bytes_mean", ".0f"), 
            Column("decode us", "decode_us", ".0f"))
 
 
+WEIGHTS_COLUMNS = (Column("weights", "message"), Column("bytes", "bytes", ".0f"),
+                   Column("max |da|", "max_action_error", ".5f"), Column("encode ms", "encode_ms", ".1f"),
+                   Column("decode ms", "decode_ms", ".1f"), Column("pub/s", "pub_hz", ".0f"),
+                   Column("Mbit/s 1 robot", "mbit_1", ".2f"), Column("Mbit/s 4", "mbit_4", ".2f"),
+                   Column(f"ms at {weights_wire.LINK_MBIT:.0f} Mbit/s", "link_ms_1", ".0f"),
+                   Column("4 robots", "link_ms_4", ".0f"))
+
+
+def measure_weights(cfg: CodecBench) -> list[dict[str, object]]:
+    rows = []
+    for task, path in (("follow", cfg.follow_weights), ("nav", cfg.nav_weights)):
+        msg = weights_wire.read_policy(path) if path else weights_wire.spread_policy(task, cfg.seed)
+        obs = weights_wire.fake_observations(task, cfg.observations, cfg.seed)
+        rows += [{**row, "policy": path or "random (spread)"}
+                 for row in weights_wire.measure(task, msg, obs, max(1, cfg.repeat // 10))]
+    return rows
+
+
 def cli(argv: list[str]) -> int:
     cfg = options(CodecBench, "codec", argv)
     results = measure(cfg.steps, cfg.seed, cfg.jpeg_quality, cfg.repeat)
     rows = [{"message": name, **figures} for name, figures in results.items()]
     print_table(COLUMNS, rows)
-    write_json(cfg.json, "codec", cfg, rows)
+    weights = measure_weights(cfg)
+    print()
+    print_table(WEIGHTS_COLUMNS, weights)
+    write_json(cfg.json, "codec", cfg, rows + weights)
     return 0

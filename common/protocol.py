@@ -10,6 +10,11 @@ depth frame as 16-bit PNG (millimetres, rounded to `images.DEPTH_QUANTUM_M`), bo
 valid message of that type: size over the type's limit, not msgpack, unknown version, missing,
 unknown or mistyped fields, wrong shapes or dtypes, non-finite numbers. Nothing is unpickled.
 
+`v` is the version of the message type's schema: 1 for every type, and 2 for a Weights message that carries
+the int8 form (`WEIGHTS_FORMS`: "q8", each big matrix as int8 rows with a float32 scale per row, 4x
+smaller); a Weights message all float32 is written as v1, what older readers and the `policy.weights`
+files take, and read as either.
+
 Parsing is bounded by the schema, checked before allocation (docs/contracts.md, "Wire limits"): the
 payload by its type's MAX_BYTES. A type of at most SMALL_BYTES (Takeover, Status) is unpacked in one call
 with the schema's container limits: it cannot hold more objects than bytes. A larger one is read field
@@ -45,6 +50,14 @@ MAX_PARAM_DIMS = 6
 # A Weights message past its spec: the names and array headers of its tensors, beside 4 bytes a parameter.
 WEIGHTS_TENSOR_OVERHEAD = MAX_STRING + 64
 WEIGHTS_FIELDS_OVERHEAD = 4096
+# The q8 form: a tensor of at least 2 dimensions and Q8_MIN_VALUES values goes as int8 per output row
+# (dimension 0: a Linear's output, a Conv2d's output channel) with scale = max|row| / 127, so each value is
+# off by at most scale / 2; smaller tensors (biases, the action layer) stay float32: a few KB in all.
+WEIGHTS_FORMS = ("float32", "q8")
+Q8_MIN_VALUES = 1024
+Q8_LEVELS = 127
+Q8_VERSION = 2  # the Weights schema version that has the int8 form
+Q8_MIN_ROW = 2  # values a row of a received int8 tensor holds at least: then it is no larger than its float32 form
 SMALL_BYTES = 4096  # types whose limit is at most this are unpacked in one call (Takeover, Status)
 READ_SIZE = 1 << 16  # bytes the decoder's unpacker reads at a time
 
@@ -79,6 +92,7 @@ class Message:
     """Header of every message."""
 
     MAX_BYTES: ClassVar[int] = 4096
+    VERSIONS: ClassVar[tuple[int, ...]] = (PROTOCOL_VERSION,)  # the schema versions this side reads
 
     robot: str = ""
     t: float = 0.0
@@ -137,10 +151,12 @@ def weights_label(version: int) -> str:
 
 @dataclasses.dataclass
 class Weights(Message):
-    """A versioned policy network: architecture spec, its hash, named float32 arrays (learner → actor)."""
+    """A versioned policy network: architecture spec, its hash, named float32 arrays (learner → actor); on the
+    wire each array is float32 or, in the q8 form, int8 rows and their scales (decoded to float32)."""
 
     # the largest spec netspec.DEFAULT_LIMITS allows; each message is then bounded by its own spec's parameters
     MAX_BYTES: ClassVar[int] = 4 * netspec.DEFAULT_LIMITS.max_params + (1 << 20)
+    VERSIONS: ClassVar[tuple[int, ...]] = (PROTOCOL_VERSION, Q8_VERSION)
 
     policy: str = ""
     version: int = 0
@@ -246,6 +262,35 @@ def encode_array(a: np.ndarray) -> dict[str, Any]:
     return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.tobytes()}
 
 
+def quantize_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row int8 of a float32 tensor: (q int8 of a's shape, scale float32 per row), a ≈ q · scale[row]
+    within scale / 2, scale = max|row| / 127 (0 for a row of zeros)."""
+    rows = np.asarray(a, np.float32).reshape(a.shape[0], -1)
+    scale = (np.abs(rows).max(axis=1) / np.float32(Q8_LEVELS)).astype(np.float32)
+    safe = np.where(scale > 0, scale, np.float32(1.0))
+    q = np.rint(rows / safe[:, None]).clip(-Q8_LEVELS, Q8_LEVELS).astype(np.int8)
+    return q.reshape(a.shape), scale
+
+
+def quantizable(a: np.ndarray) -> bool:
+    """Whether the q8 form sends `a` as int8 rows (else float32)."""
+    return a.ndim >= 2 and a.size >= Q8_MIN_VALUES
+
+
+def encode_q8(a: np.ndarray) -> dict[str, Any]:
+    q, scale = quantize_rows(a)
+    return {"dtype": "int8", "shape": list(a.shape), "data": q.tobytes(), "scale": scale.astype("<f4").tobytes()}
+
+
+def encode_params(params: dict[str, np.ndarray], form: str) -> tuple[dict[str, Any], int]:
+    """A Weights message's named arrays in `form` (WEIGHTS_FORMS), and the schema version that form needs."""
+    if form not in WEIGHTS_FORMS:
+        raise ValueError(f"weights form {form!r}: one of {WEIGHTS_FORMS}")
+    out = {k: encode_q8(v) if form == "q8" and quantizable(v) else encode_array(v) for k, v in params.items()}
+    q8 = any("scale" in v for v in out.values())
+    return out, Q8_VERSION if q8 else PROTOCOL_VERSION
+
+
 def _encode_value(spec: Any, value: Any, jpeg_quality: int) -> Any:
     if value is None:
         return None
@@ -260,11 +305,15 @@ def _encode_value(spec: Any, value: Any, jpeg_quality: int) -> Any:
     return value
 
 
-def encode(msg: Message, jpeg_quality: int = 90) -> bytes:
-    """The message as msgpack bytes (images compressed; JPEG quality 1-100)."""
+def encode(msg: Message, jpeg_quality: int = 90, weights_form: str = "float32") -> bytes:
+    """The message as msgpack bytes (images compressed; JPEG quality 1-100; a Weights message's arrays in
+    `weights_form`, at the lowest schema version that holds them)."""
     out: dict[str, Any] = {"k": type(msg).__name__, "v": PROTOCOL_VERSION}
     for f in dataclasses.fields(msg):
-        out[f.name] = _encode_value(f.metadata.get("spec"), getattr(msg, f.name), jpeg_quality)
+        if f.name == "params" and isinstance(msg, Weights):
+            out["params"], out["v"] = encode_params(msg.params, weights_form)
+        else:
+            out[f.name] = _encode_value(f.metadata.get("spec"), getattr(msg, f.name), jpeg_quality)
     return msgpack.packb(out, use_bin_type=True)
 
 
@@ -310,12 +359,7 @@ def decode_array(name: str, value: Any, dtype: str, shape: tuple[int | None, ...
         raise DecodeError(f"{name}: expected an array map with keys dtype, shape, data")
     if value["dtype"] != dtype:
         raise DecodeError(f"{name}: dtype {value['dtype']!r}, expected {dtype!r}")
-    dims = value["shape"]
-    if not isinstance(dims, list) or len(dims) != len(shape):
-        raise DecodeError(f"{name}: shape must have {len(shape)} dimensions, got {dims!r}")
-    for i, (got, want) in enumerate(zip(dims, shape, strict=True)):
-        if isinstance(got, bool) or not isinstance(got, int) or got < 0 or (want is not None and got != want):
-            raise DecodeError(f"{name}: dimension {i} is {got!r}, expected {want if want is not None else '>= 0'}")
+    dims = _check_dims(name, value["shape"], shape)
     data = value["data"]
     itemsize = np.dtype(dtype).itemsize
     nbytes = math.prod(dims) * itemsize
@@ -327,6 +371,44 @@ def decode_array(name: str, value: Any, dtype: str, shape: tuple[int | None, ...
     if array.dtype.kind == "f" and not np.isfinite(array).all():
         raise DecodeError(f"{name}: contains NaN or infinity")
     return array
+
+
+def _check_dims(name: str, dims: Any, shape: tuple[int | None, ...]) -> list[int]:
+    if not isinstance(dims, list) or len(dims) != len(shape):
+        raise DecodeError(f"{name}: shape must have {len(shape)} dimensions, got {dims!r}")
+    for i, (got, want) in enumerate(zip(dims, shape, strict=True)):
+        if isinstance(got, bool) or not isinstance(got, int) or got < 0 or (want is not None and got != want):
+            raise DecodeError(f"{name}: dimension {i} is {got!r}, expected {want if want is not None else '>= 0'}")
+    return dims
+
+
+def decode_q8(name: str, value: dict[str, Any], ndim: int, limit: int) -> np.ndarray:
+    """An int8 tensor map `{dtype: int8, shape, data, scale}` → its float32 array (q · scale[row]), checked:
+    keys, rank >= 2 and rows of >= Q8_MIN_ROW values, the float32 size against `limit` before allocating,
+    byte lengths, finite non-negative scales, a finite result."""
+    if set(value) != {"dtype", "shape", "data", "scale"}:
+        raise DecodeError(f"{name}: expected an int8 tensor map with keys dtype, shape, data, scale")
+    if value["dtype"] != "int8":
+        raise DecodeError(f"{name}: dtype {value['dtype']!r}, a tensor with scales is 'int8'")
+    dims = _check_dims(name, value["shape"], (None,) * ndim)
+    if ndim < 2 or math.prod(dims[1:]) < Q8_MIN_ROW:
+        raise DecodeError(f"{name}: an int8 tensor has 2 or more dimensions and rows of {Q8_MIN_ROW} or more values")
+    count = math.prod(dims)
+    if 4 * count > limit:
+        raise DecodeError(f"{name}: {4 * count} bytes exceeds the limit of {limit}")
+    data, scale = value["data"], value["scale"]
+    if not isinstance(data, bytes) or len(data) != count:
+        raise DecodeError(f"{name}: data must be {count} bytes for shape {dims} int8")
+    if not isinstance(scale, bytes) or len(scale) != 4 * dims[0]:
+        raise DecodeError(f"{name}: scale must be {4 * dims[0]} bytes (float32, one per row of {dims[0]})")
+    scales = np.frombuffer(scale, "<f4").astype(np.float32)
+    if not (np.isfinite(scales).all() and (scales >= 0).all()):
+        raise DecodeError(f"{name}: scale holds NaN, infinity or a negative number")
+    out = np.frombuffer(data, np.int8).astype(np.float32).reshape(dims[0], -1)
+    out *= scales[:, None]
+    if not np.isfinite(out).all():
+        raise DecodeError(f"{name}: int8 times scale overflows float32")
+    return out.reshape(dims)
 
 
 def _check_spec(name: str, value: Any) -> Any:
@@ -353,19 +435,22 @@ def _decode_spec(value: Any) -> dict[str, Any]:
     return spec
 
 
-def _decode_params(value: Any, limit: int) -> dict[str, np.ndarray]:
+def _decode_params(value: Any, limit: int) -> tuple[dict[str, np.ndarray], bool]:
+    """The named float32 arrays, and whether any came in the int8 form."""
     if not isinstance(value, dict) or not value:
         raise DecodeError("params: expected a non-empty map of named arrays")
-    params = {}
+    params, int8 = {}, False
     for key, arr in value.items():
         _check_str("params key", key)
         ndim = len(arr["shape"]) if isinstance(arr, dict) and isinstance(arr.get("shape"), list) else 0
         if not 1 <= ndim <= MAX_PARAM_DIMS:
             raise DecodeError(f"params[{key!r}]: expected an array of 1 to {MAX_PARAM_DIMS} dimensions")
-        shape = (None,) * ndim
-        params[key] = decode_array(f"params[{key!r}]", arr, "float32", shape, limit)
+        if "scale" in arr:
+            params[key], int8 = decode_q8(f"params[{key!r}]", arr, ndim, limit), True
+        else:
+            params[key] = decode_array(f"params[{key!r}]", arr, "float32", (None,) * ndim, limit)
         limit -= params[key].nbytes
-    return params
+    return params, int8
 
 
 _SCALARS: dict[Any, Callable[[str, Any], Any]] = {
@@ -419,8 +504,8 @@ def field_bound(cls: type[Message], f: dataclasses.Field, tensors: int = 0) -> B
         return Bound(7 + len(spec.shape), 2, cls.MAX_BYTES)
     if f.name == "spec":
         return Bound(MAX_SPEC_NODES, MAX_SPEC_DEPTH, 0)
-    if f.name == "params":  # {name: array map} with one entry per tensor of the spec
-        return Bound(1 + tensors * (1 + 7 + MAX_PARAM_DIMS), 3, cls.MAX_BYTES)
+    if f.name == "params":  # {name: array map} with one entry per tensor of the spec; an int8 one has scale too
+        return Bound(1 + tensors * (1 + 9 + MAX_PARAM_DIMS), 3, cls.MAX_BYTES)
     return Bound(1, 0, 0)
 
 
@@ -523,8 +608,9 @@ def _payload(data: Any, limit: int) -> bytes:
 
 
 def _check_header(cls: type[Message], key: str, value: Any) -> None:
-    if key == "v" and value != PROTOCOL_VERSION:
-        raise DecodeError(f"v: unknown protocol version {value!r} (this side speaks {PROTOCOL_VERSION})")
+    if key == "v" and (isinstance(value, bool) or value not in cls.VERSIONS):
+        versions = " and ".join(map(str, cls.VERSIONS))
+        raise DecodeError(f"v: unknown protocol version {value!r} of {cls.__name__} (this side reads {versions})")
     if key == "k" and value != cls.__name__:
         raise DecodeError(f"k: expected a {cls.__name__} message, got {value!r}")
 
@@ -550,6 +636,7 @@ def _read_fields(cls: type[Message], reader: _Reader) -> dict[str, Any]:
     n = reader.map_header("payload", MAX_SPEC_NODES)
     obj: dict[str, Any] = {}
     header: dict[str, Any] = {}
+    int8 = False  # a tensor came in the int8 form
     for _ in range(n):
         key = reader.key("payload")
         if key in obj or key in header:
@@ -561,16 +648,25 @@ def _read_fields(cls: type[Message], reader: _Reader) -> dict[str, Any]:
         f = fields.get(key)
         if f is None:
             raise DecodeError(f"{key}: unknown field of {cls.__name__}")
-        bound = _params_bound(cls, f, obj, reader) if key == "params" else field_bound(cls, f)
-        value = reader.value(key, bound)
-        obj[key] = _decode_params(value, bound.binary) if key == "params" else _decode_field(cls, f, value)
+        if key == "params":
+            bound = _params_bound(cls, f, obj, reader)
+            obj[key], int8 = _decode_params(reader.value(key, bound), bound.binary)
+        else:
+            obj[key] = _decode_field(cls, f, reader.value(key, field_bound(cls, f)))
     reader.end()
     for key in ("v", "k"):
         _check_header(cls, key, header.get(key))
+    _check_form(int8, header["v"])
     missing = [name for name in fields if name not in obj]
     if missing:
         raise DecodeError(f"{missing[0]}: missing field of {cls.__name__}")
     return obj
+
+
+def _check_form(int8: bool, version: int) -> None:
+    """A Weights message of v1 is all float32: the int8 form came with v2."""
+    if int8 and version < Q8_VERSION:
+        raise DecodeError(f"params: int8 tensors need Weights v{Q8_VERSION}, the message says v{version}")
 
 
 @functools.cache

@@ -44,6 +44,12 @@ class LearnerConfig(NetConfig):
     publish_every_updates: int = option(0, "also publish changed weights after this many updates (0: time only)",
                                         ge=0)
     publish_every_s: float = option(0.2, "publish changed weights at most this often (seconds)", gt=0)
+    weights_form: Literal["q8", "float32"] = option("q8", "wire form of published weights: q8 (int8 rows of each "
+                                                    "matrix, 4x smaller: docs/contracts.md) or float32 (exact)")
+    weights_ack_timeout_s: float = option(3.0, "publish the next weights once every robot using them reports the "
+                                          "last in use, or after this many seconds", gt=0, lt=10)
+    weights_link_share: float = option(0.25, "part of the time weights may take on the link: after a publication "
+                                       "took d s to reach the robots, the next waits until d / share", gt=0, le=1)
     paced: bool = option(False, "lockstep with paced fake robots: train each transition's updates as it comes, "
                                 "then publish weights and a Trained mark per robot at once")
     checkpoint_every_steps: int = option(500, "write an atomic checkpoint every this many transitions", ge=1)

@@ -6,13 +6,20 @@ anything is published and kept in every checkpoint set. Bound: 2^24 publications
 days; past it the epoch goes up by one), and the version fits an int64 until the year 2^39 s. A person
 reads a version as `weights_label` writes it (`common/protocol.py`: "v412 e4692").
 
-The training thread queues weights (`WeightsPublisher.queue`); the weights thread encodes and publishes them
-(BLOCK, DATA_LOW), then the Trained marks queued with them (paced), then answers the queries that the Zenoh
-callbacks enqueued (`QueryDesk`): the newest weights, each robot's watermark, each robot's Trained mark.
+The training thread queues weights (`WeightsPublisher.queue`: only the newest is kept); the weights thread
+encodes them in the configured wire form (`weights_form`: int8 rows by default) and publishes them (BLOCK,
+DATA_LOW), then the Trained marks queued with them (paced), then answers the queries that the Zenoh callbacks
+enqueued (`QueryDesk`): the newest weights, each robot's watermark, each robot's Trained mark.
+
+One Weights message in flight at a time (`DeliveryGate`): the next is published only once every robot that was
+using this learner's weights says in its Status that the last one is in use (or refused it, or went away), or
+after `weights_ack_timeout_s`; meanwhile newer weights replace the queued ones. On a slow link a robot then
+gets the newest weights, never a backlog of older ones queued in the link ahead of them.
 """
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 import time
@@ -22,7 +29,7 @@ from typing import Any
 
 from pvp4real.common import topics
 from pvp4real.common.files import write_json_checked
-from pvp4real.common.protocol import WEIGHTS_COUNTER_BITS, Trained, Weights, encode
+from pvp4real.common.protocol import WEIGHTS_COUNTER_BITS, DecodeError, Status, Trained, Weights, decode, encode
 from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.pace import TrainedBroadcast
 from pvp4real.learner.training import Training
@@ -92,6 +99,97 @@ class QueryDesk:
                 query.drop()
 
 
+class DeliveryGate:
+    """Whether the last published Weights is still in flight to a robot that uses this learner's weights.
+
+    A robot is waited on when it is alive (its actor's liveliness token) and its newest Status, before the
+    publication, named a version this learner published (so not a frozen robot, nor one of another learner,
+    nor one that refuses these weights: those say another version). It is answered once a Status of it names
+    the published version or a newer one, or counts more refused Weights than before (it got them and said
+    no), or its token goes. `clear(now)` also holds once `timeout_s` has passed since the publication.
+
+    `share`: the part of the time weights may be on the link. Once the robots answered a publication that took
+    d seconds to reach them all, the next waits until d / share after it: on a slow link weights leave the rest
+    of the time to Takeovers and Steps (whatever queues in the link is ahead of a Takeover), on a fast one d is
+    a few milliseconds and `publish_every_s` sets the pace."""
+
+    def __init__(self, timeout_s: float, share: float = 1.0, alive: Callable[[], set[str]] = set) -> None:
+        self.timeout_s, self.share, self.alive = timeout_s, share, alive
+        self.took_s = 0.0  # publication → the last answer of the robots waited on
+        self.status: dict[str, Status] = {}  # each robot's newest Status
+        self.first, self.version, self.published_at = -1, -1, -math.inf  # versions published: [first, version]
+        self.waiting: dict[str, int] = {}  # robot -> its weights_refused count when the last version went out
+        self.bad_status = 0  # undecodable Status payloads
+        self.timeouts = 0  # publications that went out with a robot still waited on
+        self._lock = threading.Lock()
+
+    def on_status(self, msg: Status, now: float | None = None) -> bool:
+        """Notes a robot's Status; True if that answered the publication in flight."""
+        with self._lock:
+            self.status[msg.robot] = msg
+            before = self.waiting.get(msg.robot)
+            if before is None or not (msg.weights_version >= self.version or msg.weights_refused > before):
+                return False
+            del self.waiting[msg.robot]
+            if not self.waiting:
+                self.took_s = (time.monotonic() if now is None else now) - self.published_at
+            return True
+
+    def published(self, version: int, now: float) -> None:
+        with self._lock:
+            self.waiting = {robot: st.weights_refused for robot, st in self.status.items()
+                            if robot in self.alive() and self.first <= st.weights_version <= self.version
+                            and self.first >= 0 and not st.frozen}
+            self.first = version if self.first < 0 else self.first
+            self.version, self.published_at, self.took_s = version, now, 0.0
+
+    def clear(self, now: float) -> bool:
+        """No robot is still waited on (or the wait timed out): the next Weights may go."""
+        with self._lock:
+            alive = self.alive()
+            self.waiting = {robot: n for robot, n in self.waiting.items() if robot in alive}
+            if not self.waiting:
+                return now >= self.published_at + self.took_s / self.share
+            if now - self.published_at < self.timeout_s:
+                return False
+            self.timeouts += 1
+            self.waiting = {}
+            return True
+
+    def report(self) -> dict[str, Any]:
+        with self._lock:
+            return {"weights_waited_on": sorted(self.waiting), "weights_ack_timeouts": self.timeouts,
+                    "weights_delivery_s": round(self.took_s, 4), "status_bad": self.bad_status}
+
+
+class StatusWatch:
+    """The robots' Status and their actors' liveliness, for the gate (Zenoh callbacks: decode, note, wake)."""
+
+    def __init__(self, session: Any, gate: DeliveryGate, wake: threading.Event) -> None:
+        from pvp4real.common import transport
+
+        self.gate, self.wake = gate, wake
+        self.actors = transport.LivelinessWatch(session, topics.robot_alive(topics.ANY, "actor"))
+        gate.alive = self.alive
+        self.sub = session.declare_subscriber(topics.status(topics.ANY), self.on_sample)
+
+    def alive(self) -> set[str]:
+        return {robot for robot in map(topics.robot_of, self.actors.alive()) if robot is not None}
+
+    def on_sample(self, sample: Any) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), Status)
+        except DecodeError:
+            self.gate.bad_status += 1  # the actor's own copy of its Status is what counts; nothing to say here
+            return
+        if topics.robot_of(str(sample.key_expr)) == msg.robot and self.gate.on_status(msg):
+            self.wake.set()
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.actors.close()
+
+
 class WeightsPublisher:
     """Versions and publishes the model's weights (the weights thread), and answers weights queries."""
 
@@ -101,6 +199,7 @@ class WeightsPublisher:
         self.pub: Any = None  # the weights publisher, declared with the service's other Zenoh entities
         self.trained = TrainedBroadcast(session, cfg.policy)
         self.published_version = -1
+        self.published_bytes = 0  # the size of the last Weights message on the wire
         self.queued_version = -1  # the version of the newest weights queued for publication
         self._latest: bytes | None = None
         self._to_publish: tuple[dict, dict, int] | None = None
@@ -109,6 +208,8 @@ class WeightsPublisher:
         self._event = threading.Event()
         self._published_at_updates = -1
         self._last_publish = time.monotonic()
+        self.gate = DeliveryGate(cfg.weights_ack_timeout_s, cfg.weights_link_share)
+        self.held = 0  # times the newest weights waited for the last ones to arrive
 
     # ---- the training thread
     def changed(self) -> bool:
@@ -143,14 +244,16 @@ class WeightsPublisher:
         return marks
 
     # ---- the weights thread
+    def watch(self, session: Any) -> StatusWatch:
+        """Subscribes to the robots' Status and liveliness for the gate (the service declares it, and closes it)."""
+        return StatusWatch(session, self.gate, self._event)
+
     def loop(self, stop: threading.Event, desk: QueryDesk, guarded: Guarded) -> None:
         """Until `stop` is set and nothing is left to publish: weights, then their marks, then queries."""
         while True:
             self._event.wait(0.05)
             self._event.clear()
-            with self._lock:
-                item, self._to_publish = self._to_publish, None
-                marks, self._marks_out = self._marks_out, {}
+            item, marks = self._take(stop.is_set())
             if item is not None:
                 guarded("publishing weights", self._publish, *item)
             guarded("publishing Trained marks", self.trained.send, marks)
@@ -158,15 +261,27 @@ class WeightsPublisher:
             if stop.is_set() and self._to_publish is None:
                 return
 
+    def _take(self, stopping: bool) -> tuple[tuple[dict, dict, int] | None, dict[str, Trained]]:
+        """The queued weights and marks, if the gate lets the weights go (stopping: the last ones go at once);
+        held weights keep their marks (each names a version not yet published)."""
+        with self._lock:
+            if self._to_publish is not None and not (stopping or self.gate.clear(time.monotonic())):
+                self.held += 1
+                return None, {}
+            item, self._to_publish = self._to_publish, None
+            marks, self._marks_out = self._marks_out, {}
+        return item, marks
+
     def _publish(self, spec: dict, params: dict, version: int) -> None:
         from pvp4real.common.policy_net import spec_hash
 
         msg = Weights(robot="learner", t=time.monotonic(), seq=version, policy=self.cfg.policy, version=version,
                       spec=spec, spec_hash=spec_hash(spec), params=params)
-        data = encode(msg)
+        data = encode(msg, weights_form=self.cfg.weights_form)
+        self.gate.published(version, time.monotonic())
         self.pub.put(data)
         self._latest = data
-        self.published_version = version
+        self.published_version, self.published_bytes = version, len(data)
         self.on_published(version)
 
     def answer(self, query: Any) -> None:
@@ -174,4 +289,5 @@ class WeightsPublisher:
             query.reply(topics.weights(self.cfg.policy), self._latest)
 
     def report(self) -> dict[str, Any]:
-        return {"weights_version": self.published_version, "epoch": self.versions.epoch}
+        return {"weights_version": self.published_version, "epoch": self.versions.epoch,
+                "weights_bytes": self.published_bytes, "weights_held": self.held, **self.gate.report()}

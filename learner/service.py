@@ -95,6 +95,7 @@ class LearnerService:
         self.step_sub = s.declare_subscriber(topics.step(topics.ANY), self.intake.on_sample)
         self.lost_sub = s.declare_subscriber(topics.lost(topics.ANY), self.intake.on_sample)  # one inbox: one order
         self.publisher.pub = transport.declare_publisher(s, topics.weights(policy), transport.WEIGHTS)
+        self.status_watch = self.publisher.watch(s)  # one Weights in flight: the robots' Status say when it is in use
         self.queryables = [s.declare_queryable(key, self.desk.callback(kind)) for kind, key in (
             ("weights", topics.weights(policy)), ("durable", topics.durable(policy, topics.ANY)),
             ("trained", topics.trained(policy, topics.ANY)))]
@@ -139,6 +140,7 @@ class LearnerService:
             self.view.close()  # writes view.png into the run folder
         for entity in (*self.queryables, self.publisher.pub, self.token, self.takeover_sub):
             entity.undeclare()
+        self.status_watch.close()
         self.recorder.close()
 
     def _guarded(self, what: str, fn: Any, *args: Any) -> None:

@@ -1,0 +1,111 @@
+"""The weights' wire budget: bytes of each Weights form, the actions the robot computes from it, the link it needs.
+
+The action error is measured the way the robot meets it: the decoded policy (`common.policy_net`) against the
+float32 one, on observations of the fake robot (`fake_observations`: nav's stacked RGB-D frames, follow's box
+floats) along episodes driven by the expert with noise, so that the policy sees the states it drives through.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pvp4real.common import protocol as p
+
+FORMS = p.WEIGHTS_FORMS
+PUBLISH_HZ = 5.0  # the learner's default: changed weights at most every publish_every_s = 0.2 s
+LINK_MBIT = 20.0  # the shaped link the budget is stated for
+SPREAD = 10.0  # the test policy's action layer is scaled by this: random init alone gives |a| < 0.15
+
+
+def fake_observations(task: str, count: int, seed: int = 0) -> np.ndarray:
+    """`count` observations of the fake robot, as the actor builds them (uint8[84, 84, 20] or float32[25])."""
+    import pvp4real.common.sim  # noqa: F401  (registers the envs)
+    from pvp4real.common.sim.envs import FollowEnv, NavEnv
+
+    env = (NavEnv if task == "nav" else FollowEnv)(human=False)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    out = []
+    for index in range(count):
+        out.append(obs)
+        action = np.clip(env.sim.expert_action() + rng.normal(0.0, 0.3, 2), -1.0, 1.0).astype(np.float32)
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            obs, _ = env.reset(seed=seed + index + 1)
+    env.close()
+    return np.stack(out)
+
+
+def spread_policy(task: str, seed: int = 0) -> p.Weights:
+    """The robot's initial architecture for `task` with random weights whose actions span [-1, 1]."""
+    import torch
+
+    from pvp4real.actor.weights import initial_spec
+    from pvp4real.common import policy_net
+
+    torch.manual_seed(seed)
+    spec = initial_spec(task)
+    module = policy_net.build_policy(spec)
+    params = {k: v.numpy().copy() for k, v in module.state_dict().items()}
+    last = [k for k in params if k.endswith(".weight")][-1]
+    params[last] *= SPREAD
+    return p.Weights(robot="bench", t=0.0, seq=1, policy="default", version=1, spec=spec,
+                     spec_hash=policy_net.spec_hash(spec), params=params)
+
+
+def read_policy(path: str | Path) -> p.Weights:
+    """A saved policy: a run folder's or checkpoint set's `policy.weights` (float32, as the learner writes it)."""
+    return p.decode(Path(path).read_bytes(), p.Weights)
+
+
+def actions(msg: p.Weights, obs: np.ndarray, batch: int = 250) -> np.ndarray:
+    """The actions the robot's policy module computes from `msg` on each observation."""
+    import torch
+
+    from pvp4real.common import policy_net
+
+    module = policy_net.build_policy(msg.spec)
+    policy_net.load_params(module, msg.params)
+    with torch.inference_mode():
+        return torch.cat([module(torch.from_numpy(obs[i:i + batch])) for i in range(0, len(obs), batch)]).numpy()
+
+
+def action_error(msg: p.Weights, obs: np.ndarray, form: str) -> tuple[int, float]:
+    """(bytes on the wire, max |a_wire - a_float32| over `obs`) of `msg` sent in `form` and decoded."""
+    data = p.encode(msg, weights_form=form)
+    error = np.abs(actions(p.decode(data, p.Weights), obs) - actions(msg, obs))
+    return len(data), float(error.max())
+
+
+def _median_ms(fn: Any, repeat: int) -> float:
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+def budget(nbytes: int, hz: float = PUBLISH_HZ) -> dict[str, float]:
+    """What `nbytes` a publication costs: Mbit/s at `hz` for 1 and 4 robots (a copy each), and the time one
+    message takes on a LINK_MBIT link alone and behind the copies of 4 robots sharing it."""
+    mbit = nbytes * 8 / 1e6
+    return {"pub_hz": hz, "mbit_1": mbit * hz, "mbit_4": 4 * mbit * hz,
+            "link_ms_1": 1e3 * mbit / LINK_MBIT, "link_ms_4": 4e3 * mbit / LINK_MBIT}
+
+
+def measure(task: str, msg: p.Weights, obs: np.ndarray, repeat: int) -> list[dict[str, Any]]:
+    rows = []
+    for form in FORMS:
+        nbytes, error = action_error(msg, obs, form)
+        data = p.encode(msg, weights_form=form)
+        rows.append({"message": f"Weights {task} {form}", "bytes": nbytes, "max_action_error": error,
+                     "observations": len(obs),
+                     "encode_ms": _median_ms(lambda: p.encode(msg, weights_form=form), repeat),  # noqa: B023
+                     "decode_ms": _median_ms(lambda: p.decode(data, p.Weights), repeat),  # noqa: B023
+                     **budget(nbytes)})
+    return rows
