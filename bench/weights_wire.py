@@ -18,7 +18,6 @@ from pvp4real.common import protocol as p
 FORMS = p.WEIGHTS_FORMS
 PUBLISH_HZ = 5.0  # the learner's default: changed weights at most every publish_every_s = 0.2 s
 LINK_MBIT = 20.0  # the shaped link the budget is stated for
-SPREAD = 10.0  # the test policy's action layer is scaled by this: random init alone gives |a| < 0.15
 
 
 def fake_observations(task: str, count: int, seed: int = 0) -> np.ndarray:
@@ -41,18 +40,20 @@ def fake_observations(task: str, count: int, seed: int = 0) -> np.ndarray:
 
 
 def spread_policy(task: str, seed: int = 0) -> p.Weights:
-    """The robot's initial architecture for `task` with random weights whose actions span [-1, 1]."""
-    import torch
-
+    """The robot's initial architecture for `task` with random weights whose actions vary with the observation
+    across [-1, 1]: He-normal weights (each layer keeps its input's scale through the ReLUs), zero biases.
+    torch's default initialisation shrinks every layer's output, so that its actions hardly move (nav's by
+    0.002), and any error would look small."""
     from pvp4real.actor.weights import initial_spec
     from pvp4real.common import policy_net
 
-    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
     spec = initial_spec(task)
-    module = policy_net.build_policy(spec)
-    params = {k: v.numpy().copy() for k, v in module.state_dict().items()}
-    last = [k for k in params if k.endswith(".weight")][-1]
-    params[last] *= SPREAD
+    params = {k: v.numpy() for k, v in policy_net.build_policy(spec).state_dict().items()}
+    for name, a in params.items():
+        fan_in = int(np.prod(a.shape[1:])) if a.ndim > 1 else 1
+        params[name] = (rng.standard_normal(a.shape) * np.sqrt(2.0 / fan_in)).astype(np.float32) if a.ndim > 1 \
+            else np.zeros_like(a)
     return p.Weights(robot="bench", t=0.0, seq=1, policy="default", version=1, spec=spec,
                      spec_hash=policy_net.spec_hash(spec), params=params)
 

@@ -405,7 +405,8 @@ def decode_q8(name: str, value: dict[str, Any], ndim: int, limit: int) -> np.nda
     if not (np.isfinite(scales).all() and (scales >= 0).all()):
         raise DecodeError(f"{name}: scale holds NaN, infinity or a negative number")
     out = np.frombuffer(data, np.int8).astype(np.float32).reshape(dims[0], -1)
-    out *= scales[:, None]
+    with np.errstate(over="ignore"):  # an overflow is refused just below
+        out *= scales[:, None]
     if not np.isfinite(out).all():
         raise DecodeError(f"{name}: int8 times scale overflows float32")
     return out.reshape(dims)
