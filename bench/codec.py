@@ -101,9 +101,11 @@ WEIGHTS_COLUMNS = (Column("weights", "message"), Column("bytes", "bytes", ".0f")
                    Column("decode ms", "decode_ms", ".1f"), Column("pub/s", "pub_hz", ".0f"),
                    Column("Mbit/s 1 robot", "mbit_1", ".2f"), Column("Mbit/s 4", "mbit_4", ".2f"),
                    Column(f"ms at {weights_wire.LINK_MBIT:.0f} Mbit/s", "link_ms_1", ".0f"),
-                   Column("4 robots", "link_ms_4", ".0f"), Column("gated pub/s", "gated_hz_1", ".2f"),
-                   Column("Mbit/s", "gated_mbit_1", ".2f"), Column("4: pub/s", "gated_hz_4", ".2f"),
-                   Column("Mbit/s", "gated_mbit_4", ".2f"))
+                   Column("4 robots", "link_ms_4", ".0f"), Column("1 in flight: pub/s", "gated_hz_1", ".2f"),
+                   Column("4 robots", "gated_hz_4", ".2f"),
+                   Column(f"max {weights_wire.CAP_MBIT:.0f} Mbit/s: pub/s", "capped_hz_1", ".2f"),
+                   Column("Mbit/s", "capped_mbit_1", ".2f"), Column("4 robots: pub/s", "capped_hz_4", ".2f"),
+                   Column("Mbit/s", "capped_mbit_4", ".2f"))
 
 
 def measure_weights(cfg: CodecBench) -> list[dict[str, object]]:

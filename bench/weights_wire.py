@@ -18,7 +18,7 @@ from pvp4real.common import protocol as p
 FORMS = p.WEIGHTS_FORMS
 PUBLISH_HZ = 5.0  # the learner's default: changed weights at most every publish_every_s = 0.2 s
 LINK_MBIT = 20.0  # the shaped link the budget is stated for
-LINK_SHARE = 0.25  # the learner's default weights_link_share
+CAP_MBIT = 5.0  # weights_max_mbit for that link: a quarter of it
 
 
 def fake_observations(task: str, count: int, seed: int = 0) -> np.ndarray:
@@ -92,17 +92,19 @@ def _median_ms(fn: Any, repeat: int) -> float:
     return float(np.median(times) * 1e3)
 
 
-def budget(nbytes: int, hz: float = PUBLISH_HZ, share: float = LINK_SHARE) -> dict[str, float]:
+def budget(nbytes: int, hz: float = PUBLISH_HZ, cap_mbit: float = CAP_MBIT) -> dict[str, float]:
     """What `nbytes` a publication costs, computed from its size: Mbit/s at `hz` (every publication sent, as a
     learner without the delivery gate does) for 1 and 4 robots (a copy each); the time one message takes on a
-    LINK_MBIT link alone and behind the copies of 4 robots sharing it; and with the gate (one in flight, the
-    next d / share after one that took d) the publications/s and Mbit/s on that link, at the least d."""
+    LINK_MBIT link alone and behind the copies of 4 robots sharing it; publications/s with one in flight at
+    the least (the link's time per publication), and with the learner's `weights_max_mbit` at `cap_mbit`."""
     mbit = nbytes * 8 / 1e6
     link_1, link_4 = mbit / LINK_MBIT, 4 * mbit / LINK_MBIT
-    gated_1, gated_4 = min(hz, share / link_1), min(hz, share / link_4)
+    gated_1, gated_4 = min(hz, 1 / link_1), min(hz, 1 / link_4)
+    capped_1, capped_4 = min(gated_1, cap_mbit / mbit), min(gated_4, cap_mbit / (4 * mbit))
     return {"pub_hz": hz, "mbit_1": mbit * hz, "mbit_4": 4 * mbit * hz, "link_ms_1": 1e3 * link_1,
-            "link_ms_4": 1e3 * link_4, "gated_hz_1": gated_1, "gated_mbit_1": mbit * gated_1,
-            "gated_hz_4": gated_4, "gated_mbit_4": 4 * mbit * gated_4}
+            "link_ms_4": 1e3 * link_4, "gated_hz_1": gated_1, "gated_hz_4": gated_4,
+            "capped_hz_1": capped_1, "capped_mbit_1": mbit * capped_1,
+            "capped_hz_4": capped_4, "capped_mbit_4": 4 * mbit * capped_4}
 
 
 def measure(task: str, msg: p.Weights, obs: np.ndarray, repeat: int) -> list[dict[str, Any]]:

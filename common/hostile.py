@@ -78,6 +78,22 @@ def absurd_shape_weights() -> bytes:
                           "policy": "p", "version": 1, "spec": spec, "spec_hash": "", "params": {"mu.0.weight": arr}})
 
 
+def absurd_int8_weights() -> bytes:
+    """A valid spec, and an int8 tensor that declares 2^62 values (256 GiB once decoded to float32)."""
+    spec = _box_spec()
+    arr = {"dtype": "int8", "shape": [2**31, 2**31], "data": b"\0" * 16, "scale": b"\0" * 16}
+    return msgpack.packb({"k": "Weights", "v": p.Q8_VERSION, "robot": "x", "t": 0.0, "seq": 0, "policy": "p",
+                          "version": 1, "spec": spec, "spec_hash": "", "params": {"mu.0.weight": arr}})
+
+
+def oversized_int8_weights() -> bytes:
+    """A valid small spec (73 k parameters) and an int8 tensor of 4 values a parameter: within the bytes the
+    spec allows (4 a parameter), four times the float32 it may decode to."""
+    big = np.ones((1140, 256), np.float32)
+    return p.encode(p.Weights(robot="x", policy="p", version=1, spec=_box_spec(), spec_hash="",
+                              params={"mu.0.weight": big}), weights_form="q8")
+
+
 def oversized_weights() -> bytes:
     """A valid small spec (73 k parameters) followed by 16 MiB of arrays: more than that spec can hold."""
     big = np.zeros(4 << 20, np.float32)
@@ -184,6 +200,8 @@ def payloads() -> dict[str, tuple[type[p.Message], bytes]]:
     out["Weights absurd shape"] = p.Weights, absurd_shape_weights()
     out["Weights oversized params"] = p.Weights, oversized_weights()
     out["Weights params bomb"] = p.Weights, params_bomb_weights()
+    out["Weights int8 absurd shape"] = p.Weights, absurd_int8_weights()
+    out["Weights int8 oversized"] = p.Weights, oversized_int8_weights()
     good_png = png16(84, 84)
     out["Step JPEG TEM 16384x16384"] = p.Step, step_with_images(tem_jpeg(), good_png)
     out["Step PNG 60000x60000"] = p.Step, step_with_images(_jpeg(84), png16(60000, 60000, idat=b""))

@@ -48,8 +48,8 @@ class LearnerConfig(NetConfig):
                                                     "matrix, 4x smaller: docs/contracts.md) or float32 (exact)")
     weights_ack_timeout_s: float = option(3.0, "publish the next weights once every robot using them reports the "
                                           "last in use, or after this many seconds", gt=0, lt=10)
-    weights_link_share: float = option(0.25, "part of the time weights may take on the link: after a publication "
-                                       "took d s to reach the robots, the next waits until d / share", gt=0, le=1)
+    weights_max_mbit: float = option(0.0, "bitrate the weights keep under, every robot's copy counted (a WiFi "
+                                     "link's: a quarter of it, e.g. 5 on 20 Mbit/s); 0: no bound", ge=0)
     paced: bool = option(False, "lockstep with paced fake robots: train each transition's updates as it comes, "
                                 "then publish weights and a Trained mark per robot at once")
     checkpoint_every_steps: int = option(500, "write an atomic checkpoint every this many transitions", ge=1)

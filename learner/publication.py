@@ -108,14 +108,14 @@ class DeliveryGate:
     the published version or a newer one, or counts more refused Weights than before (it got them and said
     no), or its token goes. `clear(now)` also holds once `timeout_s` has passed since the publication.
 
-    `share`: the part of the time weights may be on the link. Once the robots answered a publication that took
-    d seconds to reach them all, the next waits until d / share after it: on a slow link weights leave the rest
-    of the time to Takeovers and Steps (whatever queues in the link is ahead of a Takeover), on a fast one d is
-    a few milliseconds and `publish_every_s` sets the pace."""
+    `max_mbit` (0: none): the bitrate the weights keep under, all robots' copies together: a publication of n
+    bytes to k robots is followed by the next no sooner than 8·n·k / max_mbit µs after it, so that on a slow
+    link the rest of the time is left to Takeovers and Steps (whatever queues in the link is ahead of them)."""
 
-    def __init__(self, timeout_s: float, share: float = 1.0, alive: Callable[[], set[str]] = set) -> None:
-        self.timeout_s, self.share, self.alive = timeout_s, share, alive
+    def __init__(self, timeout_s: float, max_mbit: float = 0.0, alive: Callable[[], set[str]] = set) -> None:
+        self.timeout_s, self.max_mbit, self.alive = timeout_s, max_mbit, alive
         self.took_s = 0.0  # publication → the last answer of the robots waited on
+        self.hold_until = -math.inf  # the bitrate bound's earliest time for the next publication
         self.status: dict[str, Status] = {}  # each robot's newest Status
         self.first, self.version, self.published_at = -1, -1, -math.inf  # versions published: [first, version]
         self.waiting: dict[str, int] = {}  # robot -> its weights_refused count when the last version went out
@@ -135,8 +135,10 @@ class DeliveryGate:
                 self.took_s = (time.monotonic() if now is None else now) - self.published_at
             return True
 
-    def published(self, version: int, now: float) -> None:
+    def published(self, version: int, now: float, nbytes: int = 0) -> None:
         with self._lock:
+            if self.max_mbit > 0:
+                self.hold_until = now + 8 * nbytes * max(1, len(self.alive())) / (self.max_mbit * 1e6)
             self.waiting = {robot: st.weights_refused for robot, st in self.status.items()
                             if robot in self.alive() and self.first <= st.weights_version <= self.version
                             and self.first >= 0 and not st.frozen}
@@ -148,13 +150,10 @@ class DeliveryGate:
         with self._lock:
             alive = self.alive()
             self.waiting = {robot: n for robot, n in self.waiting.items() if robot in alive}
-            if not self.waiting:
-                return now >= self.published_at + self.took_s / self.share
-            if now - self.published_at < self.timeout_s:
-                return False
-            self.timeouts += 1
-            self.waiting = {}
-            return True
+            if self.waiting and now - self.published_at >= self.timeout_s:
+                self.timeouts += 1
+                self.waiting = {}
+            return not self.waiting and now >= self.hold_until
 
     def report(self) -> dict[str, Any]:
         with self._lock:
@@ -208,7 +207,7 @@ class WeightsPublisher:
         self._event = threading.Event()
         self._published_at_updates = -1
         self._last_publish = time.monotonic()
-        self.gate = DeliveryGate(cfg.weights_ack_timeout_s, cfg.weights_link_share)
+        self.gate = DeliveryGate(cfg.weights_ack_timeout_s, cfg.weights_max_mbit)
         self.held = 0  # times the newest weights waited for the last ones to arrive
 
     # ---- the training thread
@@ -278,7 +277,7 @@ class WeightsPublisher:
         msg = Weights(robot="learner", t=time.monotonic(), seq=version, policy=self.cfg.policy, version=version,
                       spec=spec, spec_hash=spec_hash(spec), params=params)
         data = encode(msg, weights_form=self.cfg.weights_form)
-        self.gate.published(version, time.monotonic())
+        self.gate.published(version, time.monotonic(), len(data))
         self.pub.put(data)
         self._latest = data
         self.published_version, self.published_bytes = version, len(data)

@@ -8,6 +8,7 @@ from pvp4real.common import protocol as p
 from pvp4real.common.policy_net import mlp_spec, spec_hash
 
 SMALL_SPEC = mlp_spec(25, hidden=(8,))  # a valid box-task spec, small enough for thousands of fuzz examples
+Q8_SPEC = mlp_spec(25, hidden=(48,))  # its first matrix (48 x 25) is large enough for the q8 form's int8
 
 
 def corridor_frame(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -40,6 +41,12 @@ def examples() -> dict[str, p.Message]:
                                      "mu.0.bias": rng.standard_normal(8).astype(np.float32),
                                      "mu.2.weight": rng.standard_normal((2, 8)).astype(np.float32),
                                      "mu.2.bias": rng.standard_normal(2).astype(np.float32)}),
+        "WeightsQ8": p.Weights(robot="learner", t=2.0, seq=4, policy="default", version=13,
+                               spec=Q8_SPEC, spec_hash=spec_hash(Q8_SPEC),
+                               params={"mu.0.weight": rng.standard_normal((48, 25)).astype(np.float32),
+                                       "mu.0.bias": rng.standard_normal(48).astype(np.float32),
+                                       "mu.2.weight": rng.standard_normal((2, 48)).astype(np.float32),
+                                       "mu.2.bias": rng.standard_normal(2).astype(np.float32)}),
         "Status": p.Status(robot="r0", t=5.0, seq=10, mode="human", reason="takeover", weights_version=3,
                            takeover_rate=0.25, tick_hz=5.0, tick_p99_ms=1.5, steps=100, episode="e", spooled=2),
         "SimState": p.SimState(robot="r0", t=1.0, seq=2, task="nav", episode="e", index=3,

@@ -38,8 +38,13 @@ junk_values = st.one_of(
 
 def _mutate_array(arr: dict, draw: st.DrawFn) -> dict:
     arr = dict(arr)
-    what = draw(st.sampled_from(["shape", "data", "dtype", "nan", "drop"]))
-    if what == "shape":
+    what = draw(st.sampled_from(["shape", "data", "dtype", "nan", "drop", *(["scale"] if "scale" in arr else [])]))
+    if what == "scale":  # the int8 form's scales: another length, or a NaN, infinite or negative one
+        n = len(arr["scale"]) // 4
+        bad = np.frombuffer(arr["scale"], "<f4").copy()
+        bad[draw(st.integers(0, n - 1))] = draw(st.sampled_from([np.nan, np.inf, -1.0, 3e38]))
+        arr["scale"] = draw(st.sampled_from([bad.tobytes(), bad.tobytes()[:-4], b""]))
+    elif what == "shape":
         arr["shape"] = draw(st.lists(st.integers(-3, 2**40), max_size=4))
     elif what == "data":
         arr["data"] = draw(st.binary(max_size=2 * len(arr["data"]) + 8))
@@ -137,13 +142,14 @@ def decode_within_budget(data: bytes, cls: type[p.Message]) -> None:
         assert p.decode(p.encode(msg), cls) is not None  # what is accepted is valid again
 
 
-BASES = {name: p.encode(msg) for name, msg in examples().items()}
-TYPES = {"Step": p.Step, "StepBox": p.Step, "Takeover": p.Takeover, "Weights": p.Weights,
+BASES = {name: p.encode(msg, weights_form="q8" if name == "WeightsQ8" else "float32")
+         for name, msg in examples().items()}
+TYPES = {"Step": p.Step, "StepBox": p.Step, "Takeover": p.Takeover, "Weights": p.Weights, "WeightsQ8": p.Weights,
          "Status": p.Status, "SimState": p.SimState}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["Step", "Takeover", "Weights", "Status", "SimState"])
+@pytest.mark.parametrize("name", ["Step", "Takeover", "Weights", "WeightsQ8", "Status", "SimState"])
 def test_decoder_raises_only_decode_error(name: str) -> None:
     cls = TYPES[name]
     runs = []

@@ -141,8 +141,8 @@ def _status(robot: str, version: int, refused: int = 0, frozen: bool = False) ->
     return p.Status(robot=robot, weights_version=version, weights_refused=refused, frozen=frozen)
 
 
-def _gate(robots: set[str], share: float = 1.0) -> DeliveryGate:
-    return DeliveryGate(3.0, share, alive=lambda: set(robots))
+def _gate(robots: set[str], max_mbit: float = 0.0) -> DeliveryGate:
+    return DeliveryGate(3.0, max_mbit, alive=lambda: set(robots))
 
 
 def test_the_gate_waits_for_each_robot_using_these_weights_to_report_the_last_in_use() -> None:
@@ -187,14 +187,11 @@ def test_frozen_robots_others_weights_and_silent_robots_are_not_waited_on() -> N
     assert gate.clear(1.0)
 
 
-def test_the_link_share_spaces_publications_by_their_delivery_time() -> None:
-    gate = _gate({"r0"}, share=0.25)
-    gate.published(10, now=0.0)
-    gate.on_status(_status("r0", 10))
-    gate.published(11, now=1.0)
-    gate.on_status(_status("r0", 11), now=1.5)  # took 0.5 s: the next waits until 1.0 + 0.5 / 0.25
-    assert not gate.clear(2.9)
-    assert gate.clear(3.0)
+def test_the_bitrate_bound_spaces_publications_by_their_bytes_and_copies() -> None:
+    gate = _gate({"r0", "r1"}, max_mbit=5.0)
+    gate.published(10, now=0.0, nbytes=1_000_000)  # 2 copies of 8 Mbit at 5 Mbit/s: 3.2 s
+    assert not gate.clear(3.19)
+    assert gate.clear(3.2)
 
 
 def _until(predicate: Callable[[], bool]) -> bool:
@@ -214,7 +211,7 @@ def test_over_zenoh_the_robot_gets_the_newest_weights_never_a_backlog(sessions, 
     from pvp4real.learner.training import Training
 
     learner, robot = sessions(listen=[hub]), sessions(connect=[hub])
-    cfg = LearnerConfig(weights_link_share=1.0)
+    cfg = LearnerConfig()
     model = PVP4Real("MlpPolicy", make_env("follow"), batch_size=8, seed=0, device="cpu")
     publisher = WeightsPublisher(cfg, learner, Training(model, cfg.utd_max), WeightsVersions(tmp_path, -1),
                                  lambda version: None)
