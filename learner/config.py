@@ -46,8 +46,8 @@ class LearnerConfig(NetConfig):
     publish_every_s: float = option(0.2, "publish changed weights at most this often (seconds)", gt=0)
     weights_form: Literal["q8", "float32"] = option("q8", "wire form of published weights: q8 (int8 rows of each "
                                                     "matrix, 4x smaller: docs/contracts.md) or float32 (exact)")
-    weights_ack_timeout_s: float = option(3.0, "publish the next weights once every robot using them reports the "
-                                          "last in use, or after this many seconds", gt=0, lt=10)
+    weights_ack_timeout_s: float = option(5.0, "publish the next weights once every robot using them reports the "
+                                          "last in use, or after this many seconds", gt=0, le=60)
     weights_max_mbit: float = option(0.0, "bitrate the weights keep under, every robot's copy counted (a WiFi "
                                      "link's: a quarter of it, e.g. 5 on 20 Mbit/s); 0: no bound", ge=0)
     paced: bool = option(False, "lockstep with paced fake robots: train each transition's updates as it comes, "
