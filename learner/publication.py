@@ -121,6 +121,7 @@ class DeliveryGate:
         self.waiting: dict[str, int] = {}  # robot -> its weights_refused count when the last version went out
         self.bad_status = 0  # undecodable Status payloads
         self.timeouts = 0  # publications that went out with a robot still waited on
+        self.waited = 0  # publications that had robots to wait on
         self._lock = threading.Lock()
 
     def on_status(self, msg: Status, now: float | None = None) -> bool:
@@ -142,6 +143,7 @@ class DeliveryGate:
             self.waiting = {robot: st.weights_refused for robot, st in self.status.items()
                             if robot in self.alive() and self.first <= st.weights_version <= self.version
                             and self.first >= 0 and not st.frozen}
+            self.waited += bool(self.waiting)
             self.first = version if self.first < 0 else self.first
             self.version, self.published_at, self.took_s = version, now, 0.0
 
@@ -157,7 +159,8 @@ class DeliveryGate:
 
     def report(self) -> dict[str, Any]:
         with self._lock:
-            return {"weights_waited_on": sorted(self.waiting), "weights_ack_timeouts": self.timeouts,
+            return {"weights_waited_on": sorted(self.waiting), "weights_waited": self.waited,
+                    "weights_ack_timeouts": self.timeouts,
                     "weights_delivery_s": round(self.took_s, 4), "status_bad": self.bad_status}
 
 
