@@ -55,7 +55,7 @@ class FleetBench:
 
 def follow_fleet(args: FleetBench, root: Path) -> dict[str, Any]:
     cfg = DemoConfig(task="follow", steps=args.steps, robots=args.robots, speedup=args.speedup,
-                     batch_size=args.batch_size, eval_trials=args.trials, seed=args.seed,
+                     batch_size=args.batch_size, utd=1.0, eval_trials=args.trials, seed=args.seed,  # as MEASURED_SINGLE
                      run_dir=str(root / "follow"), device=args.device, view=False,
                      realtime=True)  # its point: robots at 5 Hz x speedup, not paced by the learner
     cfg.validate()

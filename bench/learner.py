@@ -23,6 +23,7 @@ from stable_baselines3.common.vec_env import VecTransposeImage
 
 from pvp4real.bench.common import Column, json_option, learner_option, options, print_table, write_json
 from pvp4real.common.config import option
+from pvp4real.common.sim.state_obs import STATE_DIM
 from pvp4real.learner.algorithm import PVP4Real
 from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.networks import default_policy_kwargs
@@ -31,6 +32,7 @@ from pvp4real.learner.training import model_kwargs
 ACTIONS = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
 SPACES = {
     "box": spaces.Box(0.0, 1.0, (25,), dtype=np.float32),
+    "state": spaces.Box(-1.0, 1.0, (STATE_DIM,), dtype=np.float32),  # nav's privileged state (`--obs state`)
     "rgbd": spaces.Box(0, 255, (84, 84, 20), dtype=np.uint8),
 }
 FRAME_CHANNELS = 4
@@ -45,8 +47,9 @@ class LearnerBench:
     batch_size: list[int] = option([1024], "N, the minibatch size (several: comma-separated)")
     cnn: list[Literal["separate", "shared"]] = option(["separate"], "RGB-D: separate and/or shared (SB3's "
                                                       "share_features_extractor)")
-    networks: list[Literal["box", "rgbd"]] = option(["box", "rgbd"], "networks to time")
-    box_updates: int = option(20, "updates per timed round, box network")
+    networks: list[Literal["box", "state", "rgbd"]] = option(["box", "rgbd"], "networks to time (box: follow's "
+                                                             "MLP; state: nav's MLP on its privileged state)")
+    box_updates: int = option(20, "updates per timed round, box and state networks")
     rgbd_updates: int = option(2, "updates per timed round, RGB-D network")
     rounds: int = option(3, "alternating timed rounds per algorithm")
     memory_steps: int = option(1000, "RGB-D steps stored for the bytes figure")
@@ -71,6 +74,7 @@ class Result:
     td3_updates_per_s: float
     ratio: float
     augmented_updates_per_s: float | None = None  # PVP4Real with `augment` (random shifts), RGB-D only
+    pvp4real_fastest_ms: float = 0.0  # ms an update in PVP4Real's fastest round: the least loaded figure
 
 
 class EpisodeStream:
@@ -168,15 +172,19 @@ def bench_network(network: str, batch_size: int, updates: int, rounds: int, devi
     for train in trainers.values():
         train(2)  # warm-up: allocator, kernels, and both halves of the policy delay
     seconds = dict.fromkeys(trainers, 0.0)
+    fastest = float("inf")
     for r in range(rounds):
         for name, train in trainers.items():
-            seconds[name] += time_updates(train, updates)
+            took = time_updates(train, updates)
+            seconds[name] += took
+            fastest = min(fastest, took) if name == "pvp4real" else fastest
         rates = ", ".join(f"{name} {updates * (r + 1) / t:7.2f} upd/s" for name, t in seconds.items())
         print(f"  [{network} N={batch_size}{' shared' if shared else ''}] round {r + 1}/{rounds}: {rates}", flush=True)
     total = updates * rounds
     augmented = total / seconds["augmented"] if "augmented" in seconds else None
     return Result(network, batch_size, shared, str(pvp.device), th.get_num_threads(), pvp.policy_delay, total,
-                  total / seconds["pvp4real"], total / seconds["td3"], seconds["td3"] / seconds["pvp4real"], augmented)
+                  total / seconds["pvp4real"], total / seconds["td3"], seconds["td3"] / seconds["pvp4real"], augmented,
+                  round(1000 * fastest / updates, 2))
 
 
 def rgbd_bytes_per_step(steps: int, seed: int) -> dict[str, float]:
@@ -194,7 +202,8 @@ COLUMNS = (Column("network", "network"), Column("N", "batch_size"), Column("cnn"
            Column("device", "device", align="<"),
            Column("threads", "threads"), Column("delay", "policy_delay"), Column("updates", "updates_timed"),
            Column("PVP4Real upd/s", "pvp4real_updates_per_s", ".2f"), Column("TD3 upd/s", "td3_updates_per_s", ".2f"),
-           Column("ratio", "ratio", ".3f"), Column("augmented upd/s", "augmented_updates_per_s", ".2f"))
+           Column("ratio", "ratio", ".3f"), Column("augmented upd/s", "augmented_updates_per_s", ".2f"),
+           Column("PVP4Real ms/upd, fastest round", "pvp4real_fastest_ms", ".1f"))
 
 
 def print_report(rows: list[dict[str, Any]], memory: dict[str, float]) -> None:

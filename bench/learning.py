@@ -87,8 +87,10 @@ class LearningBench:
                             "for the CNN on a CPU, where 5,000 take hours)")
     bc_batch_size: int = option(256, "offline BC minibatch size")
     bc_lr: float = option(1e-3, "offline BC learning rate")
-    utd: str = option("1", "updates per env step (SB3's gradient_steps), or 'continuous': as many as fit in each "
-                      "200 ms control period on this machine (at most 16)")
+    utd: str = option("auto", "updates per env step, as the paced learner's --utd (SB3's gradient_steps): a whole "
+                      "number, 'auto' (by network and device, as many as fit in 3/4 of the 200 ms control period: "
+                      "learner.settings), or 'continuous': as many as fit in each period on this machine now "
+                      "(at most 16; not the same run on another load)")
     tau: float = learner_option("tau")
     learning_rate: float = learner_option("learning_rate")
     policy_delay: int = option(1, "critic updates per actor update (PVP4Real's: 1)")
@@ -101,8 +103,8 @@ class LearningBench:
     resume: bool = option(False, "skip the runs --json FILE already holds (written after every run) and add the rest")
 
     def validate(self) -> None:
-        if self.utd != "continuous" and not (self.utd.isdigit() and int(self.utd) >= 1):
-            raise ConfigError(f"utd: a whole number >= 1 or 'continuous', got {self.utd!r}")
+        if self.utd not in ("auto", "continuous") and not (self.utd.isdigit() and int(self.utd) >= 1):
+            raise ConfigError(f"utd: a whole number >= 1, 'auto' or 'continuous', got {self.utd!r}")
         if self.resume and not self.json:
             raise ConfigError("resume: needs --json FILE (the partial results to resume from)")
         unknown = [m for m in self.methods if m not in METHODS]
@@ -285,6 +287,9 @@ def summarize(results: list[RunResult], task: str) -> dict[str, Any]:
             "takeover": {k: float(np.mean([s[k] for s in stats])) for k in stats[0]} if stats else {},
             "wall_s": float(np.mean([r.wall_s for r in runs])),
             "seeds": len(runs),
+            "per_seed": [{"seed": r.seed, "success": dict(r.final), "wall_s": r.wall_s,
+                          "whole": {s: r.eval_detail[s]["whole_rate"] for s in SUBTASKS[task]},
+                          "takeover": takeover_stats(r.takeovers)} for r in runs],
         }
     return summary
 
@@ -310,10 +315,14 @@ def target_checks(summary: dict[str, Any], args: LearningBench) -> list[tuple[st
 
 def success_rows(summary: dict[str, Any], args: LearningBench, figure: str = "success") -> list[dict[str, Any]]:
     """Each method's per-trial success (`figure` "whole": whole-corridor rate) per sub-task, mean ± std over
-    seeds; then, for the per-trial rates, the paper's rows."""
+    seeds, and with several seeds each seed's row under it (the spread a choice between settings must beat);
+    then, for the per-trial rates, the paper's rows."""
     subs = SUBTASKS[args.task]
-    rows = [{"method": LABELS[method], **{s: f"{row[figure + '_mean'][s]:.2f}±{row[figure + '_std'][s]:.2f}"
-                                          for s in subs}} for method, row in summary.items()]
+    rows = []
+    for method, row in summary.items():
+        rows.append({"method": LABELS[method],
+                     **{s: f"{row[figure + '_mean'][s]:.2f}±{row[figure + '_std'][s]:.2f}" for s in subs}})
+        rows += seed_rows(row.get("per_seed", []), subs, figure)
     if figure != "success":
         return rows
     rows += [{"method": f"paper {name}", **{s: f"{row[s]:.2f}" for s in subs if s in row}}
@@ -321,31 +330,45 @@ def success_rows(summary: dict[str, Any], args: LearningBench, figure: str = "su
     return rows
 
 
+def seed_rows(per_seed: list[dict[str, Any]], subs: tuple[str, ...] | list[str],
+              figure: str = "success") -> list[dict[str, Any]]:
+    """One row per seed of a method (none for a single seed: its mean row is the seed)."""
+    if len(per_seed) < 2:
+        return []
+    return [{"method": f"  seed {run['seed']}", **{s: f"{run[figure][s]:.2f}" for s in subs}} for run in per_seed]
+
+
 def takeover_rows(summary: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each method's takeover rates (mean over seeds), and each seed's under it (with several seeds)."""
     rows = []
     for method, row in summary.items():
         t = row["takeover"] or {"overall": "n/a (no human)"}
         rows.append({"method": LABELS[method], **t, "wall_s": row["wall_s"], "seeds": row["seeds"]})
+        per_seed = row.get("per_seed", [])
+        if len(per_seed) > 1 and row["takeover"]:
+            rows += [{"method": f"  seed {run['seed']}", **run["takeover"], "wall_s": run["wall_s"], "seeds": 1}
+                     for run in per_seed]
     return rows
 
 
-TAKEOVER_COLUMNS = (Column("method", "method"), Column("overall", "overall", ".3f"),
+TAKEOVER_COLUMNS = (Column("method", "method", width=30), Column("overall", "overall", ".3f"),
                     Column("first 500", "first_500", ".3f"), Column("last 500", "last_500", ".3f"),
                     Column("s a run", "wall_s", ".0f"), Column("seeds", "seeds"))
 
 
 def print_report(summary: dict[str, Any], args: LearningBench) -> list[tuple[str, bool]]:
     print(f"\nSuccess rate per trial, {args.task} / {args.embodiment}: {args.steps} steps, {args.seeds} seeds "
-          f"(mean ± std), {args.trials} trials per sub-task, N = {args.batch_size}, {observed(args)}")
+          f"(mean ± std over seeds, then each seed), {args.trials} trials per sub-task, N = {args.batch_size}, "
+          f"utd {args.utd}, {observed(args)}")
     columns = [Column("", "method", width=30), *(Column(s, s) for s in SUBTASKS[args.task])]
     print_table(columns, success_rows(summary, args))
     for note in scoring_note(args.task)[:1]:
         print(textwrap.fill(note, 116, subsequent_indent="  "))
     if args.task in PER_HAZARD:
         print("\n" + textwrap.fill("Whole corridors (stricter): the fraction of the corridors run that reached the end "
-                                   "with every hazard passed in a row (mean ± std over seeds)", 116))
+                                   "with every hazard passed in a row (mean ± std over seeds, then each seed)", 116))
         print_table(columns, success_rows(summary, args, "whole"))
-    print("\nTakeover rate during training (mean over seeds), by steps")
+    print("\nTakeover rate during training (mean over seeds, then each seed), by steps")
     print_table(TAKEOVER_COLUMNS, takeover_rows(summary))
     checks = target_checks(summary, args)
     if checks:
@@ -402,8 +425,14 @@ def plot(results: list[RunResult], path: Path, title: str) -> None:
 def resolve(args: LearningBench) -> TrainingSettings:
     """Fills in what the flags leave to the device (N, the CNN layout, BC epochs) and the file defaults."""
     cnn = "shared" if args.share_features else "auto"
-    settings = choose(args.task, resolve_device(args.device), args.batch_size, cnn, images=args.obs == "image")
+    settings = choose(args.task, resolve_device(args.device), args.batch_size, cnn, images=args.obs == "image",
+                      utd=int(args.utd) if args.utd.isdigit() else 0)
     args.batch_size, args.share_features = settings.batch_size, settings.share_features
+    if args.utd == "continuous":
+        settings = dataclasses.replace(settings, utd=0, utd_why="utd continuous: as many updates as fit each "
+                                       "200 ms period on this machine now, at most 16")
+    else:
+        args.utd = f"{settings.utd:g}"
     args.baseline_seeds = args.seeds if args.baseline_seeds is None else args.baseline_seeds
     if not args.bc_epochs:
         cnn_on_cpu = args.task == "nav" and args.obs == "image" and settings.device == "cpu"

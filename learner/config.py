@@ -39,8 +39,12 @@ class LearnerConfig(NetConfig):
     proxy_value: float = option(1.0, "B: proxy value of human (+B) and intervened novice (-B) actions")
     bc_weight: float = option(2.0, "lambda_BC on the BC error averaged over action dimensions "
                               "(2 = the paper's 1 on the sum over 2-D actions: docs/benchmarks.md)")
-    utd_max: float = option(16.0, "train continuously while updates < utd_max x transitions (16: continuous, "
-                            "measured best on follow: docs/benchmarks.md); --paced: exactly this many", gt=0)
+    utd: float = option(0.0, "--paced: exactly this many updates per transition, made before the robots' clock "
+                        "moves on (0: by network and device, as many as fit in 3/4 of the 200 ms control period; "
+                        "logged at start); free-running: not used, --utd-max bounds it", ge=0)
+    utd_max: float = option(16.0, "free-running: train continuously, as many updates as time allows while updates "
+                            "< utd_max x transitions (16: continuous, measured best on follow: docs/benchmarks.md); "
+                            "--paced: not used, --utd counts", gt=0)
     publish_every_updates: int = option(0, "also publish changed weights after this many updates (0: time only)",
                                         ge=0)
     publish_every_s: float = option(0.2, "publish changed weights at most this often (seconds)", gt=0)
@@ -65,6 +69,9 @@ class LearnerConfig(NetConfig):
             raise ConfigError(f"batch_size: must be >= 2 (or 0: by device), got {self.batch_size}")
         if self.buffer_size < self.batch_size:
             raise ConfigError(f"buffer_size: must be >= batch_size ({self.batch_size}), got {self.buffer_size}")
+        if self.utd and not self.paced:
+            raise ConfigError(f"utd: the paced learner's updates per transition (add --paced); free-running, the "
+                              f"learner trains continuously up to --utd-max x transitions, got --utd {self.utd:g}")
         check_id("policy", self.policy)
         check_device(self.device)
         if self.resume and not self.run_dir:

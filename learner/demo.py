@@ -52,8 +52,10 @@ class DemoConfig(Section):
                                    "clock; latency work), not paced by the learner's training")
     embodiment: Literal["coco", "go2"] = option("coco", "fake robot's embodiment profile")
     batch_size: int = option(0, "minibatch N (0: the learner picks by device: the paper's 1024; 64 for nav on a CPU)")
-    utd: float = option(1.0, "learner updates per transition: exactly this many when paced (a fixed ratio keeps "
-                        "a seed's run reproducible), at most this many with --realtime")
+    utd: float = option(0.0, "learner updates per transition: exactly this many when paced, each transition's "
+                        "before the clock moves on (a seed's run on any load), at most this many with --realtime "
+                        "(0: by network and device, as many as fit in 3/4 of the 200 ms period: learner.log says)",
+                        ge=0)
     variant: Literal["pvp4real", "pvp", "bc"] = option("pvp4real", "learning method")
     eval_trials: int = option(20, "evaluation trials per sub-task (nav static and dynamic: hazards met, the paper's)")
     seed: int = option(0, "seed of the world and the networks")
@@ -127,7 +129,7 @@ def commands(cfg: DemoConfig, run_dir: Path, port: int, view: int = 0) -> dict[s
     base = [sys.executable, "-m", "pvp4real.common.cli"]
     paced = [] if cfg.realtime else ["--paced"]
     argv = {"learner": [*base, "learner", "--task", cfg.task, "--listen", hub, "--run-dir", str(run_dir),
-                        "--batch-size", str(cfg.batch_size), "--utd-max", str(cfg.utd), "--variant", cfg.variant,
+                        "--batch-size", str(cfg.batch_size), *utd_flags(cfg), "--variant", cfg.variant,
                         "--seed", str(cfg.seed), "--device", cfg.device, *paced,
                         *(["--view", "--view-port", str(view)] if view else [])]}
     for robot in fleet(cfg):
@@ -139,6 +141,19 @@ def commands(cfg: DemoConfig, run_dir: Path, port: int, view: int = 0) -> dict[s
             "--seed", str(robot.seed), "--wait-learner-s", "30", "--stats-file", str(robot.stats_file(run_dir)),
             "--spool-dir", str(run_dir / f"spool{robot.suffix}"), *paced]
     return argv
+
+
+def utd_flags(cfg: DemoConfig) -> list[str]:
+    """The learner's flags for `--utd`: paced, its own `--utd` (0: it chooses and logs why); free-running
+    (`--realtime`), the bound `--utd-max`, the device's default when 0."""
+    if not cfg.realtime:
+        return ["--utd", f"{cfg.utd:g}"]
+    if cfg.utd:
+        return ["--utd-max", f"{cfg.utd:g}"]
+    from pvp4real.common.config import resolve_device
+    from pvp4real.learner.settings import choose
+
+    return ["--utd-max", f"{choose(cfg.task, resolve_device(cfg.device)).utd:g}"]
 
 
 class Processes:
@@ -370,6 +385,7 @@ def _results(cfg: DemoConfig, run_dir: Path, timing: dict, curves: Any, table: d
         "task": cfg.task, "embodiment": cfg.embodiment, "policy": str(run_dir / "policy.weights"), "steps": cfg.steps,
         "n_robots": cfg.robots, "speedup": cfg.speedup, "batch_size": learner.get("batch_size"),
         "share_features": learner.get("share_features"), "device": learner.get("device"),
+        "utd": learner.get("utd", learner.get("utd_max")),
         "variant": cfg.variant, **clock(cfg, robots),
         "wall_s": round(wall_s, 1), **{k: round(v, 1) if isinstance(v, float) else v for k, v in timing.items()},
         "training": {"transitions": learner.get("transitions"), "updates": learner.get("updates"),
@@ -465,7 +481,8 @@ def _settings_line(results: dict) -> str:
         return ""
     cnn = " (one CNN shared by actor and critic)" if results.get("share_features") else ""
     device = results.get("device") or "?"
-    return f"\ntraining: N = {results['batch_size']}{cnn}, device {device} (learner.log says why)"
+    utd = f", utd {results['utd']:g}" if results.get("utd") is not None else ""
+    return f"\ntraining: N = {results['batch_size']}{cnn}{utd}, device {device} (learner.log says why)"
 
 
 def _robot_row(rid: str, r: dict[str, Any]) -> str:

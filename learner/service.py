@@ -49,7 +49,7 @@ from pvp4real.learner.ingest import Ingest
 from pvp4real.learner.intake import IntakeCounts, IntakeParts, StepIntake
 from pvp4real.learner.labels import TakeoverLedger
 from pvp4real.learner.publication import QueryDesk, WeightsPublisher, WeightsVersions, weights_version
-from pvp4real.learner.training import Training, schedule_for, training_settings
+from pvp4real.learner.training import Training, per_transition, schedule_for, training_settings
 
 log = logging.getLogger("pvp4real.learner")
 STATS = "stats.json"
@@ -74,7 +74,7 @@ class LearnerService:
         self.resume = Resume(cfg, run_dir, self.marks, self.ingest, self.counts)
         stored_epoch, self.model = self.resume.load_or_create()
         run_dir.mkdir(parents=True, exist_ok=True)  # only once the model exists
-        self.training = Training(self.model, cfg.utd_max, fed=self.resume.fed, updates=self.resume.updates)
+        self.training = Training(self.model, per_transition(cfg), fed=self.resume.fed, updates=self.resume.updates)
         self.publisher = WeightsPublisher(cfg, session, self.training, WeightsVersions(run_dir, stored_epoch),
                                           self.counts.robot_stats.published)
         self.schedule = schedule_for(cfg, self.training, self.publisher)
@@ -169,6 +169,13 @@ class LearnerService:
                 + ("one CNN shared by actor and critic" if share else "separate networks")
                 + ("" if self.resume.resumed_from else f" ({training_settings(self.cfg).why})"))
 
+    def schedule_text(self) -> str:
+        """How many updates a transition gets: paced, exactly utd and why; free-running, the bound."""
+        if self.cfg.paced:
+            settings = training_settings(self.cfg)
+            return f"paced, utd {settings.utd:g} ({settings.utd_why})"
+        return f"free-running, utd_max {self.cfg.utd_max:g} (continuous, at most utd_max x transitions)"
+
     def report(self) -> dict[str, Any]:
         return {**self.intake.report(), **self.training.report(), **self.schedule.report(),
                 **self.publisher.report(), "errors": self.errors, "queries_dropped": self.desk.dropped,
@@ -238,8 +245,8 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None, live: bool = F
             if created:  # a learner that fails at start leaves no run folder behind
                 shutil.rmtree(run_dir, ignore_errors=True)
             raise
-        log.info("learner: task %s, run folder %s, utd_max %.1f, first weights %s; training: %s", cfg.task, run_dir,
-                 cfg.utd_max, weights_label(weights_version(service.publisher.versions.epoch, 1)),
+        log.info("learner: task %s, run folder %s, %s, first weights %s; training: %s", cfg.task, run_dir,
+                 service.schedule_text(), weights_label(weights_version(service.publisher.versions.epoch, 1)),
                  service.settings_text())
         progress = LearnerProgress(service, cfg, run_dir, log).start() if live else None
         try:

@@ -5,8 +5,8 @@
 
 - `FreeRunning`: every ready transition joins the buffers, then updates run whenever fewer than
   `utd_max` × fed have been made; weights go out on the publisher's own policy (time or update count).
-- `Paced` (lockstep with paced fake robots): one transition in, then the updates it is owed, then the next,
-  so the updates do not depend on when Steps arrive; once nothing is ready nor owed it publishes weights at
+- `Paced` (lockstep with paced fake robots): one transition in, then the `utd` updates it is owed, then the
+  next, so the updates do not depend on when Steps arrive; once nothing is ready nor owed it publishes weights at
   once and a Trained mark per robot (`learner/pace.py`). It also waits for a Step's Takeover before the
   label check, since the Takeover's copy may come after the Step.
 """
@@ -30,10 +30,15 @@ DRAIN_WAIT_S = 0.05
 
 
 def training_settings(cfg: LearnerConfig) -> Any:
-    """N and the CNN layout for this device (`learner.settings`: auto picks the CPU's for nav on a CPU)."""
+    """N, the CNN layout and utd for this device (`learner.settings`: auto picks the CPU's for nav on a CPU)."""
     from pvp4real.learner.settings import choose
 
-    return choose(cfg.task, resolve_device(cfg.device), cfg.batch_size, cfg.cnn)
+    return choose(cfg.task, resolve_device(cfg.device), cfg.batch_size, cfg.cnn, utd=cfg.utd)
+
+
+def per_transition(cfg: LearnerConfig) -> float:
+    """Updates per transition the schedule trains up to: paced, exactly `utd`; free-running, at most `utd_max`."""
+    return training_settings(cfg).utd if cfg.paced else cfg.utd_max
 
 
 def model_kwargs(cfg: LearnerConfig) -> dict[str, Any]:
@@ -60,8 +65,8 @@ def feed(model: Any, t: Transition) -> None:
 class Training:
     """The model, its lock and its feed: the drain thread hands transitions over, the training thread feeds them."""
 
-    def __init__(self, model: Any, utd_max: float, fed: int = 0, updates: int = 0) -> None:
-        self.model, self.utd_max = model, utd_max
+    def __init__(self, model: Any, per_transition: float, fed: int = 0, updates: int = 0) -> None:
+        self.model, self.per_transition = model, per_transition  # paced: utd; free-running: utd_max
         self.lock = threading.Lock()  # the model: training, feeding, exporting weights and checkpoints
         self.ready: collections.deque[Transition] = collections.deque()  # drain → training
         self.work = threading.Condition()
@@ -96,7 +101,7 @@ class Training:
                 self.fed += 1
 
     def owed(self) -> int:
-        return int(self.utd_max * self.fed) - self.updates
+        return int(self.per_transition * self.fed) - self.updates
 
     def behind(self) -> bool:
         return self.owed() > 0 and self.fed > 0
@@ -151,14 +156,14 @@ class FreeRunning:
     def finish_owed(self) -> int:
         """Updates a stopping learner still makes: up to one per transition."""
         fed = self.training.fed
-        return int(min(1.0, self.training.utd_max) * fed) - self.training.updates if fed else 0
+        return int(min(1.0, self.training.per_transition) * fed) - self.training.updates if fed else 0
 
     def report(self) -> dict[str, Any]:
-        return {"paced": False, "trained_marks": {}}
+        return {"paced": False, "utd_max": self.training.per_transition, "trained_marks": {}}
 
 
 class Paced(FreeRunning):
-    """Lockstep: one transition in, then the updates it is owed, then the next; idle, weights and Trained marks."""
+    """Lockstep: one transition in, then its `utd` updates, then the next; idle, weights and Trained marks."""
 
     paced = True
 
@@ -200,12 +205,12 @@ class Paced(FreeRunning):
                                     for robot, seq in moved.items()})
 
     def finish_owed(self) -> int:
-        """All it owes: exactly `utd_max` per transition, as every paced run makes."""
+        """All it owes: exactly `utd` per transition, as every paced run makes."""
         fed = self.training.fed
-        return int(self.training.utd_max * fed) - self.training.updates if fed else 0
+        return int(self.training.per_transition * fed) - self.training.updates if fed else 0
 
     def report(self) -> dict[str, Any]:
-        return {"paced": True, "trained_marks": self.marks.snapshot()}
+        return {"paced": True, "utd": self.training.per_transition, "trained_marks": self.marks.snapshot()}
 
 
 def schedule_for(cfg: LearnerConfig, training: Training, publisher: Any) -> FreeRunning:

@@ -50,16 +50,20 @@ def test_no_command_is_usage_on_stderr_and_exit_2(capsys: pytest.CaptureFixture[
                    "--task {nav,follow}", "--rate-hz FLOAT", "--connect ENDPOINT[,ENDPOINT]", "repeatable",
                    "(default: robot0)", "--print-config"]),
         ("learner", ["learner options:", "network (Zenoh):", "--variant {pvp4real,pvp,bc}",
-                     "auto, cpu, cuda", "--batch-size INT", "(default: 0)", "--cnn {auto,separate,shared}"]),
+                     "auto, cpu, cuda", "--batch-size INT", "(default: 0)", "--cnn {auto,separate,shared}",
+                     "--utd FLOAT --paced: exactly this many updates per transition", "--utd-max FLOAT free-running: "
+                     "train continuously"]),
         ("teleop", ["teleop options:", "[gamepad]", "[joystick]", "[keyboard]",
                     "--device {gamepad,joystick,keyboard,simulated}", "(default: keyboard)"]),
         ("eval", ["--embodiment {coco,go2}", "(default: coco)", "(default: 20)", "policy.weights"]),
         ("sim-render", ["--task {nav,follow}", "(default: coco)", "sudden_stop"]),
-        ("demo", ["--steps INT", "(default: 2000)"]),
+        ("demo", ["--steps INT", "(default: 2000)", "--utd FLOAT learner updates per transition: exactly this "
+                  "many when paced"]),
+        ("bench learning", ["--utd TEXT updates per env step, as the paced learner's --utd", "(default: auto)"]),
     ],
 )
 def test_subcommand_help_is_grouped_with_types_choices_and_defaults(command: str, expected: list[str]) -> None:
-    proc = run([command, "--help"])
+    proc = run([*command.split(), "--help"])
     assert proc.returncode == 0, proc.stderr
     text = " ".join(proc.stdout.split())  # argparse wraps lines: compare the words
     for fragment in expected:

@@ -49,7 +49,7 @@ def paced_run(tmp_path: Path, sessions: Any, ticks: int, seed: int = 0,
     """Learner, simulated human and actor, all paced, for `ticks` ticks; returns them once all is closed."""
     hub = endpoint(free_port())
     run_dir = tmp_path / "run"
-    lcfg = LearnerConfig(task=TASK, listen=[hub], batch_size=8, utd_max=UTD, run_dir=str(run_dir), paced=True,
+    lcfg = LearnerConfig(task=TASK, listen=[hub], batch_size=8, utd=UTD, run_dir=str(run_dir), paced=True,
                          checkpoint_every_steps=10_000, device="cpu", seed=seed)
     service = LearnerService(lcfg, sessions(listen=[hub]), run_dir)
     learner_stop = threading.Event()
@@ -76,7 +76,7 @@ def paced_learner_process(tmp_path: Path, sessions: Any, ticks: int, speedup: fl
     hub, run_dir = endpoint(free_port()), tmp_path / "run"
     tmp_path.mkdir(parents=True, exist_ok=True)
     learner = start(["learner", "--task", TASK, "--listen", hub, "--run-dir", str(run_dir), "--batch-size", "8",
-                     "--utd-max", str(UTD), "--paced", "--device", "cpu", "--checkpoint-every-steps", "10000"],
+                     "--utd", str(UTD), "--paced", "--device", "cpu", "--checkpoint-every-steps", "10000"],
                     tmp_path / "learner.log")
     try:
         actor, report = paced_robot(tmp_path, sessions, hub, ticks, 0, speedup)
@@ -187,7 +187,7 @@ def test_the_trained_seq_counts_a_step_once_its_transition_and_its_updates_are_d
                                                                                     sessions: Any) -> None:
     """Hand-built Steps through the learner's own ingest and paced training (no threads): episode a, 0-2 and a
     terminal Step; episode b, 0-1, a gap (periods 2-4 stopped), 5-6 (no transition: the stack is cut)."""
-    cfg = LearnerConfig(task=TASK, batch_size=4, utd_max=UTD, run_dir=str(tmp_path / "run"), paced=True,
+    cfg = LearnerConfig(task=TASK, batch_size=4, utd=UTD, run_dir=str(tmp_path / "run"), paced=True,
                         device="cpu", checkpoint_every_steps=10_000)
     service = LearnerService(cfg, sessions(), tmp_path / "run")
     try:

@@ -1,4 +1,5 @@
-"""Training settings by device (learner.settings) and the learning benchmark's partial results and resume."""
+"""Training settings by device (learner.settings: N, CNN, utd) and the learning benchmark's options, report,
+partial results and resume."""
 
 from __future__ import annotations
 
@@ -8,10 +9,19 @@ from pathlib import Path
 import pytest
 
 from pvp4real.bench import learning as bench_learning
-from pvp4real.common.config import UserError
+from pvp4real.common.config import ConfigError, UserError, parse
 from pvp4real.learner.config import LearnerConfig
-from pvp4real.learner.settings import CPU_NAV_BATCH, PAPER_BATCH, choose
-from pvp4real.learner.training import make_model
+from pvp4real.learner.settings import (
+    CONTROL_PERIOD_MS,
+    CPU_NAV_BATCH,
+    MAX_UTD,
+    PAPER_BATCH,
+    UPDATE_MS,
+    UTD_SHARE,
+    choose,
+    choose_utd,
+)
+from pvp4real.learner.training import make_model, per_transition
 
 
 def test_nav_on_a_cpu_gets_the_cpu_settings_and_says_why() -> None:
@@ -96,3 +106,81 @@ def test_continuous_training_makes_one_update_at_least_and_utd_max_at_most() -> 
     fast_robot.last -= 1.0
     fast_robot()
     assert (fast_robot.steps, fast_robot.updates, model._n_updates) == (1, 1, 4)
+
+
+@pytest.mark.parametrize(("network", "device"), [("mlp", "cpu"), ("cnn", "cpu")])
+def test_utd_is_as_many_measured_updates_as_fit_the_period_share_and_the_log_says_so(network: str,
+                                                                                      device: str) -> None:
+    utd, why = choose_utd(network, device)
+    ms = UPDATE_MS[(network, device)]
+    budget = CONTROL_PERIOD_MS * UTD_SHARE
+    assert 1 <= utd <= MAX_UTD
+    assert utd * ms <= budget < (utd + 1) * ms or (utd == 1 and ms > budget)
+    assert f"{ms:.0f} ms" in why and f"{CONTROL_PERIOD_MS:.0f} ms period on {device} ({network})" in why
+    assert why.startswith(f"{utd} updates of") or (utd == 1 and why.startswith("one update of"))
+
+
+def test_utd_by_network_for_each_task_and_the_paper_s_one_where_nothing_was_measured() -> None:
+    assert choose("follow", "cpu").utd == choose_utd("mlp", "cpu")[0]
+    assert choose("nav", "cpu", images=False).utd == choose_utd("mlp", "cpu")[0]  # nav's state: an MLP too
+    assert choose("nav", "cpu").utd == choose_utd("cnn", "cpu")[0]
+    gpu = choose("nav", "cuda:1")
+    assert gpu.utd == 1 and "no update time measured for the cnn on cuda" in gpu.utd_why
+    assert f"utd {gpu.utd:g}: " in gpu.describe()
+    asked = choose("follow", "cpu", utd=3)
+    assert (asked.utd, asked.utd_why) == (3, "as asked")
+
+
+def test_utd_is_capped_at_the_free_running_bound(monkeypatch: pytest.MonkeyPatch) -> None:
+    from pvp4real.learner import settings
+
+    monkeypatch.setitem(settings.UPDATE_MS, ("mlp", "cuda"), 1.0)  # 150 updates would fit
+    utd, why = choose_utd("mlp", "cuda")
+    assert utd == MAX_UTD == LearnerConfig().utd_max and f"at most {MAX_UTD}" in why
+
+
+def test_the_paced_learner_counts_utd_and_the_free_running_one_utd_max() -> None:
+    assert per_transition(LearnerConfig(paced=True, utd=3, utd_max=5)) == 3
+    assert per_transition(LearnerConfig(paced=True, device="cpu")) == choose("follow", "cpu").utd
+    assert per_transition(LearnerConfig(utd_max=5)) == 5
+    with pytest.raises(ConfigError, match="utd: the paced learner's updates per transition"):
+        parse(LearnerConfig, ["--utd", "2"])
+    with pytest.raises(ConfigError, match="utd"):
+        parse(LearnerConfig, ["--utd", "-1", "--paced"])
+    assert parse(LearnerConfig, ["--utd", "2", "--paced"]).utd == 2
+
+
+def test_bench_learning_utd_is_the_learner_s_concept() -> None:
+    auto = bench_learning.parse(["--device", "cpu"])
+    assert auto.utd == f"{choose('follow', 'cpu').utd:g}"
+    assert bench_learning.algorithm_kwargs(auto)["gradient_steps"] == choose("follow", "cpu").utd
+    state = bench_learning.parse(["--task", "nav", "--obs", "state", "--device", "cpu"])
+    assert state.utd == f"{choose('nav', 'cpu', images=False).utd:g}"
+    assert bench_learning.parse(["--utd", "3"]).utd == "3"
+    assert bench_learning.parse(["--utd", "continuous"]).utd == "continuous"
+    for bad in ("0", "1.5", "many"):
+        with pytest.raises(SystemExit):
+            bench_learning.parse(["--utd", bad])
+
+
+def _run(method: str, seed: int, static: float) -> bench_learning.RunResult:
+    final = {"straight": 1.0, "static": static, "dynamic": 0.5, "estop": 1.0}
+    return bench_learning.RunResult(method, seed, final, {}, takeovers=[seed % 2] * 10)
+
+
+def test_bench_learning_prints_each_seed_beside_the_mean_and_writes_it(capsys: pytest.CaptureFixture) -> None:
+    args = bench_learning.parse(["--task", "nav", "--obs", "state", "--seeds", "3", "--device", "cpu"])
+    results = [_run("pvp4real", s, v) for s, v in enumerate((0.6, 0.2, 0.1))] + [_run("bc_offline", 0, 0.4)]
+    summary = bench_learning.summarize(results, "nav")
+    assert [r["seed"] for r in summary["pvp4real"]["per_seed"]] == [0, 1, 2]
+    assert [r["success"]["static"] for r in summary["pvp4real"]["per_seed"]] == [0.6, 0.2, 0.1]
+    bench_learning.print_report(summary, args)
+    lines = capsys.readouterr().out.splitlines()
+    mean = next(i for i, line in enumerate(lines) if line.startswith("PVP4Real "))
+    assert "0.30±0.22" in lines[mean]
+    assert [[*line.split()[:2], line.split()[3]] for line in lines[mean + 1:mean + 4]] == [
+        ["seed", "0", "0.60"], ["seed", "1", "0.20"], ["seed", "2", "0.10"]]
+    bc = next(i for i, line in enumerate(lines) if line.startswith("BC offline"))
+    assert "seed" not in lines[bc + 1]  # one seed: its mean row is the seed
+    takeover = [line for line in lines if line.strip().startswith("seed")]
+    assert len(takeover) == 6  # three under the success mean, three under the takeover mean
