@@ -2,7 +2,8 @@
 
 The fake world steps only in `driver.read()`, at the start of a tick, so holding the tick back pauses it.
 Before each tick a paced actor waits until
-(a) the learner's newest Trained mark for this robot (`topics.trained`) has `seq >= sent - pace_lag + 1`,
+(a) the learner's newest Trained mark for this robot (`topics.trained`; it moves once a transition's `--utd`
+    updates are made, so the world waits for K updates per transition) has `seq >= sent - pace_lag + 1`,
     `sent` the seq of the newest Step this actor sent: with pace_lag = 1 the robot never ticks while a
     Step it sent (or a transition it completes) is untrained; the Step of the period now ending is sent
     in the coming tick, so that is the lag: the policy that acts at tick k has trained on every period

@@ -26,11 +26,12 @@ CNN_CHOICES = ("auto", "separate", "shared")
 CONTROL_PERIOD_MS = 200.0  # the robots' 5 Hz
 UTD_SHARE = 0.75  # of the period, what the updates of one Step may take
 MAX_UTD = 16  # the free-running learner's default bound (`--utd-max`), measured best on follow
-# PVP4Real.train, ms an update at the network's default N: the fastest of 6 rounds of `pvp4real bench learner
-# --networks box,state --batch-size 1024 --box-updates 20 --rounds 6 --threads 1` (MLP) and `--networks rgbd
-# --batch-size 64 --rgbd-updates 5 --rounds 6 --threads 1` (CNN) on a 2-core CPU shared with other jobs
-# (docs/benchmarks.md, "Updates per Step"). No GPU was measured.
-UPDATE_MS = {("mlp", "cpu"): 65.0, ("cnn", "cpu"): 160.0}
+# PVP4Real.train, ms an update at the network's default N (the MLP's 1024, the CPU CNN's 64), one thread: the
+# fastest round of `pvp4real bench learner --networks box,state --batch-size 1024 --box-updates 20 --rounds 6
+# --threads 1` (follow's MLP 68.5, nav's state MLP 64.7) and of `--networks rgbd --batch-size 64 --rgbd-updates 5
+# --rounds 6 --threads 1` (384) on the 2-core CPU box while other jobs loaded it (docs/benchmarks.md, "Updates
+# per Step"). No GPU was measured.
+UPDATE_MS = {("mlp", "cpu"): 65.0, ("cnn", "cpu"): 384.0}
 
 
 @dataclass(frozen=True)

@@ -78,6 +78,10 @@ def test_a_two_robot_demo_feeds_one_learner_from_both_robots(tmp_path: Path) -> 
         assert 0 < robots[rid]["transitions"] <= 30 and 0.0 <= robots[rid]["takeover_rate"] <= 1.0
         assert robots[rid]["weights_lag_steps"] >= 0 and robots[rid]["weights_version_at_robot"] >= 1
     learner = json.loads((run_dir / "stats.json").read_text())
+    from pvp4real.learner.settings import choose
+
+    utd = choose("follow", learner["device"]).utd  # the demo's default: the learner's, by network and device
+    assert results["utd"] == learner["utd"] == utd and learner["updates"] == int(utd * learner["fed"])
     buffers = learner["buffers"]  # every transition of both robots is in the learner's buffers
     assert buffers["human"] + buffers["novice"] == learner["fed"] == robots["r0"]["transitions"] + \
         robots["r1"]["transitions"] == results["training"]["transitions"]
@@ -110,3 +114,22 @@ def test_a_fleet_shares_the_steps_each_robot_with_its_own_world_and_simulated_hu
                       (DemoConfig(robots=4, steps=30), "steps: at least 10 per robot")):
         with pytest.raises(ConfigError, match=said):
             bad.validate()
+
+
+def test_the_demo_s_utd_is_the_paced_learner_s_utd_and_the_free_running_one_s_bound(tmp_path: Path) -> None:
+    from pvp4real.common.config import parse
+    from pvp4real.learner.config import LearnerConfig
+    from pvp4real.learner.demo import DemoConfig, commands
+    from pvp4real.learner.settings import choose
+
+    def learner(**given: object) -> LearnerConfig:
+        argv = commands(DemoConfig(device="cpu", **given), tmp_path, 7447)["learner"]
+        return parse(LearnerConfig, argv[argv.index("learner") + 1:])  # the learner's own parser takes it
+
+    paced = learner(utd=3)
+    assert (paced.paced, paced.utd) == (True, 3)
+    auto = learner()
+    assert (auto.paced, auto.utd) == (True, 0)  # the learner chooses, by network and device, and logs why
+    free = learner(realtime=True)
+    assert (free.paced, free.utd, free.utd_max) == (False, 0, choose("follow", "cpu").utd)
+    assert learner(realtime=True, utd=0.05).utd_max == 0.05
