@@ -73,6 +73,8 @@ CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
                                  ("robot.toml: zenoh_config", "no such file", "missing.json5", "--zenoh-config")),
     "missing --config": (["teleop", "--config", "{tmp}/nope.toml"], ("--config", "no such file")),
     "learner --device tpu": (["learner", "--device", "tpu"], ("--device", "'tpu'", "auto, cpu, cuda")),
+    "learner --utd without --paced": (["learner", "--utd", "2"], ("--utd", "add --paced", "--utd-max")),
+    "bench learning --utd 0": (["bench", "learning", "--utd", "0"], ("--utd", "'auto' or 'continuous'", "'0'")),
     "eval a zip that is no model": (["eval", "--policy", "{tmp}/policy.zip"], ("--policy", "not a stable-baselines3")),
     "eval a folder with no policy": (["eval", "--policy", "{tmp}/nav-run"], ("--policy", "neither policy.weights")),
     "eval a built-in without task": (["eval", "--policy", "straight"], ("--task",)),
