@@ -12,10 +12,11 @@ makes steps/N). Per-robot logs and stats are `actor-<id>.log`, `teleop-<id>.log`
 With one robot (the default) the robot is `robot0` and its files have no suffix: `actor.log`, `actor-stats.json`.
 
 The clock (docs/how-it-works.md, the paced clock): by default the learner and the actors run paced
-(`--paced`): the fake world advances only as fast as the learner keeps its update-to-data ratio (at most
-`--speedup` times real time), so the same seed gives the same learning whatever the machine's speed or load;
-the summary says what speed-up that achieved. `--realtime` runs the fake robots free at `--speedup` (what a
-real robot does: the learner falls behind on a busy machine; for latency work).
+(`--paced`): the fake world advances only once the learner has made each transition's `--utd` updates (by
+network and device unless given; at most `--speedup` times real time), so the same seed gives the same
+learning whatever the machine's speed or load; the summary says what speed-up that achieved. `--realtime`
+runs the fake robots free at `--speedup` (what a real robot does: the learner falls behind on a busy machine;
+for latency work).
 """
 
 from __future__ import annotations

@@ -165,7 +165,8 @@ def test_bench_learning_utd_is_the_learner_s_concept() -> None:
 
 def _run(method: str, seed: int, static: float) -> bench_learning.RunResult:
     final = {"straight": 1.0, "static": static, "dynamic": 0.5, "estop": 1.0}
-    return bench_learning.RunResult(method, seed, final, {}, takeovers=[seed % 2] * 10)
+    detail = {s: {"success_rate": v, "whole_rate": v / 2} for s, v in final.items()}
+    return bench_learning.RunResult(method, seed, final, detail, takeovers=[seed % 2] * 10)
 
 
 def test_bench_learning_prints_each_seed_beside_the_mean_and_writes_it(capsys: pytest.CaptureFixture) -> None:
@@ -182,5 +183,8 @@ def test_bench_learning_prints_each_seed_beside_the_mean_and_writes_it(capsys: p
         ["seed", "0", "0.60"], ["seed", "1", "0.20"], ["seed", "2", "0.10"]]
     bc = next(i for i, line in enumerate(lines) if line.startswith("BC offline"))
     assert "seed" not in lines[bc + 1]  # one seed: its mean row is the seed
-    takeover = [line for line in lines if line.strip().startswith("seed")]
-    assert len(takeover) == 6  # three under the success mean, three under the takeover mean
+    assert [r["whole"]["static"] for r in summary["pvp4real"]["per_seed"]] == [0.3, 0.1, 0.05]
+    whole = next(i for i, line in enumerate(lines) if line.startswith("PVP4Real ") and i > mean)
+    assert [line.split()[3] for line in lines[whole + 1:whole + 4]] == ["0.30", "0.10", "0.05"]
+    seeds = [line for line in lines if line.strip().startswith("seed")]
+    assert len(seeds) == 9  # three under each mean: per trial, whole corridors, takeovers
