@@ -42,7 +42,8 @@ def weights_part(policy: PolicyHolder, box: Latest) -> dict[str, Any]:
     return {"weights_received": box.received, "weights_version": policy.version, "weights_accepted": weights.accepted,
             "weights_rejected": weights.rejected, "weights_latency_ms": list(weights.latencies_ms),
             "weights_refused": policy.weights_refused, "weights_versions": list(weights.versions),
-            "weights_frozen_out": weights.frozen_out, "policy_source": policy.source,
+            "weights_frozen_out": weights.frozen_out, "weights_deltas": weights.deltas,
+            "weights_without_base": weights.without_base, "policy_source": policy.source,
             "policy_hash": policy.policy_hash, "frozen": policy.frozen}
 
 

@@ -13,6 +13,12 @@ that do not fit this actor — a learner of the other `--task` (read from the sp
 another architecture than the one in use — are a *mismatch* (`spec_mismatch`), said in those words, logged
 once per learner start, and held in `warning()` until weights are accepted.
 
+A delta (`WeightsDelta`: int8 code differences against a base version, `common.weights_delta`) is applied only
+to exactly its base, the version and keyframe in use as q8 codes; the Weights it rebuilds then goes through the
+same checks. Without the base (a robot that joined late, or missed or refused the last version) it is ignored,
+counted in `stats.without_base` (not a refusal: nothing was wrong with it) and logged at most every
+NO_BASE_LOG_S; the weights thread then fetches the full form from the learner's queryable.
+
 A saved policy (`--weights`: a run folder, a checkpoint set's folder or a `policy.weights` file) is read
 through the same decoder and checks, and the robot starts with it; `--frozen` then refuses every Weights
 message (counted in `stats.frozen_out`), so the file's policy drives whatever the network offers. `source`,
@@ -36,7 +42,8 @@ from pvp4real.actor.inbox import history
 from pvp4real.common import policy_net
 from pvp4real.common.config import UserError
 from pvp4real.common.obs import TASKS, observation_shape
-from pvp4real.common.protocol import WEIGHTS_COUNTER_BITS, DecodeError, Weights, decode, weights_label
+from pvp4real.common.protocol import WEIGHTS_COUNTER_BITS, DecodeError, Weights, WeightsDelta, decode, weights_label
+from pvp4real.common.weights_delta import NoBase, apply_delta
 
 
 def initial_spec(task: str) -> dict[str, Any]:
@@ -166,6 +173,7 @@ def read_weights_file(path: str | Path, task: str) -> SavedPolicy:
 
 
 WARNING_HOLD_S = 60.0  # a refusal stays in `warning()` this long after the last one
+NO_BASE_LOG_S = 30.0  # a delta without its base is logged at most this often
 
 
 @dataclass
@@ -182,6 +190,9 @@ class WeightsStats:
     mismatch: str = ""  # the last task/architecture mismatch, in `warning()` until weights are accepted
     mismatches: int = 0  # Weights refused for a mismatch (also in `rejected`)
     frozen_out: int = 0  # Weights payloads ignored because the saved policy in use is frozen
+    deltas: int = 0  # deltas applied (each also counted in `accepted` once its Weights is swapped in)
+    without_base: int = 0  # deltas ignored: their base is not the version (and keyframe) in use
+    without_base_logged_t: float = -1e9  # when the last of them was logged
 
 
 class PolicyHolder:
@@ -195,6 +206,7 @@ class PolicyHolder:
         self.locked_spec: dict[str, Any] | None = None  # the architecture in use once weights arrived
         self._mismatch_logged: tuple[int, str] | None = None  # (learner epoch, reason) last logged
         self._spare: torch.nn.Module | None = None
+        self.held: Weights | None = None  # the Weights in use as received or rebuilt (a delta's base if q8 codes)
         self.lock = threading.Lock()
         self.stats = WeightsStats()
         self.source = ""  # what drives: "" (random initial weights), "learner", or the saved policy's file
@@ -207,6 +219,7 @@ class PolicyHolder:
             self._module, self.version = saved.module, saved.msg.version
         self.locked_spec = policy_net.validate_spec(saved.msg.spec)
         self.source, self.policy_hash, self.frozen = str(saved.path), saved.digest, frozen
+        self.held = saved.msg
         self.stats.versions.append(saved.msg.version)
 
     def describe(self) -> str:
@@ -266,7 +279,7 @@ class PolicyHolder:
         with self.lock:
             previous = self._module
             self._module, self.version = module, msg.version
-        self.locked_spec, self.stats.mismatch = policy_net.validate_spec(msg.spec), ""
+        self.locked_spec, self.stats.mismatch, self.held = policy_net.validate_spec(msg.spec), "", msg
         self.source, self.policy_hash = "learner", ""  # the caller, who holds the payload, sets the hash
         # double buffer: the module just retired (no tick uses it once the lock is released) takes the next weights
         self._spare = previous if self.stats.accepted > 0 else None
@@ -275,6 +288,36 @@ class PolicyHolder:
         if live:
             self.stats.latencies_ms.append((time.monotonic() - msg.t) * 1000.0)
         return True
+
+    def offer_delta(self, delta: WeightsDelta, live: bool = True) -> Weights | None:
+        """Applies `delta` to the weights in use and offers the result (`offer`): the Weights swapped in, or None
+        (previous weights kept) if frozen, a duplicate, without its base, malformed for it, or refused."""
+        if self.frozen:
+            self.stats.frozen_out += 1
+            return None
+        if delta.version == self.version:
+            self.stats.duplicates += 1
+            return None
+        try:
+            msg = apply_delta(self.held, delta)
+        except NoBase as exc:
+            self._without_base(str(exc))
+            return None
+        except ValueError as exc:  # the delta does not fit its base: a refusal, never a crash
+            self._refuse("rejected", f"weights delta {weights_label(delta.version)} rejected: {exc}")
+            return None
+        if not self.offer(msg, live):
+            return None
+        self.stats.deltas += 1
+        return msg
+
+    def _without_base(self, reason: str) -> None:
+        stats, now = self.stats, time.monotonic()
+        stats.without_base += 1
+        if now - stats.without_base_logged_t >= NO_BASE_LOG_S:
+            stats.without_base_logged_t = now
+            stats.last_reason = (f"{reason}: ignored (deltas without their base: {stats.without_base}); "
+                                 f"fetching the full weights from the learner")
 
     def _mismatched(self, msg: Weights, reason: str) -> None:
         """Counted as rejected and held in `warning()`; logged (`last_reason`) once per learner start and reason:

@@ -2,8 +2,9 @@
 
 Each generator returns raw bytes that start like a real message of the type (its `k` and `v`) so that
 the decoder gets past the header, then put the attack where a field is: a container bomb (millions of
-empty arrays), deep nesting, a map of many keys, an absurd spec or shape, and, for Steps, image headers
-that lie (a JPEG TEM marker hiding a 16384x16384 frame, a PNG whose IDAT inflates to a gigabyte).
+empty arrays), deep nesting, a map of many keys, an absurd spec or shape, a delta's zlib stream that inflates
+to 128 MiB, and, for Steps, image headers that lie (a JPEG TEM marker hiding a 16384x16384 frame, a PNG whose
+IDAT inflates to a gigabyte).
 """
 
 from __future__ import annotations
@@ -110,6 +111,32 @@ def params_bomb_weights() -> bytes:
     return _fill(prefix, limit, b"\xa1a\x90", _map32)
 
 
+def _delta(params: dict[str, dict]) -> bytes:
+    """A WeightsDelta of the box spec (73 k parameters) whose tensors are the given wire maps."""
+    return msgpack.packb({"k": "WeightsDelta", "v": p.PROTOCOL_VERSION, "robot": "x", "t": 0.0, "seq": 0,
+                          "policy": "p", "version": 2, "base": 1, "keyframe": 1, "spec": _box_spec(),
+                          "spec_hash": "", "params": params}, use_bin_type=True)
+
+
+def delta_zlib_bomb() -> bytes:
+    """A delta whose 256x256 tensor's zlib stream (0.13 MB, within the spec's bytes) inflates to 128 MiB."""
+    inflater = zlib.compressobj(9)
+    chunk = b"\0" * (1 << 20)
+    stream = b"".join(inflater.compress(chunk) for _ in range(128)) + inflater.flush()
+    return _delta({"mu.2.weight": {"dtype": "int8", "shape": [256, 256], "zdata": stream}})
+
+
+def delta_wrong_shape() -> bytes:
+    """A delta whose tensor says 256x256 and whose differences inflate to 256x25 (another layer's)."""
+    stream = zlib.compress(b"\0" * (256 * 25))
+    return _delta({"mu.2.weight": {"dtype": "int8", "shape": [256, 256], "zdata": stream}})
+
+
+def delta_absurd_shape() -> bytes:
+    """A delta tensor that declares 2^62 differences (16 EiB once decoded to float32), with a tiny stream."""
+    return _delta({"mu.2.weight": {"dtype": "int8", "shape": [2**31, 2**31], "zdata": zlib.compress(b"\0" * 16)}})
+
+
 def _box_spec() -> dict:
     return {"version": netspec.SPEC_VERSION, "kind": "mlp", "obs_shape": [25], "obs_dtype": "float32",
             "act_dim": 2, "hidden": [256, 256], "activation": "relu", "squash": "tanh"}
@@ -202,6 +229,10 @@ def payloads() -> dict[str, tuple[type[p.Message], bytes]]:
     out["Weights params bomb"] = p.Weights, params_bomb_weights()
     out["Weights int8 absurd shape"] = p.Weights, absurd_int8_weights()
     out["Weights int8 oversized"] = p.Weights, oversized_int8_weights()
+    out["WeightsDelta zlib bomb"] = p.WeightsDelta, delta_zlib_bomb()
+    out["WeightsDelta wrong shape"] = p.WeightsDelta, delta_wrong_shape()
+    out["WeightsDelta absurd shape"] = p.WeightsDelta, delta_absurd_shape()
+    out["WeightsDelta container bomb"] = p.WeightsDelta, container_bomb(p.WeightsDelta, "params")
     good_png = png16(84, 84)
     out["Step JPEG TEM 16384x16384"] = p.Step, step_with_images(tem_jpeg(), good_png)
     out["Step PNG 60000x60000"] = p.Step, step_with_images(_jpeg(84), png16(60000, 60000, idat=b""))

@@ -31,6 +31,7 @@ import dataclasses
 import functools
 import io
 import math
+import zlib
 from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
@@ -58,6 +59,7 @@ Q8_MIN_VALUES = 1024
 Q8_LEVELS = 127
 Q8_VERSION = 2  # the Weights schema version that has the int8 form
 Q8_MIN_ROW = 2  # values a row of a received int8 tensor holds at least: then it is no larger than its float32 form
+KEYFRAME_VERSION = 3  # the Weights schema version that names the keyframe whose scales its int8 codes use
 SMALL_BYTES = 4096  # types whose limit is at most this are unpacked in one call (Takeover, Status)
 READ_SIZE = 1 << 16  # bytes the decoder's unpacker reads at a time
 
@@ -158,8 +160,31 @@ class Weights(Message):
     MAX_BYTES: ClassVar[int] = 4 * netspec.DEFAULT_LIMITS.max_params + (1 << 20)
     VERSIONS: ClassVar[tuple[int, ...]] = (PROTOCOL_VERSION, Q8_VERSION)
 
+    VERSIONS: ClassVar[tuple[int, ...]] = (PROTOCOL_VERSION, Q8_VERSION, KEYFRAME_VERSION)
+
     policy: str = ""
     version: int = 0
+    spec: dict = dataclasses.field(default_factory=dict)
+    spec_hash: str = ""
+    params: dict = dataclasses.field(default_factory=dict)
+    # the version whose per-row scales the int8 codes use (v3; -1: not part of a delta chain)
+    keyframe: int = dataclasses.field(default=-1, metadata={"since": KEYFRAME_VERSION})
+    # not on the wire: each int8 tensor's (codes, scales) as received or as the encoder should send them
+    codes: dict | None = dataclasses.field(default=None, compare=False, repr=False, metadata={"wire": False})
+
+
+@dataclasses.dataclass
+class WeightsDelta(Message):
+    """The next Weights version as int8 code differences against a version the robot holds (learner → actor):
+    each int8 tensor of the base as its codes' differences, zlib-compressed; the other tensors in float32.
+    Decoded, `params` holds int8 arrays (differences) and float32 arrays (tensors in full)."""
+
+    MAX_BYTES: ClassVar[int] = Weights.MAX_BYTES
+
+    policy: str = ""
+    version: int = 0
+    base: int = 0  # the version whose codes the differences apply to
+    keyframe: int = 0  # the version whose scales the base's codes (and these) use
     spec: dict = dataclasses.field(default_factory=dict)
     spec_hash: str = ""
     params: dict = dataclasses.field(default_factory=dict)
@@ -249,7 +274,7 @@ class SceneEnd(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    c.__name__: c for c in (Step, Takeover, Weights, Status, SimState, Trained, Scene, SceneEnd)}
+    c.__name__: c for c in (Step, Takeover, Weights, WeightsDelta, Status, SimState, Trained, Scene, SceneEnd)}
 M = TypeVar("M", bound=Message)
 MODES = ("agent", "human", "stopped")
 
@@ -264,11 +289,11 @@ def encode_array(a: np.ndarray) -> dict[str, Any]:
     return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.tobytes()}
 
 
-def quantize_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def quantize_rows(a: np.ndarray, levels: int = Q8_LEVELS) -> tuple[np.ndarray, np.ndarray]:
     """Per-row int8 of a float32 tensor: (q int8 of a's shape, scale float32 per row), a ≈ q · scale[row]
-    within scale / 2, scale = max|row| / 127 (0 for a row of zeros)."""
+    within scale / 2, scale = max|row| / levels (0 for a row of zeros; levels <= 127: fewer leave headroom)."""
     rows = np.asarray(a, np.float32).reshape(a.shape[0], -1)
-    scale = (np.abs(rows).max(axis=1) / np.float32(Q8_LEVELS)).astype(np.float32)
+    scale = (np.abs(rows).max(axis=1) / np.float32(levels)).astype(np.float32)
     safe = np.where(scale > 0, scale, np.float32(1.0))
     q = np.rint(rows / safe[:, None]).clip(-Q8_LEVELS, Q8_LEVELS).astype(np.int8)
     return q.reshape(a.shape), scale
@@ -279,18 +304,43 @@ def quantizable(a: np.ndarray) -> bool:
     return a.ndim >= 2 and a.size >= Q8_MIN_VALUES
 
 
-def encode_q8(a: np.ndarray) -> dict[str, Any]:
-    q, scale = quantize_rows(a)
-    return {"dtype": "int8", "shape": list(a.shape), "data": q.tobytes(), "scale": scale.astype("<f4").tobytes()}
+def encode_q8(a: np.ndarray, codes: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+    """An int8 tensor map of `a`, quantised here or given as (codes, scales)."""
+    q, scale = quantize_rows(a) if codes is None else codes
+    return {"dtype": "int8", "shape": list(q.shape), "data": np.ascontiguousarray(q, np.int8).tobytes(),
+            "scale": np.asarray(scale, "<f4").tobytes()}
 
 
-def encode_params(params: dict[str, np.ndarray], form: str) -> tuple[dict[str, Any], int]:
-    """A Weights message's named arrays in `form` (WEIGHTS_FORMS), and the schema version that form needs."""
+def dequantize(q: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """float32 values of int8 codes and their per-row scales (q · scale[row]), overflow unchecked."""
+    out = q.astype(np.float32).reshape(q.shape[0], -1)
+    with np.errstate(over="ignore"):  # the decoder refuses an overflow itself
+        out *= scale[:, None]
+    return out.reshape(q.shape)
+
+
+def encode_params(params: dict[str, np.ndarray], form: str,
+                  codes: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> tuple[dict[str, Any], int]:
+    """A Weights message's named arrays in `form` (WEIGHTS_FORMS), and the schema version that form needs;
+    in q8, a tensor named in `codes` goes as those (codes, scales)."""
     if form not in WEIGHTS_FORMS:
         raise ValueError(f"weights form {form!r}: one of {WEIGHTS_FORMS}")
-    out = {k: encode_q8(v) if form == "q8" and quantizable(v) else encode_array(v) for k, v in params.items()}
+    codes = codes or {}
+    out = {k: encode_q8(v, codes.get(k)) if form == "q8" and (k in codes or quantizable(v)) else encode_array(v)
+           for k, v in params.items()}
     q8 = any("scale" in v for v in out.values())
     return out, Q8_VERSION if q8 else PROTOCOL_VERSION
+
+
+def encode_zdelta(diff: np.ndarray, level: int = 6) -> dict[str, Any]:
+    """An int8 code-difference tensor map: `{dtype: int8, shape, zdata}`, zdata the zlib stream of its bytes."""
+    data = np.ascontiguousarray(diff, np.int8).tobytes()
+    return {"dtype": "int8", "shape": list(diff.shape), "zdata": zlib.compress(data, level)}
+
+
+def wire_fields(msg_or_cls: Any) -> list[dataclasses.Field]:
+    """The fields a message type has on the wire (not those marked wire=False)."""
+    return [f for f in dataclasses.fields(msg_or_cls) if f.metadata.get("wire", True)]
 
 
 def _encode_value(spec: Any, value: Any, jpeg_quality: int) -> Any:
@@ -302,8 +352,9 @@ def _encode_value(spec: Any, value: Any, jpeg_quality: int) -> Any:
         return encode_image(spec.codec, value, jpeg_quality)
     if isinstance(spec, Array):
         return encode_array(np.asarray(value, dtype=spec.dtype))
-    if isinstance(value, dict):  # Weights.params
-        return {k: encode_array(v) if isinstance(v, np.ndarray) else v for k, v in value.items()}
+    if isinstance(value, dict):  # WeightsDelta.params: int8 differences, float32 tensors
+        return {k: (encode_zdelta(v) if v.dtype == np.int8 else encode_array(v)) if isinstance(v, np.ndarray) else v
+                for k, v in value.items()}
     return value
 
 
@@ -311,9 +362,13 @@ def encode(msg: Message, jpeg_quality: int = 90, weights_form: str = "float32") 
     """The message as msgpack bytes (images compressed; JPEG quality 1-100; a Weights message's arrays in
     `weights_form`, at the lowest schema version that holds them)."""
     out: dict[str, Any] = {"k": type(msg).__name__, "v": PROTOCOL_VERSION}
-    for f in dataclasses.fields(msg):
+    for f in wire_fields(msg):
         if f.name == "params" and isinstance(msg, Weights):
-            out["params"], out["v"] = encode_params(msg.params, weights_form)
+            out["params"], out["v"] = encode_params(msg.params, weights_form, msg.codes)
+            if out["v"] == Q8_VERSION and msg.keyframe >= 0:
+                out["v"] = KEYFRAME_VERSION
+        elif f.metadata.get("since", 0) > out["v"]:
+            continue
         else:
             out[f.name] = _encode_value(f.metadata.get("spec"), getattr(msg, f.name), jpeg_quality)
     return msgpack.packb(out, use_bin_type=True)
@@ -384,20 +439,27 @@ def _check_dims(name: str, dims: Any, shape: tuple[int | None, ...]) -> list[int
     return dims
 
 
-def decode_q8(name: str, value: dict[str, Any], ndim: int, limit: int) -> np.ndarray:
-    """An int8 tensor map `{dtype: int8, shape, data, scale}` → its float32 array (q · scale[row]), checked:
-    keys, rank >= 2 and rows of >= Q8_MIN_ROW values, the float32 size against `limit` before allocating,
-    byte lengths, finite non-negative scales, a finite result."""
-    if set(value) != {"dtype", "shape", "data", "scale"}:
-        raise DecodeError(f"{name}: expected an int8 tensor map with keys dtype, shape, data, scale")
+def _check_tensor_dims(name: str, value: dict[str, Any], ndim: int, limit: int) -> list[int]:
+    """The shape of an int8 tensor map (codes or differences): rank >= 2, rows of >= Q8_MIN_ROW values, and its
+    float32 size within `limit` before anything is allocated."""
     if value["dtype"] != "int8":
-        raise DecodeError(f"{name}: dtype {value['dtype']!r}, a tensor with scales is 'int8'")
+        raise DecodeError(f"{name}: dtype {value['dtype']!r}, an int8 tensor map is 'int8'")
     dims = _check_dims(name, value["shape"], (None,) * ndim)
     if ndim < 2 or math.prod(dims[1:]) < Q8_MIN_ROW:
         raise DecodeError(f"{name}: an int8 tensor has 2 or more dimensions and rows of {Q8_MIN_ROW} or more values")
+    if 4 * math.prod(dims) > limit:
+        raise DecodeError(f"{name}: {4 * math.prod(dims)} bytes exceeds the limit of {limit}")
+    return dims
+
+
+def decode_q8(name: str, value: dict[str, Any], ndim: int, limit: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An int8 tensor map `{dtype: int8, shape, data, scale}` → (its float32 array q · scale[row], the codes q,
+    the scales), checked: keys, rank >= 2 and rows of >= Q8_MIN_ROW values, the float32 size against `limit`
+    before allocating, byte lengths, finite non-negative scales, a finite result."""
+    if set(value) != {"dtype", "shape", "data", "scale"}:
+        raise DecodeError(f"{name}: expected an int8 tensor map with keys dtype, shape, data, scale")
+    dims = _check_tensor_dims(name, value, ndim, limit)
     count = math.prod(dims)
-    if 4 * count > limit:
-        raise DecodeError(f"{name}: {4 * count} bytes exceeds the limit of {limit}")
     data, scale = value["data"], value["scale"]
     if not isinstance(data, bytes) or len(data) != count:
         raise DecodeError(f"{name}: data must be {count} bytes for shape {dims} int8")
@@ -406,12 +468,35 @@ def decode_q8(name: str, value: dict[str, Any], ndim: int, limit: int) -> np.nda
     scales = np.frombuffer(scale, "<f4").astype(np.float32)
     if not (np.isfinite(scales).all() and (scales >= 0).all()):
         raise DecodeError(f"{name}: scale holds NaN, infinity or a negative number")
-    out = np.frombuffer(data, np.int8).astype(np.float32).reshape(dims[0], -1)
-    with np.errstate(over="ignore"):  # an overflow is refused just below
-        out *= scales[:, None]
+    q = np.frombuffer(data, np.int8).reshape(dims)
+    out = dequantize(q, scales)
     if not np.isfinite(out).all():
         raise DecodeError(f"{name}: int8 times scale overflows float32")
-    return out.reshape(dims)
+    return out, q, scales
+
+
+def decode_zdelta(name: str, value: dict[str, Any], ndim: int, limit: int) -> np.ndarray:
+    """A code-difference map `{dtype: int8, shape, zdata}` → its int8 array, checked like an int8 tensor; the
+    zlib stream is inflated to at most the shape's byte count (a stream that inflates past it, a zlib bomb, is
+    refused without building more), and must end exactly there."""
+    if set(value) != {"dtype", "shape", "zdata"}:
+        raise DecodeError(f"{name}: expected a code-difference map with keys dtype, shape, zdata")
+    dims = _check_tensor_dims(name, value, ndim, limit)
+    count, zdata = math.prod(dims), value["zdata"]
+    if not isinstance(zdata, bytes):
+        raise DecodeError(f"{name}: zdata must be bytes")
+    inflater = zlib.decompressobj()
+    try:
+        raw = inflater.decompress(zdata, count)
+    except zlib.error as exc:
+        raise DecodeError(f"{name}: zdata is not a zlib stream ({exc})") from None
+    if inflater.unconsumed_tail or (len(raw) == count and not inflater.eof and inflater.decompress(b"", 1)):
+        raise DecodeError(f"{name}: zdata inflates past {count} bytes, the size of shape {dims} int8")
+    if len(raw) != count or not inflater.eof or inflater.unused_data:
+        raise DecodeError(f"{name}: zdata inflates to {len(raw)} bytes{'' if inflater.eof else ' (truncated)'}"
+                          f"{' and data after its end' if inflater.unused_data else ''}, shape {dims} int8 "
+                          f"needs {count}")
+    return np.frombuffer(raw, np.int8).reshape(dims)
 
 
 def _check_spec(name: str, value: Any) -> Any:
@@ -438,22 +523,43 @@ def _decode_spec(value: Any) -> dict[str, Any]:
     return spec
 
 
-def _decode_params(value: Any, limit: int) -> tuple[dict[str, np.ndarray], bool]:
-    """The named float32 arrays, and whether any came in the int8 form."""
+def _tensor_rank(key: str, arr: Any) -> int:
+    _check_str("params key", key)
+    ndim = len(arr["shape"]) if isinstance(arr, dict) and isinstance(arr.get("shape"), list) else 0
+    if not 1 <= ndim <= MAX_PARAM_DIMS:
+        raise DecodeError(f"params[{key!r}]: expected an array of 1 to {MAX_PARAM_DIMS} dimensions")
+    return ndim
+
+
+def _decode_params(value: Any, limit: int) -> tuple[dict[str, np.ndarray], dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """The named float32 arrays, and the (codes, scales) of those that came in the int8 form."""
     if not isinstance(value, dict) or not value:
         raise DecodeError("params: expected a non-empty map of named arrays")
-    params, int8 = {}, False
+    params, codes = {}, {}
     for key, arr in value.items():
-        _check_str("params key", key)
-        ndim = len(arr["shape"]) if isinstance(arr, dict) and isinstance(arr.get("shape"), list) else 0
-        if not 1 <= ndim <= MAX_PARAM_DIMS:
-            raise DecodeError(f"params[{key!r}]: expected an array of 1 to {MAX_PARAM_DIMS} dimensions")
+        ndim = _tensor_rank(key, arr)
         if "scale" in arr:
-            params[key], int8 = decode_q8(f"params[{key!r}]", arr, ndim, limit), True
+            params[key], *pair = decode_q8(f"params[{key!r}]", arr, ndim, limit)
+            codes[key] = tuple(pair)
         else:
             params[key] = decode_array(f"params[{key!r}]", arr, "float32", (None,) * ndim, limit)
         limit -= params[key].nbytes
-    return params, int8
+    return params, codes
+
+
+def _decode_delta_params(value: Any, limit: int) -> dict[str, np.ndarray]:
+    """A delta's tensors: int8 differences (zdata) and float32 arrays, each counted at its float32 size."""
+    if not isinstance(value, dict) or not value:
+        raise DecodeError("params: expected a non-empty map of named arrays")
+    params = {}
+    for key, arr in value.items():
+        ndim = _tensor_rank(key, arr)
+        if "zdata" in arr:
+            params[key] = decode_zdelta(f"params[{key!r}]", arr, ndim, limit)
+        else:
+            params[key] = decode_array(f"params[{key!r}]", arr, "float32", (None,) * ndim, limit)
+        limit -= 4 * params[key].size
+    return params
 
 
 _SCALARS: dict[Any, Callable[[str, Any], Any]] = {
@@ -633,13 +739,12 @@ def _params_bound(cls: type[Message], f: dataclasses.Field, obj: dict[str, Any],
 
 
 def _read_fields(cls: type[Message], reader: _Reader) -> dict[str, Any]:
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    fields = {f.name: f for f in wire_fields(cls)}
     # More entries than fields: a key repeats or is unknown, and that ends the read at once (so the
     # first entries, "k" among them, still say when it is another type of message).
     n = reader.map_header("payload", MAX_SPEC_NODES)
     obj: dict[str, Any] = {}
     header: dict[str, Any] = {}
-    int8 = False  # a tensor came in the int8 form
     for _ in range(n):
         key = reader.key("payload")
         if key in obj or key in header:
@@ -653,22 +758,31 @@ def _read_fields(cls: type[Message], reader: _Reader) -> dict[str, Any]:
             raise DecodeError(f"{key}: unknown field of {cls.__name__}")
         if key == "params":
             bound = _params_bound(cls, f, obj, reader)
-            obj[key], int8 = _decode_params(reader.value(key, bound), bound.binary)
+            value = reader.value(key, bound)
+            if cls is Weights:
+                obj[key], obj["codes"] = _decode_params(value, bound.binary)
+            else:
+                obj[key] = _decode_delta_params(value, bound.binary)
         else:
             obj[key] = _decode_field(cls, f, reader.value(key, field_bound(cls, f)))
     reader.end()
     for key in ("v", "k"):
         _check_header(cls, key, header.get(key))
-    _check_form(int8, header["v"])
-    missing = [name for name in fields if name not in obj]
+    _check_versioned(cls, obj, header["v"])
+    missing = [name for name in fields if name not in obj and fields[name].metadata.get("since", 0) <= header["v"]]
     if missing:
         raise DecodeError(f"{missing[0]}: missing field of {cls.__name__}")
     return obj
 
 
-def _check_form(int8: bool, version: int) -> None:
-    """A Weights message of v1 is all float32: the int8 form came with v2."""
-    if int8 and version < Q8_VERSION:
+def _check_versioned(cls: type[Message], obj: dict[str, Any], version: int) -> None:
+    """A field of a later schema version than the message's is refused; a Weights message of v1 is all
+    float32 (the int8 form came with v2)."""
+    for f in wire_fields(cls):
+        if f.name in obj and f.metadata.get("since", 0) > version:
+            raise DecodeError(f"{f.name}: a field of {cls.__name__} v{f.metadata['since']}, the message says "
+                              f"v{version}")
+    if obj.get("codes") and version < Q8_VERSION:
         raise DecodeError(f"params: int8 tensors need Weights v{Q8_VERSION}, the message says v{version}")
 
 
@@ -694,7 +808,7 @@ def _small_fields(cls: type[Message], data: bytes) -> dict[str, Any]:
         raise DecodeError(f"payload: expected a map, got {type(obj).__name__}")
     _check_header(cls, "k", obj.get("k"))
     _check_header(cls, "v", obj.get("v"))
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    fields = {f.name: f for f in wire_fields(cls)}
     unknown = sorted(set(obj) - set(fields) - {"k", "v"}, key=str)
     if unknown:
         raise DecodeError(f"{unknown[0]}: unknown field of {cls.__name__}")
@@ -702,6 +816,22 @@ def _small_fields(cls: type[Message], data: bytes) -> dict[str, Any]:
     if missing:
         raise DecodeError(f"{missing[0]}: missing field of {cls.__name__}")
     return {name: _decode_field(cls, f, obj[name]) for name, f in fields.items()}
+
+
+def message_kind(data: Any) -> str:
+    """The type tag `k` of a payload whose first entry is it (as `encode` writes), else "": which type to decode
+    a key's payload as, when a key carries more than one (weights: Weights and WeightsDelta)."""
+    if not isinstance(data, bytes | bytearray | memoryview) or not data:
+        return ""
+    reader = _Reader(bytes(data[:READ_SIZE]), MAX_STRING)
+    try:
+        reader.map_header("payload", MAX_SPEC_NODES)
+        if reader.key("payload") != "k":
+            return ""
+        kind = reader.value("k", Bound(1, 0, 0))
+    except DecodeError:
+        return ""
+    return kind if isinstance(kind, str) else ""
 
 
 def decode(data: Any, cls: type[M]) -> M:
@@ -723,5 +853,10 @@ def _check_semantics(msg: Message) -> None:
         raise DecodeError("rgb/depth: an RGB-D Step carries both frames")
     if isinstance(msg, Status) and msg.mode not in MODES:
         raise DecodeError(f"mode: {msg.mode!r} is not one of {MODES}")
-    if isinstance(msg, Weights) and msg.version < 0:
+    if isinstance(msg, Weights | WeightsDelta) and msg.version < 0:
         raise DecodeError("version: must be >= 0")
+    if isinstance(msg, Weights) and msg.keyframe > msg.version:
+        raise DecodeError(f"keyframe: {msg.keyframe} is after the version {msg.version}")
+    if isinstance(msg, WeightsDelta) and not 0 <= msg.keyframe <= msg.base < msg.version:
+        raise DecodeError(f"base/keyframe: a delta needs 0 <= keyframe <= base < version, got keyframe "
+                          f"{msg.keyframe}, base {msg.base}, version {msg.version}")

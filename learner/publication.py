@@ -7,14 +7,18 @@ days; past it the epoch goes up by one), and the version fits an int64 until the
 reads a version as `weights_label` writes it (`common/protocol.py`: "v412 e4692").
 
 The training thread queues weights (`WeightsPublisher.queue`: only the newest is kept); the weights thread
-encodes them in the configured wire form (`weights_form`: int8 rows by default) and publishes them (BLOCK,
+encodes them in the configured wire form (`weights_form`: int8 rows by default; in q8, each version after a
+keyframe as its code differences against the last one published, `common.weights_delta`) and publishes them (BLOCK,
 DATA_LOW), then the Trained marks queued with them (paced), then answers the queries that the Zenoh callbacks
 enqueued (`QueryDesk`): the newest weights, each robot's watermark, each robot's Trained mark.
 
 One Weights message in flight at a time (`DeliveryGate`): the next is published only once every robot that was
 using this learner's weights says in its Status that the last one is in use (or refused it, or went away), or
 after `weights_ack_timeout_s`; meanwhile newer weights replace the queued ones. On a slow link a robot then
-gets the newest weights, never a backlog of older ones queued in the link ahead of them.
+gets the newest weights, never a backlog of older ones queued in the link ahead of them. So every robot waited on
+holds the base of the next delta when it goes out; one that does not (it joined late, refused the last, or the
+wait timed out) ignores the delta and asks the queryable, which always answers the full q8 form of the newest
+version's codes: a valid base for the delta after it.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from typing import Any
 from pvp4real.common import topics
 from pvp4real.common.files import write_json_checked
 from pvp4real.common.protocol import WEIGHTS_COUNTER_BITS, DecodeError, Status, Trained, Weights, decode, encode
+from pvp4real.common.weights_delta import DeltaEncoder
 from pvp4real.learner.config import LearnerConfig
 from pvp4real.learner.pace import TrainedBroadcast
 from pvp4real.learner.training import Training
@@ -211,6 +216,8 @@ class WeightsPublisher:
         self._published_at_updates = -1
         self._last_publish = time.monotonic()
         self.gate = DeliveryGate(cfg.weights_ack_timeout_s, cfg.weights_max_mbit)
+        deltas = cfg.weights_form == "q8" and cfg.weights_keyframe_every > 1
+        self.deltas = DeltaEncoder(cfg.weights_keyframe_every) if deltas else None
         self.held = 0  # times the newest weights waited for the last ones to arrive
 
     # ---- the training thread
@@ -279,10 +286,13 @@ class WeightsPublisher:
 
         msg = Weights(robot="learner", t=time.monotonic(), seq=version, policy=self.cfg.policy, version=version,
                       spec=spec, spec_hash=spec_hash(spec), params=params)
-        data = encode(msg, weights_form=self.cfg.weights_form)
+        if self.deltas is not None:
+            data, full = self.deltas.encode(msg)
+        else:
+            data = full = encode(msg, weights_form=self.cfg.weights_form)
         self.gate.published(version, time.monotonic(), len(data))
         self.pub.put(data)
-        self._latest = data
+        self._latest = full  # late joiners, and robots without a delta's base, get the full form
         self.published_version, self.published_bytes = version, len(data)
         self.on_published(version)
 
@@ -292,4 +302,5 @@ class WeightsPublisher:
 
     def report(self) -> dict[str, Any]:
         return {"weights_version": self.published_version, "epoch": self.versions.epoch,
-                "weights_bytes": self.published_bytes, "weights_held": self.held, **self.gate.report()}
+                "weights_bytes": self.published_bytes, "weights_held": self.held, **self.gate.report(),
+                **(self.deltas.report() if self.deltas is not None else {})}
