@@ -7,6 +7,7 @@ floats) along episodes driven by the expert with noise, so that the policy sees 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Any
@@ -16,6 +17,7 @@ import numpy as np
 from pvp4real.common import protocol as p
 
 FORMS = p.WEIGHTS_FORMS
+DELTA_SHARE = 0.06  # codes of each matrix that move by one between versions (4-9 % measured in training)
 PUBLISH_HZ = 5.0  # the learner's default: changed weights at most every publish_every_s = 0.2 s
 LINK_MBIT = 20.0  # the shaped link the budget is stated for
 CAP_MBIT = 5.0  # weights_max_mbit for that link: a quarter of it
@@ -107,6 +109,45 @@ def budget(nbytes: int, hz: float = PUBLISH_HZ, cap_mbit: float = CAP_MBIT) -> d
             "capped_hz_4": capped_4, "capped_mbit_4": 4 * mbit * capped_4}
 
 
+def drifted(msg: p.Weights, rng: np.random.Generator, version: int, share: float = DELTA_SHARE) -> p.Weights:
+    """The next version as training makes it: a `share` of each matrix's values moved by about one q8 step
+    (a tenth of a step elsewhere, so values fall between grid points), the biases a little."""
+    params = {}
+    for name, a in msg.params.items():
+        if p.quantizable(a):
+            step = (np.abs(a.reshape(a.shape[0], -1)).max(axis=1) / p.Q8_LEVELS).reshape(-1, *[1] * (a.ndim - 1))
+            moved = rng.random(a.shape) < share
+            noise = np.where(moved, rng.choice([-1.0, 1.0], a.shape), rng.normal(0.0, 0.1, a.shape))
+            params[name] = (a + noise * step * 0.9).astype(np.float32)
+        else:
+            params[name] = (a + rng.normal(0.0, 1e-3, a.shape)).astype(np.float32)
+    return dataclasses.replace(msg, version=version, seq=version, params=params)
+
+
+def delta_row(task: str, msg: p.Weights, obs: np.ndarray, repeat: int, share: float = DELTA_SHARE) -> dict[str, Any]:
+    """A delta's figures: `msg` as a keyframe, then the next version drifted by `share`, sent as a delta and
+    applied to the decoded keyframe; the action error is against the drifted float32 policy."""
+    from pvp4real.common.weights_delta import DeltaEncoder, apply_delta
+
+    encoder = DeltaEncoder()
+    _, full = encoder.encode(msg)
+    base = p.decode(full, p.Weights)
+    after = drifted(msg, np.random.default_rng(0), msg.version + 1, share)
+    state = encoder.last
+    data, _ = encoder.encode(after)
+    held = apply_delta(base, p.decode(data, p.WeightsDelta))
+    error = float(np.abs(actions(held, obs) - actions(after, obs)).max())
+
+    def encode_again() -> None:
+        encoder.last = state
+        encoder.encode(after)
+
+    return {"message": f"Weights {task} q8 delta ({100 * share:.0f} % of codes +-1)", "bytes": len(data),
+            "max_action_error": error, "observations": len(obs), "encode_ms": _median_ms(encode_again, repeat),
+            "decode_ms": _median_ms(lambda: apply_delta(base, p.decode(data, p.WeightsDelta)), repeat),
+            **budget(len(data))}
+
+
 def measure(task: str, msg: p.Weights, obs: np.ndarray, repeat: int) -> list[dict[str, Any]]:
     rows = []
     for form in FORMS:
@@ -117,4 +158,5 @@ def measure(task: str, msg: p.Weights, obs: np.ndarray, repeat: int) -> list[dic
                      "encode_ms": _median_ms(lambda: p.encode(msg, weights_form=form), repeat),  # noqa: B023
                      "decode_ms": _median_ms(lambda: p.decode(data, p.Weights), repeat),  # noqa: B023
                      **budget(nbytes)})
+    rows.append(delta_row(task, msg, obs, repeat))
     return rows

@@ -443,7 +443,8 @@ def _check_tensor_dims(name: str, value: dict[str, Any], ndim: int, limit: int) 
     """The shape of an int8 tensor map (codes or differences): rank >= 2, rows of >= Q8_MIN_ROW values, and its
     float32 size within `limit` before anything is allocated."""
     if value["dtype"] != "int8":
-        raise DecodeError(f"{name}: dtype {value['dtype']!r}, an int8 tensor map is 'int8'")
+        what = "with scales" if "scale" in value else "of code differences"
+        raise DecodeError(f"{name}: dtype {value['dtype']!r}, a tensor {what} is 'int8'")
     dims = _check_dims(name, value["shape"], (None,) * ndim)
     if ndim < 2 or math.prod(dims[1:]) < Q8_MIN_ROW:
         raise DecodeError(f"{name}: an int8 tensor has 2 or more dimensions and rows of {Q8_MIN_ROW} or more values")
@@ -531,8 +532,8 @@ def _tensor_rank(key: str, arr: Any) -> int:
     return ndim
 
 
-def _decode_params(value: Any, limit: int) -> tuple[dict[str, np.ndarray], dict[str, tuple[np.ndarray, np.ndarray]]]:
-    """The named float32 arrays, and the (codes, scales) of those that came in the int8 form."""
+def _decode_params(value: Any, limit: int) -> tuple[dict[str, np.ndarray], dict[str, tuple[Any, Any]] | None]:
+    """The named float32 arrays, and the (codes, scales) of those that came in the int8 form (None: none did)."""
     if not isinstance(value, dict) or not value:
         raise DecodeError("params: expected a non-empty map of named arrays")
     params, codes = {}, {}
@@ -544,7 +545,7 @@ def _decode_params(value: Any, limit: int) -> tuple[dict[str, np.ndarray], dict[
         else:
             params[key] = decode_array(f"params[{key!r}]", arr, "float32", (None,) * ndim, limit)
         limit -= params[key].nbytes
-    return params, codes
+    return params, codes or None
 
 
 def _decode_delta_params(value: Any, limit: int) -> dict[str, np.ndarray]:

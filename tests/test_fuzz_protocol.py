@@ -47,7 +47,8 @@ def _mutate_array(arr: dict, draw: st.DrawFn) -> dict:
     elif what == "shape":
         arr["shape"] = draw(st.lists(st.integers(-3, 2**40), max_size=4))
     elif what == "data":
-        arr["data"] = draw(st.binary(max_size=2 * len(arr["data"]) + 8))
+        key = "zdata" if "zdata" in arr else "data"  # a delta's zlib stream: junk, or another stream's bytes
+        arr[key] = draw(st.binary(max_size=2 * len(arr[key]) + 8))
     elif what == "dtype":
         arr["dtype"] = draw(st.sampled_from(["float64", "int8", "<f4", "", "uint8", "float16"]))
     elif what == "nan" and arr["dtype"] in ("float32", "float64") and arr["data"] \
@@ -119,6 +120,16 @@ def bombed(draw: st.DrawFn, name: str) -> bytes:
     return head + pack(before) + msgpack.packb(key) + bomb + pack(after)
 
 
+def _delta_example() -> bytes:
+    """A follow policy's second version as a delta against its keyframe (common/weights_delta.py)."""
+    from pvp4real.bench import weights_wire
+    from pvp4real.common.weights_delta import DeltaEncoder
+
+    encoder, msg = DeltaEncoder(), weights_wire.spread_policy("follow")
+    encoder.encode(msg)
+    return encoder.encode(weights_wire.drifted(msg, np.random.default_rng(0), 2))[0]
+
+
 def payloads(name: str) -> st.SearchStrategy[bytes]:
     return st.one_of(st.binary(max_size=512), mutated(name), damaged(name), bombed(name))
 
@@ -144,12 +155,13 @@ def decode_within_budget(data: bytes, cls: type[p.Message]) -> None:
 
 BASES = {name: p.encode(msg, weights_form="q8" if name == "WeightsQ8" else "float32")
          for name, msg in examples().items()}
+BASES["WeightsDelta"] = _delta_example()
 TYPES = {"Step": p.Step, "StepBox": p.Step, "Takeover": p.Takeover, "Weights": p.Weights, "WeightsQ8": p.Weights,
-         "Status": p.Status, "SimState": p.SimState}
+         "WeightsDelta": p.WeightsDelta, "Status": p.Status, "SimState": p.SimState}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["Step", "Takeover", "Weights", "WeightsQ8", "Status", "SimState"])
+@pytest.mark.parametrize("name", ["Step", "Takeover", "Weights", "WeightsQ8", "WeightsDelta", "Status", "SimState"])
 def test_decoder_raises_only_decode_error(name: str) -> None:
     cls = TYPES[name]
     runs = []

@@ -26,29 +26,13 @@ WAIT_S = 20.0
 ACTION_TOLERANCE = 0.05  # the q8 form's (tests/test_weights_wire.py): deltas keep it, however many
 
 
-def _drifted(msg: p.Weights, rng: np.random.Generator, version: int, share: float = 0.06) -> p.Weights:
-    """The next version as training makes it: a `share` of each matrix's values moved by about one q8 step
-    (a tenth of a step elsewhere, so values fall between grid points), the biases a little."""
-    params = {}
-    for name, a in msg.params.items():
-        if p.quantizable(a):
-            step = np.abs(a.reshape(a.shape[0], -1)).max(axis=1) / p.Q8_LEVELS
-            step = step.reshape(-1, *[1] * (a.ndim - 1))
-            moved = rng.random(a.shape) < share
-            noise = np.where(moved, rng.choice([-1.0, 1.0], a.shape), rng.normal(0.0, 0.1, a.shape))
-            params[name] = (a + noise * step * 0.9).astype(np.float32)
-        else:
-            params[name] = (a + rng.normal(0.0, 1e-3, a.shape)).astype(np.float32)
-    return dataclasses.replace(msg, version=version, seq=version, params=params)
-
-
 def _chain(task: str, versions: int, seed: int = 0) -> tuple[DeltaEncoder, list[p.Weights], list[tuple[bytes, bytes]]]:
     """A learner's encoder over `versions` drifting versions: (encoder, float32 messages, (wire, full) each)."""
     rng = np.random.default_rng(seed)
     encoder, msgs, wires = DeltaEncoder(), [weights_wire.spread_policy(task, seed)], []
     for version in range(2, versions + 2):
         wires.append(encoder.encode(msgs[-1]))
-        msgs.append(_drifted(msgs[-1], rng, version))
+        msgs.append(weights_wire.drifted(msgs[-1], rng, version))
     return encoder, msgs[:-1], wires
 
 
@@ -125,7 +109,7 @@ def test_a_keyframe_goes_every_keyframe_every_versions() -> None:
     msg, rng = weights_wire.spread_policy("follow"), np.random.default_rng(1)
     kinds = []
     for version in range(1, 8):
-        msg = _drifted(msg, rng, version)
+        msg = weights_wire.drifted(msg, rng, version)
         kinds.append(_kind(encoder.encode(msg)[0]))
     assert kinds == ["Weights", "WeightsDelta", "WeightsDelta"] * 2 + ["Weights"]
 
@@ -220,6 +204,14 @@ def _robot(session: object, policy_name: str, stop: threading.Event) -> _Robot:
     return _Robot(policy, feed, thread, [sub, learner])
 
 
+def _assert_holds(codes: dict, held: list[p.Weights]) -> None:
+    """Each robot's weights in use have exactly the codes and scales the learner tracks."""
+    for name, (q, scale) in codes.items():
+        for weights in held:
+            np.testing.assert_array_equal(weights.codes[name][0], q)
+            np.testing.assert_array_equal(weights.codes[name][1], scale)
+
+
 def test_over_zenoh_a_robot_gets_a_keyframe_then_deltas_and_a_late_one_joins_through_the_full_form(
         sessions, hub, tmp_path: Path) -> None:
     import torch
@@ -236,7 +228,13 @@ def test_over_zenoh_a_robot_gets_a_keyframe_then_deltas_and_a_late_one_joins_thr
     publisher = WeightsPublisher(cfg, learner, Training(model, cfg.utd_max), WeightsVersions(tmp_path, -1),
                                  lambda version: None)
     publisher.pub = transport.declare_publisher(learner, topics.weights(cfg.policy), transport.WEIGHTS)
-    desk = QueryDesk({"weights": publisher.answer})
+    answered: list[int] = []  # weights queries answered (a robot's first comes once it sees the learner)
+
+    def answer(query: object) -> None:
+        publisher.answer(query)
+        answered.append(publisher.published_version)
+
+    desk = QueryDesk({"weights": answer})
     queryable = learner.declare_queryable(topics.weights(cfg.policy), desk.callback("weights"))
     token = transport.declare_token(learner, topics.learner_alive(cfg.policy))
     stop = threading.Event()
@@ -255,6 +253,7 @@ def test_over_zenoh_a_robot_gets_a_keyframe_then_deltas_and_a_late_one_joins_thr
     try:
         robots.append(_robot(sessions(connect=[hub]), cfg.policy, stop))
         assert transport.wait_matching(publisher.pub, WAIT_S)
+        assert _until(lambda: len(answered) == 1)  # its query, before any weights: from now on, the stream
         first = train_and_publish()
         assert _until(lambda: robots[0].policy.version == first)
         for _ in range(3):
@@ -263,16 +262,13 @@ def test_over_zenoh_a_robot_gets_a_keyframe_then_deltas_and_a_late_one_joins_thr
         assert robots[0].policy.stats.deltas == 3 and robots[0].policy.stats.without_base == 0
         robots.append(_robot(sessions(connect=[hub]), cfg.policy, stop))  # joins late: queries the full form
         assert _until(lambda: robots[1].policy.version == version)
+        assert answered[-1] == version
         assert robots[1].policy.stats.deltas == 0 and robots[1].policy.held.keyframe == first
         newest = train_and_publish()
         for robot in robots:
             assert _until(lambda: robot.policy.version == newest)  # noqa: B023
         assert robots[1].policy.stats.deltas == 1 and robots[0].policy.stats.deltas == 4
-        held = [r.policy.held for r in robots]
-        for name, (q, scale) in publisher.deltas.last.codes.items():
-            for h in held:
-                np.testing.assert_array_equal(h.codes[name][0], q)
-                np.testing.assert_array_equal(h.codes[name][1], scale)
+        _assert_holds(publisher.deltas.last.codes, [r.policy.held for r in robots])
         assert robots[0].policy.policy_hash == robots[1].policy.policy_hash != ""
         report = publisher.report()
         assert report["weights_keyframes"] == 1 and report["weights_deltas"] == 4

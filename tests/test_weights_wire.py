@@ -218,8 +218,11 @@ def test_over_zenoh_the_robot_gets_the_newest_weights_never_a_backlog(sessions, 
     publisher.pub = transport.declare_publisher(learner, topics.weights(cfg.policy), transport.WEIGHTS)
     watch = publisher.watch(learner)
     got: list[int] = []
-    sub = robot.declare_subscriber(topics.weights(cfg.policy), lambda s: got.append(
-        p.decode(s.payload.to_bytes(), p.Weights).version))
+    def on_weights(sample: object) -> None:  # a keyframe (Weights) or a delta (WeightsDelta): both name a version
+        data = sample.payload.to_bytes()
+        got.append(p.decode(data, p.MESSAGE_TYPES[p.message_kind(data)]).version)
+
+    sub = robot.declare_subscriber(topics.weights(cfg.policy), on_weights)
     token = transport.declare_token(robot, topics.robot_alive("r0", "actor"))
     status = transport.declare_publisher(robot, topics.status("r0"), transport.STATUS)
     stop = threading.Event()
