@@ -23,6 +23,7 @@ from pvp4real.common import protocol as p
 from tests.messages import examples
 
 EXAMPLES_PER_TYPE = 2000
+DELTA_PARAMS = 73_000  # the follow policy's parameters (netspec.param_count): what a delta of it inflates to
 FUZZ = settings(max_examples=EXAMPLES_PER_TYPE, deadline=None, suppress_health_check=list(HealthCheck),
                 derandomize=True, database=None)
 
@@ -145,8 +146,10 @@ def decode_within_budget(data: bytes, cls: type[p.Message]) -> None:
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    # proportional to what arrived: raw bytes, their unpacked copy, decoded arrays/images
-    assert peak <= 4 * len(data) + 200_000, (peak, len(data))
+    # proportional to what arrived: raw bytes, their unpacked copy, decoded arrays/images; a delta's zlib
+    # streams also inflate, to at most its spec's parameters (the follow policy's: 1 B each, counted at 4)
+    inflated = 4 * DELTA_PARAMS if cls is p.WeightsDelta else 0
+    assert peak <= 4 * len(data) + 200_000 + inflated, (peak, len(data))
     assert peak <= cls.MAX_BYTES + 200_000
     if msg is not None:
         assert isinstance(msg, cls)
