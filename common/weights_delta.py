@@ -25,10 +25,13 @@ import numpy as np
 from pvp4real.common import protocol as p
 
 Codes = dict[str, tuple[np.ndarray, np.ndarray]]  # tensor name -> (int8 codes, float32 per-row scales)
-KEYFRAME_EVERY = 50  # versions from one keyframe to the next at the most (10 s at 5 Hz)
-# A keyframe's scales are each row's largest value over 120, not 127: the 7 codes left let the row's values grow
-# by 5.8 % before one leaves the grid (a keyframe), for steps 6 % larger than the plain q8 form's.
-KEYFRAME_LEVELS = 120
+# versions from one keyframe to the next at the most (a minute at 5 Hz): a robot without the base fetches the full
+# form at once, so a periodic keyframe only bounds how long a lost base can go unnoticed
+KEYFRAME_EVERY = 300
+# A keyframe's scales are each row's largest value over 96, not 127: the 31 codes left let the row's values grow
+# by 32 % before one leaves the grid (a keyframe), for steps 32 % larger than the plain q8 form's. At 120 (5.8 %) a nav
+# run of 40 versions made 11 keyframes off the grid, at 96 two (docs/benchmarks.md, "Weights on the link").
+KEYFRAME_LEVELS = 96
 MAX_DELTA_SHARE = 0.5  # a delta not under this share of the full form's bytes goes as a keyframe instead
 
 

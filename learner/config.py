@@ -46,7 +46,7 @@ class LearnerConfig(NetConfig):
     publish_every_s: float = option(0.2, "publish changed weights at most this often (seconds)", gt=0)
     weights_form: Literal["q8", "float32"] = option("q8", "wire form of published weights: q8 (int8 rows of each "
                                                     "matrix, 4x smaller: docs/contracts.md) or float32 (exact)")
-    weights_keyframe_every: int = option(50, "q8: send each weights version as int8 code differences against the "
+    weights_keyframe_every: int = option(300, "q8: send each weights version as int8 code differences against the "
                                          "last (a delta), with a full keyframe at least every this many versions "
                                          "(1: every version full): docs/contracts.md", ge=1)
     weights_ack_timeout_s: float = option(5.0, "publish the next weights once every robot using them reports the "

@@ -20,10 +20,12 @@ from pvp4real.actor.weights import PolicyHolder
 from pvp4real.bench import weights_wire
 from pvp4real.common import protocol as p
 from pvp4real.common import topics, transport
-from pvp4real.common.weights_delta import DeltaEncoder, NoBase, apply_delta
+from pvp4real.common.weights_delta import KEYFRAME_LEVELS, DeltaEncoder, NoBase, apply_delta
 
 WAIT_S = 20.0
-ACTION_TOLERANCE = 0.05  # the q8 form's (tests/test_weights_wire.py): deltas keep it, however many
+# the q8 form's 0.05 (tests/test_weights_wire.py) on a random policy, scaled by the keyframe grid's coarser step
+# (127 / KEYFRAME_LEVELS): deltas keep it, however many
+ACTION_TOLERANCE = 0.05 * 127 / KEYFRAME_LEVELS
 
 
 def _chain(task: str, versions: int, seed: int = 0) -> tuple[DeltaEncoder, list[p.Weights], list[tuple[bytes, bytes]]]:
