@@ -23,6 +23,7 @@ from pvp4real.common import protocol as p
 from tests.messages import examples
 
 EXAMPLES_PER_TYPE = 2000
+DELTA_PARAMS = 73_000  # the follow policy's parameters (netspec.param_count): what a delta of it inflates to
 FUZZ = settings(max_examples=EXAMPLES_PER_TYPE, deadline=None, suppress_health_check=list(HealthCheck),
                 derandomize=True, database=None)
 
@@ -47,7 +48,8 @@ def _mutate_array(arr: dict, draw: st.DrawFn) -> dict:
     elif what == "shape":
         arr["shape"] = draw(st.lists(st.integers(-3, 2**40), max_size=4))
     elif what == "data":
-        arr["data"] = draw(st.binary(max_size=2 * len(arr["data"]) + 8))
+        key = "zdata" if "zdata" in arr else "data"  # a delta's zlib stream: junk, or another stream's bytes
+        arr[key] = draw(st.binary(max_size=2 * len(arr[key]) + 8))
     elif what == "dtype":
         arr["dtype"] = draw(st.sampled_from(["float64", "int8", "<f4", "", "uint8", "float16"]))
     elif what == "nan" and arr["dtype"] in ("float32", "float64") and arr["data"] \
@@ -119,6 +121,16 @@ def bombed(draw: st.DrawFn, name: str) -> bytes:
     return head + pack(before) + msgpack.packb(key) + bomb + pack(after)
 
 
+def _delta_example() -> bytes:
+    """A follow policy's second version as a delta against its keyframe (common/weights_delta.py)."""
+    from pvp4real.bench import weights_wire
+    from pvp4real.common.weights_delta import DeltaEncoder
+
+    encoder, msg = DeltaEncoder(), weights_wire.spread_policy("follow")
+    encoder.encode(msg)
+    return encoder.encode(weights_wire.drifted(msg, np.random.default_rng(0), 2))[0]
+
+
 def payloads(name: str) -> st.SearchStrategy[bytes]:
     return st.one_of(st.binary(max_size=512), mutated(name), damaged(name), bombed(name))
 
@@ -134,8 +146,10 @@ def decode_within_budget(data: bytes, cls: type[p.Message]) -> None:
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    # proportional to what arrived: raw bytes, their unpacked copy, decoded arrays/images
-    assert peak <= 4 * len(data) + 200_000, (peak, len(data))
+    # proportional to what arrived: raw bytes, their unpacked copy, decoded arrays/images; a delta's zlib
+    # streams also inflate, to at most its spec's parameters (the follow policy's: 1 B each, counted at 4)
+    inflated = 4 * DELTA_PARAMS if cls is p.WeightsDelta else 0
+    assert peak <= 4 * len(data) + 200_000 + inflated, (peak, len(data))
     assert peak <= cls.MAX_BYTES + 200_000
     if msg is not None:
         assert isinstance(msg, cls)
@@ -144,12 +158,13 @@ def decode_within_budget(data: bytes, cls: type[p.Message]) -> None:
 
 BASES = {name: p.encode(msg, weights_form="q8" if name == "WeightsQ8" else "float32")
          for name, msg in examples().items()}
+BASES["WeightsDelta"] = _delta_example()
 TYPES = {"Step": p.Step, "StepBox": p.Step, "Takeover": p.Takeover, "Weights": p.Weights, "WeightsQ8": p.Weights,
-         "Status": p.Status, "SimState": p.SimState}
+         "WeightsDelta": p.WeightsDelta, "Status": p.Status, "SimState": p.SimState}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["Step", "Takeover", "Weights", "WeightsQ8", "Status", "SimState"])
+@pytest.mark.parametrize("name", ["Step", "Takeover", "Weights", "WeightsQ8", "WeightsDelta", "Status", "SimState"])
 def test_decoder_raises_only_decode_error(name: str) -> None:
     cls = TYPES[name]
     runs = []
