@@ -42,7 +42,7 @@ from pvp4real.bench.common import (
 )
 from pvp4real.bench.latency import Teleop
 from pvp4real.bench.netns import LaptopAndRobots, RobotHost, why_unavailable
-from pvp4real.common.config import option
+from pvp4real.common.config import LINK_BUFFER_KIB, option
 
 ROBOT = "r0"
 PORT = 7447
@@ -62,8 +62,8 @@ class LinkBench:
         "simulated", "simulated: the simulated human as a process (the demo's); scripted: this process engages and "
         "releases every --period-s (bench latency's probe: many engages, for the engage tail)")
     period_s: float = option(0.25, "scripted: mean time between engage and release", gt=0)
-    sndbuf_kb: int = option(0, "the learner's TCP send buffer per link, KiB (Zenoh's so_sndbuf; 0: the system's)",
-                            ge=0)
+    buffer_kb: int = option(LINK_BUFFER_KIB, "every process's TCP send and receive buffers per link, KiB "
+                            "(their --link-buffer-kib; 0: the system's autotuning)", ge=0)
     publish_every_s: float = learner_option("publish_every_s")
     batch_size: int = learner_option("batch_size", default=16, doc="learner minibatch (CPU: small)")
     keep: str = option("", "keep logs and stats in this folder (empty: a temporary one)")
@@ -113,7 +113,8 @@ class LaptopWatch:
 def start_actor(host: RobotHost, cfg: LinkBench, hub: str, tmp: Path) -> subprocess.Popen:
     argv = [sys.executable, "-m", "pvp4real.common.cli", "actor", "--task", cfg.task, "--robot", ROBOT,
             "--driver", "fake", "--mode", "client", "--connect", hub, "--insecure", "--wait-learner-s", "120",
-            "--stats-file", str(tmp / "actor.json"), "--spool-dir", str(tmp / "spool")]
+            "--link-buffer-kib", str(cfg.buffer_kb), "--stats-file", str(tmp / "actor.json"),
+            "--spool-dir", str(tmp / "spool")]
     with open(tmp / "actor.log", "wb") as out:
         return subprocess.Popen(host.command(argv), stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -126,14 +127,15 @@ def one_run(cfg: LinkBench, rate: float, tmp: Path) -> dict[str, Any]:
         host = hosts.add_robot()
         hosts.shape(rate, cfg.queue, cfg.queue_ms)
         hub = f"tcp/{host.laptop}:{PORT}"
-        client = ["--mode", "client", "--connect", hub, "--insecure"]
-        listen = f"{hub}#so_sndbuf={cfg.sndbuf_kb * 1024}" if cfg.sndbuf_kb else hub
-        learner = launch(["learner", "--task", cfg.task, "--listen", listen, "--insecure", "--run-dir",
+        buffers = ["--link-buffer-kib", str(cfg.buffer_kb)]
+        client = ["--mode", "client", "--connect", hub, "--insecure", *buffers]
+        learner = launch(["learner", "--task", cfg.task, "--listen", hub, "--insecure", *buffers, "--run-dir",
                           str(tmp / "run"), "--batch-size", str(cfg.batch_size), "--publish-every-s",
                           str(cfg.publish_every_s), "--device", "cpu"], tmp / "learner.log", background=True)
         teleop = actor = None
         try:
-            with _open_when_listening(NetConfig(mode="client", connect=[hub], insecure=True), learner) as session:
+            net = NetConfig(mode="client", connect=[hub], insecure=True, link_buffer_kib=cfg.buffer_kb)
+            with _open_when_listening(net, learner) as session:
                 watch = LaptopWatch(session)
                 scripted = Teleop(session, ROBOT, cfg.period_s) if cfg.teleop == "scripted" else None
                 if scripted is None:
@@ -193,7 +195,7 @@ def figures(actor: dict[str, Any], learner: dict[str, Any], watch: LaptopWatch, 
     received = learner.get("robots", {}).get(ROBOT, {}).get("steps", 0)
     sizes = watch.sizes
     return {"rate_mbit": rate or None, "queue": cfg.queue if rate else "-", "task": cfg.task, "teleop": cfg.teleop,
-            "sndbuf_kb": cfg.sndbuf_kb or None,
+            "buffer_kb": cfg.buffer_kb or "auto",
             **_p(actor["engage_latency_ms"], "engage"), **_p(actor["weights_latency_ms"], "weights"),
             **_p(watch.ages_ms(), "age"), "stops": actor["stops"], "steps_published": actor["steps"],
             "steps_received": received, "steps_lost": actor["steps"] - received,
@@ -204,7 +206,7 @@ def figures(actor: dict[str, Any], learner: dict[str, Any], watch: LaptopWatch, 
 
 
 COLUMNS = (Column("rate", "rate_mbit", "g"), Column("queue", "queue", align="<"), Column("task", "task", align="<"),
-           Column("teleop", "teleop", align="<"), Column("sndbuf", "sndbuf_kb"),
+           Column("teleop", "teleop", align="<"), Column("buffer", "buffer_kb"),
            Column("engages", "engage_n"), Column("engage p50", "engage_p50_ms", ".1f"),
            Column("p99", "engage_p99_ms", ".1f"),
            Column("max", "engage_max_ms", ".1f"), Column("weights p50", "weights_p50_ms", ".0f"),

@@ -59,6 +59,11 @@ class Section:
         validate(self)
 
 
+# Bytes a link may hold in its socket and in flight (Linux counts 2x so_sndbuf); they queue at the bottleneck of
+# a WiFi hop in front of every other connection's packets (docs/contracts.md, "Link send buffer").
+LINK_BUFFER_KIB = 8
+
+
 @dataclasses.dataclass
 class NetConfig(Section):
     """How a process joins the Zenoh network (every process config extends it)."""
@@ -68,6 +73,10 @@ class NetConfig(Section):
     listen: list[str] = option([], "endpoints to listen on (empty: peer/router listen on tcp/127.0.0.1:0)")
     multicast_scouting: bool = option(False, "discover peers by UDP multicast (off: explicit endpoints)")
     lease_ms: int = option(1000, "transport lease; a frozen peer's liveliness vanishes after about this", ge=100)
+    link_buffer_kib: int = option(
+        LINK_BUFFER_KIB, "TCP/TLS send buffer of each link in KiB (Zenoh's so_sndbuf, doubled by the kernel; 0: the "
+        "system's autotuning): a Takeover waits behind at most about twice this of a Weights stream sharing the "
+        "link's bottleneck (16 KiB: 6.6 ms at 20 Mbit/s); a zenoh_config file's own so_sndbuf wins", ge=0)
     zenoh_config: str = option("", "a Zenoh JSON5 config file applied before the fields above (TLS, ACL)")
     insecure: bool = option(False, "allow a non-loopback endpoint without TLS + mTLS + user/password (warns "
                                    "every minute; anyone on that network can read, drive and train)")

@@ -18,13 +18,16 @@ from pathlib import Path
 
 import zenoh
 
-from pvp4real.common.transport import check_exposure, warn_while_open
+from pvp4real.common.config import LINK_BUFFER_KIB
+from pvp4real.common.transport import bound_link_buffers, check_exposure, warn_while_open
 
 DEFAULT_LISTEN = ["tcp/127.0.0.1:7447"]
 
 
-def router_config(config_file: str | Path | None, listen: list[str] | None = None) -> zenoh.Config:
-    """The file's config in router mode; `listen` (if given) replaces its endpoints; multicast scouting off."""
+def router_config(config_file: str | Path | None, listen: list[str] | None = None,
+                  buffer_kib: int = LINK_BUFFER_KIB) -> zenoh.Config:
+    """The file's config in router mode; `listen` (if given) replaces its endpoints; multicast scouting off; each
+    link's send buffer bounded to `buffer_kib` unless the file sets its own (the router forwards Weights)."""
     if config_file is not None and not Path(config_file).is_file():
         raise FileNotFoundError(f"no such config file: {config_file}")
     conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
@@ -32,13 +35,14 @@ def router_config(config_file: str | Path | None, listen: list[str] | None = Non
     if listen or not config_file:
         conf.insert_json5("listen/endpoints", json.dumps(listen or DEFAULT_LISTEN))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    bound_link_buffers(conf, buffer_kib)
     return conf
 
 
 def open_router(config_file: str | Path | None, listen: list[str] | None = None,
-                insecure: bool = False) -> zenoh.Session:
+                insecure: bool = False, buffer_kib: int = LINK_BUFFER_KIB) -> zenoh.Session:
     """Opens the router session (close it, or use `with`); refuses an exposed config unless `insecure`."""
-    conf = router_config(config_file, listen)
+    conf = router_config(config_file, listen, buffer_kib)
     warning = check_exposure(conf, "router", insecure)
     session = zenoh.open(conf)
     if warning:
@@ -61,10 +65,15 @@ def cli(argv: list[str]) -> int:
                         f"replaces the file's; default without a file: {DEFAULT_LISTEN[0]})")
     parser.add_argument("--insecure", action="store_true", help="allow an endpoint beyond loopback without "
                         "TLS + mTLS + user/password (warns every minute)")
+    parser.add_argument("--link-buffer-kib", type=int, default=LINK_BUFFER_KIB, help="TCP/TLS send buffer of "
+                        "each link in KiB (0: the system's autotuning); bounds the Weights a Takeover waits behind "
+                        f"on a shared WiFi hop (default {LINK_BUFFER_KIB}; the file's so_sndbuf wins)")
     args = parser.parse_args(argv)
+    if args.link_buffer_kib < 0:
+        parser.error("--link-buffer-kib: must be >= 0")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s router %(levelname)s %(message)s")
     try:
-        session = open_router(args.config, args.listen, args.insecure)
+        session = open_router(args.config, args.listen, args.insecure, args.link_buffer_kib)
     except (FileNotFoundError, zenoh.ZError, ValueError) as exc:
         from pvp4real.common.cli import zenoh_error_text
 

@@ -56,7 +56,24 @@ def zenoh_config(net: NetConfig) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(DEFAULT_LISTEN))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(net.multicast_scouting))
     conf.insert_json5("transport/link/tx/lease", json.dumps(net.lease_ms))
+    bound_link_buffers(conf, net.link_buffer_kib)
     return conf
+
+
+LINK_BUFFER_KEYS = tuple(f"transport/link/{proto}/{buf}" for proto in ("tcp", "tls")
+                         for buf in ("so_sndbuf", "so_rcvbuf"))
+
+
+def bound_link_buffers(conf: zenoh.Config, kib: int) -> None:
+    """Every TCP/TLS link's socket send and receive buffers to `kib` KiB, unless the config sets its own (0:
+    leave the system's autotuning). Autotuned, a link carrying Weights keeps up to hundreds of KB in flight,
+    and at the bottleneck of a WiFi hop Takeovers on other links queue behind all of it; a small receive
+    buffer caps the peer's window, so the bytes in flight, and the segments TCP builds, at about `kib` KiB."""
+    if kib <= 0:
+        return
+    for key in LINK_BUFFER_KEYS:
+        if _json(conf, key) is None:
+            conf.insert_json5(key, json.dumps(kib * 1024))
 
 
 def open_session(net: NetConfig) -> zenoh.Session:
