@@ -63,6 +63,8 @@ def run_topology(tmp: Path, robots: list[RobotHost], laptop_net: dict[str, list[
         procs["learner"] = start(["learner", "--task", "follow", *laptop_net["learner"], "--run-dir",
                                   str(tmp / "run"), "--batch-size", "16", "--device", "cpu", "--publish-every-s",
                                   "0.5"], tmp / "learner.log")
+        # a client teleop exits if nothing answers yet: without a router, the learner is what it connects to
+        wait_for(lambda: "learner: task" in (tmp / "learner.log").read_text(), 120, "the learner")
         for rid, host in zip(ids, robots, strict=True):
             procs[f"teleop-{rid}"] = start(["teleop", "--robot", rid, "--device", "simulated",
                                             *laptop_net["teleop"], "--record", str(tmp / f"teleop-{rid}.mcap")],
