@@ -73,6 +73,8 @@ class LearningBench:
                                    "images (DrQ: pad 4 by edge replication, random 84x84 crop per sample)")
     steps: int = option(2000, "env steps of training (and of expert data for BC)")
     seeds: int = option(3, "seeds of PVP4Real and offline BC")
+    first_seed: int = option(0, "the first seed (runs seeds first_seed .. first_seed + seeds - 1: a long benchmark "
+                             "split over processes)")
     methods: list[str] = option(list(DEFAULT_METHODS), f"methods to run, of {', '.join(METHODS)}")
     trials: int = option(20, "evaluation trials per sub-task (final policies)")
     eval_every: int = option(500, "steps between curve evaluations (0: none)")
@@ -96,6 +98,9 @@ class LearningBench:
     threads: int = option(1, "torch threads (1 is fastest for these nets on CPU)")
     json: str = json_option()
     png: str = option("", "curves PNG (empty: next to --json, or ./bench_learning.png)")
+    plot_trials: str = option("", "nav: folder for a PNG per final policy of its static and dynamic trials from "
+                              "above (failures, two successes, the expert's path, both steerings; empty: none)")
+    save_models: str = option("", "folder to save each final model in (METHOD_seedN.zip; empty: none)")
     resume: bool = option(False, "skip the runs --json FILE already holds (written after every run) and add the rest")
 
     def validate(self) -> None:
@@ -221,11 +226,26 @@ def run_online(method: str, seed: int, args: LearningBench) -> RunResult:
     if continuous is not None:
         print(f"  [{method} seed {seed}] continuous: {continuous.updates} updates over {continuous.steps} steps "
               f"(utd {continuous.updates / max(1, continuous.steps):.2f})", flush=True)
+    keep_model(model, method, seed, args)
     rows = evaluate_model(model, args.task, args.embodiment, args.trials, **sim_options(args))
     final = {name: row["success_rate"] for name, row in rows.items()}
     curve = [*recorder.curve, (args.steps, float(np.mean(list(final.values()))))]
     env.close()
     return RunResult(method, seed, final, rows, recorder.takeovers, curve, recorder.ends, wall)
+
+
+def keep_model(model: BaseAlgorithm, method: str, seed: int, args: LearningBench) -> None:
+    """`--save-models DIR`: the final model, for a later look (`pvp4real eval --policy FILE --plot PNG`)."""
+    if args.save_models:
+        Path(args.save_models).mkdir(parents=True, exist_ok=True)
+        model.save(str(Path(args.save_models) / f"{method}_seed{seed}.zip"))
+    if args.plot_trials and args.task == "nav":
+        from pvp4real.common.sim.trial_plot import plot_policy
+
+        png = Path(args.plot_trials) / f"{method}_seed{seed}_trials.png"
+        plot_policy(exported_policy(model), png, args.trials, args.obs, args.embodiment,
+                    title=f"{LABELS[method]}, seed {seed}, {args.steps} steps, {observed(args)}")
+        print(f"  [{method} seed {seed}] trials from above: {png}", flush=True)
 
 
 def learner_config(args: LearningBench, method: str = "pvp4real", seed: int = 0) -> LearnerConfig:
@@ -251,6 +271,7 @@ def run_offline_bc(seed: int, args: LearningBench) -> RunResult:
                        learning_rate=args.bc_lr, seed=seed, device=args.device, augment=args.augment)
     env.close()
     wall = time.perf_counter() - start
+    keep_model(model, "bc_offline", seed, args)
     fn = exported_policy(model)
     mse = float(np.mean([np.sum((fn(o) - a) ** 2) for o, a in zip(obs, actions, strict=True)]))
     print(f"  [bc_offline seed {seed}] train MSE {mse:.4f} (action variance {actions.var(0).sum():.4f})", flush=True)
@@ -268,18 +289,45 @@ def takeover_stats(flags: list[int]) -> dict[str, float]:
     return {"overall": float(f.mean()), "first_500": float(f[:500].mean()), "last_500": float(f[-500:].mean())}
 
 
+HAZARDS_PER_CORRIDOR = 3  # nav's static and dynamic corridors: one hazard in each of three zones
+PER_HAZARD = ("static", "dynamic")
+
+
+def per_hazard(row: dict[str, Any]) -> float:
+    """Success per hazard met (the paper's trial: one obstacle or person; a hazard never reached after a failure
+    is not a trial), from a sub-task row's per-episode scores (fraction of the hazards passed) and outcomes."""
+    passed = met = 0
+    for score, outcome in zip(row["scores"], row["outcomes"], strict=True):
+        k = round(score * HAZARDS_PER_CORRIDOR)
+        passed += k
+        met += k + int(outcome != "success" and k < HAZARDS_PER_CORRIDOR)
+    return passed / met if met else 1.0
+
+
+def trial_rates(run: RunResult) -> dict[str, float]:
+    """Per sub-task: success per hazard met for static and dynamic, per episode elsewhere."""
+    return {s: per_hazard(row) if s in PER_HAZARD and "scores" in row else run.final[s]
+            for s, row in run.eval_detail.items()}
+
+
 def summarize(results: list[RunResult], task: str) -> dict[str, Any]:
     summary: dict[str, Any] = {}
     for method in dict.fromkeys(r.method for r in results):
         runs = [r for r in results if r.method == method]
         per_sub = {s: [r.final[s] for r in runs] for s in SUBTASKS[task]}
         stats = [takeover_stats(r.takeovers) for r in runs if r.takeovers]
+        trials = {s: [trial_rates(r)[s] for r in runs] for s in SUBTASKS[task]} if task == "nav" else per_sub
         summary[method] = {
+            "trial_mean": {s: float(np.mean(v)) for s, v in trials.items()},
+            "trial_std": {s: float(np.std(v)) for s, v in trials.items()},
+            "trial_per_seed": {s: [round(x, 3) for x in v] for s, v in trials.items()},
+            "corridor_per_seed": {s: [round(x, 3) for x in v] for s, v in per_sub.items()},
             "success_mean": {s: float(np.mean(v)) for s, v in per_sub.items()},
             "success_std": {s: float(np.std(v)) for s, v in per_sub.items()},
             "takeover": {k: float(np.mean([s[k] for s in stats])) for k in stats[0]} if stats else {},
             "wall_s": float(np.mean([r.wall_s for r in runs])),
             "seeds": len(runs),
+            "seed_ids": [r.seed for r in runs],
         }
     return summary
 
@@ -289,25 +337,31 @@ def target_checks(summary: dict[str, Any], args: LearningBench) -> list[tuple[st
     paper = PAPER.get((args.task, args.embodiment), {}).get("PVP4Real", {})
     checks = []
     if "pvp4real" in summary:
-        ours = summary["pvp4real"]["success_mean"]
+        ours = summary["pvp4real"]["trial_mean"]
         for sub, target in paper.items():
             checks.append((f"PVP4Real {sub} {ours[sub]:.2f} >= paper {target:.2f}", ours[sub] >= target))
         last = summary["pvp4real"]["takeover"].get("last_500", float("nan"))
         checks.append((f"PVP4Real takeover rate, last 500 steps {last:.3f} <= {TAKEOVER_TARGET}",
                        last <= TAKEOVER_TARGET))
     if "bc_offline" in summary and paper:
-        bc = summary["bc_offline"]["success_mean"]
+        bc = summary["bc_offline"]["trial_mean"]
         below = [s for s in paper if bc[s] < paper[s]]
         checks.append((f"offline BC below the paper's PVP4Real row on {len(below)}/{len(paper)} sub-tasks "
                        f"({', '.join(below) or 'none'})", len(below) == len(paper)))
     return checks
 
 
-def success_rows(summary: dict[str, Any], args: LearningBench) -> list[dict[str, Any]]:
-    """Each method's success per sub-task (mean ± std over seeds), then the paper's rows."""
+def success_rows(summary: dict[str, Any], args: LearningBench, key: str = "trial") -> list[dict[str, Any]]:
+    """Each method's success per sub-task (mean ± std over seeds; `key` "trial": per hazard met, "success": per
+    corridor), its seeds one by one, then the paper's rows."""
     subs = SUBTASKS[args.task]
-    rows = [{"method": LABELS[method], **{s: f"{row['success_mean'][s]:.2f}±{row['success_std'][s]:.2f}" for s in subs}}
-            for method, row in summary.items()]
+    rows = []
+    for method, row in summary.items():
+        rows.append({"method": LABELS[method], **{s: f"{row[key + '_mean'][s]:.2f}±{row[key + '_std'][s]:.2f}"
+                                                  for s in subs}})
+        seeds = row["trial_per_seed" if key == "trial" else "corridor_per_seed"]
+        rows += [{"method": f"  seed {seed}", **{s: f"{seeds[s][i]:.2f}" for s in subs}}
+                 for i, seed in enumerate(row["seed_ids"])]
     rows += [{"method": f"paper {name}", **{s: f"{row[s]:.2f}" for s in subs if s in row}}
              for name, row in PAPER.get((args.task, args.embodiment), {}).items()]
     return rows
@@ -330,7 +384,11 @@ def print_report(summary: dict[str, Any], args: LearningBench) -> list[tuple[str
     print(f"\nSuccess rate, {args.task} / {args.embodiment}: {args.steps} steps, {args.seeds} seeds (mean ± std), "
           f"{args.trials} trials per sub-task, N = {args.batch_size}, {observed(args)}")
     columns = [Column("", "method", width=30), *(Column(s, s) for s in SUBTASKS[args.task])]
-    print_table(columns, success_rows(summary, args))
+    print("per trial (static, dynamic: per hazard met, the paper's count; straight, estop: per corridor)")
+    print_table(columns, success_rows(summary, args, "trial"))
+    if args.task == "nav":
+        print("\nper corridor (stricter: a static or dynamic corridor scores the fraction of its hazards passed)")
+        print_table(columns, success_rows(summary, args, "success"))
     print("\nTakeover rate during training (mean over seeds), by steps")
     print_table(TAKEOVER_COLUMNS, takeover_rows(summary))
     checks = target_checks(summary, args)
@@ -416,8 +474,9 @@ def plan(args: LearningBench) -> list[tuple[str, int]]:
     """(method, seed) of every run, seed by seed: PVP4Real and offline BC get `--seeds`, the other
     baselines `--baseline-seeds`."""
     main = ("pvp4real", "bc_offline")
-    return [(m, seed) for seed in range(args.seeds) for m in args.methods
-            if m in main or seed < args.baseline_seeds]
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    return [(m, seed) for seed in seeds for m in args.methods
+            if m in main or seed < args.first_seed + args.baseline_seeds]
 
 
 def finished_runs(args: LearningBench) -> list[RunResult]:

@@ -27,6 +27,7 @@ import numpy as np
 
 from pvp4real.common.config import ConfigError, UserError, check_device, device_available
 from pvp4real.common.sim.evaluate import EXPERT, SUBTASKS, RandomPolicy, evaluate, format_table, straight_policy
+from pvp4real.common.sim.state_obs import STATE_DIM
 
 BUILTIN = ("expert", "random", "straight")
 WEIGHTS, MODEL, META = "policy.weights", "policy.zip", "checkpoint.json"
@@ -65,7 +66,13 @@ def policy_file(path: Path) -> Path:
 
 
 def _task_of_shape(shape: tuple[int, ...]) -> str:
-    return "nav" if len(shape) == 3 else "follow"  # RGB-D frames (84, 84, 20) vs the box vector (25,)
+    # RGB-D frames (84, 84, 20) or nav's privileged state vector vs follow's box vector (25,)
+    return "nav" if len(shape) == 3 or shape == (STATE_DIM,) else "follow"
+
+
+def obs_of_shape(shape: tuple[int, ...]) -> str:
+    """What a saved policy observes: nav's privileged state vector, else the actor's frames or boxes."""
+    return "state" if shape == (STATE_DIM,) else "image"
 
 
 def load_weights_policy(path: Path) -> tuple[Callable[[np.ndarray], np.ndarray], str]:
@@ -76,6 +83,7 @@ def load_weights_policy(path: Path) -> tuple[Callable[[np.ndarray], np.ndarray],
         act, spec = load_file(path)
     except (DecodeError, ValueError, KeyError, TypeError) as exc:
         raise PolicyError(f"--policy {path}: not a policy.weights file of pvp4real ({exc})") from None
+    act.obs = obs_of_shape(tuple(spec["obs_shape"]))
     return act, _task_of_shape(tuple(spec["obs_shape"]))
 
 
@@ -92,6 +100,7 @@ def load_model_policy(path: Path, device: str = "cpu") -> tuple[Callable[[np.nda
         action, _ = model.predict(obs, deterministic=True)
         return np.asarray(action, np.float32).reshape(2)
 
+    policy_fn.obs = obs_of_shape(tuple(model.observation_space.shape))  # type: ignore[attr-defined]
     return policy_fn, _task_of_shape(tuple(model.observation_space.shape))
 
 
@@ -140,6 +149,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--json", type=Path, default=None, help="also write the table's figures to this file")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random policy")
     parser.add_argument("--device", default="cpu", help="torch device for a loaded SB3 model")
+    parser.add_argument("--obs", choices=("image", "state"), default=None,
+                        help="nav: what the policy observes (default: a saved policy's own, else image)")
+    parser.add_argument("--plot", type=Path, default=None,
+                        help="nav: also draw the static and dynamic trials from above (failures, two successes, "
+                             "the expert's path from the same start, both steerings) into this PNG")
     parser.add_argument("--live", action="store_true",
                         help="instead: scored trials of a robot's frozen policy, with the pad (--live --help)")
     args = parser.parse_args(argv)
@@ -165,12 +179,20 @@ def cli(argv: list[str]) -> int:
     try:
         policy, task = resolve_policy(spec, args.task, args.seed, args.device)
         subtasks = [s for s in args.subtasks.split(",") if s] or None
-        result = evaluate(policy, task, args.embodiment, args.trials, subtasks, name=spec,
+        obs = args.obs or getattr(policy, "obs", "image")
+        if args.plot is not None and task != "nav":
+            raise PolicyError("--plot: draws nav's corridor; the policy is for follow")
+        result = evaluate(policy, task, args.embodiment, args.trials, subtasks, name=spec, obs=obs,
                           progress=lambda line: print(line, file=sys.stderr, flush=True))
     except (PolicyError, ValueError) as exc:
         print(f"pvp4real eval: {exc}", file=sys.stderr)
         return 2
     print(format_table(result))
+    if args.plot is not None:
+        from pvp4real.common.sim.trial_plot import plot_policy
+
+        plot_policy(policy, args.plot, args.trials, obs, args.embodiment, title=f"{spec} ({obs})")
+        print(f"wrote {args.plot}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2) + "\n")

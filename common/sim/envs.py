@@ -62,7 +62,7 @@ class Pvp4RealEnv(gym.Env):
         if self.human is not None:
             self.human.reset()
         info = {"episode_seed": episode_seed, "scenario": self.sim.scenario}
-        return self.stack.reset(frame), info
+        return (self.stack.reset(frame) if frame else self._blank()), info
 
     def step(self, action: np.ndarray):
         a_n = np.clip(np.nan_to_num(np.asarray(action, np.float32).reshape(2)), -1.0, 1.0)
@@ -71,13 +71,18 @@ class Pvp4RealEnv(gym.Env):
         if self.human is not None:
             engaged, start, a_h = self.human.step(a_n, expert, self.sim.watch(a_n))
             applied = a_h if engaged else a_n
-        obs = self.stack.push(self.sim.step(applied))
+        frame = self.sim.step(applied)
+        obs = self.stack.push(frame) if frame else self._blank()
         outcome = self.sim.outcome
         info: dict[str, Any] = {"takeover": engaged, "takeover_start": start, "raw_action": applied.copy(),
                                 "a_n": a_n, "expert_action": expert}
         if outcome is not None:
             info.update(reason=outcome, score=self.sim.score)
         return obs, float(self.sim.last_reward), outcome not in (None, "timeout"), outcome == "timeout", info
+
+    def _blank(self) -> np.ndarray:
+        """The observation of a sim that renders no frames (a wrapper observes its state instead)."""
+        return np.zeros(self.observation_space.shape, self.observation_space.dtype)
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
@@ -124,6 +129,7 @@ class StateObservation(gym.ObservationWrapper):
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
         check_obs(env.unwrapped.task, "state")
+        env.unwrapped.sim.camera = False  # nothing reads the frames: no need to render them (same episodes)
         self.observation_space = gym.spaces.Box(-1.0, 1.0, (STATE_DIM,), dtype=np.float32)
 
     def observation(self, observation: np.ndarray) -> np.ndarray:

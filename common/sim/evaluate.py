@@ -81,8 +81,10 @@ def _run_subtask(policy_fn: PolicyFn | str, task: str, embodiment: str, subtask:
                  look: str | None, overrides: dict[str, float], obs_kind: str = "image") -> dict[str, Any]:
     sim = make_sim(task, embodiment, seed=eval_seed(task, subtask, 0), scenario=subtask, look=look, **overrides)
     stack = observer(task, obs_kind, sim)
+    if obs_kind == "state":
+        sim.camera = False  # the policy reads the state vector: frames would be drawn for nothing
     reasons: collections.Counter[str] = collections.Counter()
-    scores, steps = [], []
+    scores, steps, outcomes = [], [], []
     for trial in range(trials):
         obs = stack.reset(sim.reset(seed=eval_seed(task, subtask, trial)))
         if hasattr(policy_fn, "reset"):
@@ -93,8 +95,10 @@ def _run_subtask(policy_fn: PolicyFn | str, task: str, embodiment: str, subtask:
         reasons[sim.outcome] += 1
         scores.append(sim.score)
         steps.append(sim.steps)
+        outcomes.append(sim.outcome)
     return {"success_rate": float(np.mean(scores)), "trials": trials, "reasons": dict(sorted(reasons.items())),
-            "episodes_succeeded": reasons["success"], "mean_steps": float(np.mean(steps))}
+            "episodes_succeeded": reasons["success"], "mean_steps": float(np.mean(steps)),
+            "scores": [float(x) for x in scores], "outcomes": outcomes}
 
 
 def _reasons_text(reasons: dict[str, int]) -> str:
