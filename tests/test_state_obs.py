@@ -65,15 +65,15 @@ def test_a_hand_built_corridor_gives_the_hand_computed_entries() -> None:
                  person(4.0, -0.5),  # inside a door recess: hidden
                  person(11.0, 1.0), person(0.5, 1.0)]))  # beyond 8 m; 1.5 m behind
     vec = privileged_obs(sim)
-    # robot at (2, 1), heading 0, standing: y (1 - 1.25) / 1.25, goal (19 - 2) / 20
-    np.testing.assert_allclose(vec[:6], [-0.2, 1.0, 0.0, 0.0, 0.0, 0.85], atol=1e-6)
+    # robot at (2, 1), heading 0, standing: y (1 - 1.25) / 1 m, goal (19 - 2) / 20
+    np.testing.assert_allclose(vec[:6], [-0.25, 1.0, 0.0, 0.0, 0.0, 0.85], atol=1e-6)
     np.testing.assert_allclose(entries(vec, "obstacle"), [
-        1.0, 2.0 / 8, 1.0 / 2.5, 0.3 / 0.5, 0.3 / 0.5,  # the bin, 1.84 m away: dx 2, dy 1, half-sizes 0.3
-        1.0, 3.3 / 8, 0.2 / 2.5, 0.3 / 0.5, 0.3 / 0.5], atol=1e-6)  # the box, 3 m away
+        1.0, 2.0 / 8, 1.0, 0.3 / 0.5, 0.3 / 0.5,  # the bin, 1.84 m away: dx 2, dy 1 m, half-sizes 0.3
+        1.0, 3.3 / 8, 0.2, 0.3 / 0.5, 0.3 / 0.5], atol=1e-6)  # the box, 3 m away
     np.testing.assert_allclose(entries(vec, "person"), [
-        1.0, 1.0 / 8, 0.5 / 2.5, 0.5 / 2, -0.4 / 2,
+        1.0, 1.0 / 8, 0.5, 0.5 / 2, -0.4 / 2,
         1.0, 4.0 / 8, 0.0, 0.0, 0.0,
-        1.0, 5.5 / 8, 1.0 / 2.5, 0.0, 0.0], atol=1e-6)
+        1.0, 5.5 / 8, 1.0, 0.0, 0.0], atol=1e-6)
 
 
 def test_empty_slots_are_zero() -> None:

@@ -5,12 +5,19 @@ plan or trigger, or the expert's memory (docs/benchmarks.md, "Nav on the privile
 corridor coordinates relative to the robot's position (x along the corridor, y across it), so the vector is
 Markov without the robot's x, and every entry is scaled to [-1, 1] (clipped):
 
-- robot (5): (y - MID_Y) / MID_Y, cos θ, sin θ, v / v_max, w / w_max (the walls are visible, so is y);
+- robot (5): (y - MID_Y) / LATERAL_M, cos θ, sin θ, v / v_max, w / w_max (the walls are visible, so is y);
 - goal (1): (GOAL_X - x) / LENGTH_M (the end wall is visible);
 - the next `N_OBSTACLES` static obstacles (boxes; bins as their bounding squares) within `RANGE_M`, nearest
-  first, each (present, dx / RANGE_M, dy / WIDTH_M, half-length x / SIZE_M, half-width y / SIZE_M) of its centre;
-- the `N_PEOPLE` nearest people in the corridor within `RANGE_M`, each (present, dx / RANGE_M, dy / WIDTH_M,
+  first, each (present, dx / RANGE_M, dy / LATERAL_M, half-length x / SIZE_M, half-width y / SIZE_M) of its
+  centre;
+- the `N_PEOPLE` nearest people in the corridor within `RANGE_M`, each (present, dx / RANGE_M, dy / LATERAL_M,
   vx / SPEED_MPS, vy / SPEED_MPS).
+
+Lateral positions are in metres (`LATERAL_M` = 1): which side an obstacle leaves free is decided by 0.2 to 0.4 m
+of offset, and a network trained with Adam at lr 1e-4 for a few thousand updates moves its first-layer weights
+by about 1e-4 per update, so its sensitivity to an input grows with that input's scale (docs/benchmarks.md,
+"Why static avoidance was not learned"). Offsets beyond 1 m clip: a thing 1 m to the side of the robot's
+centre is clear of it.
 
 Absent slots are all zero. A thing counts when it is at most `BEHIND_M` behind the robot (beside it, it still
 matters) and its nearest point is within `RANGE_M`; a person standing inside a door recess (out of the corridor)
@@ -29,6 +36,7 @@ from .nav_world import GOAL_X, LENGTH_M, MID_Y, WIDTH_M
 RANGE_M = 8.0  # how far ahead things count (and the scale of dx)
 BEHIND_M = 1.0  # things this far behind the robot still count (beside it, a turn can hit them)
 SIZE_M = 0.5  # scale of half-extents: today's obstacles are 0.2 to 0.45 m
+LATERAL_M = 1.0  # scale of y offsets (robot from the centre line, things from the robot)
 SPEED_MPS = 2.0  # scale of a person's velocity: people walk at up to 1.7 m/s
 N_OBSTACLES, N_PEOPLE = 2, 3
 ROBOT_FIELDS = ("y", "cos_theta", "sin_theta", "v", "w", "goal_dx")
@@ -42,7 +50,7 @@ STATE_DIM = len(FIELDS)
 def privileged_obs(sim: NavSim) -> np.ndarray:
     """float32[STATE_DIM] of the corridor now, laid out as `FIELDS`, every entry in [-1, 1]."""
     r, p = sim.robot, sim.profile
-    robot = [(r.y - MID_Y) / MID_Y, math.cos(r.theta), math.sin(r.theta), r.v / p.v_max, r.w / p.w_max,
+    robot = [(r.y - MID_Y) / LATERAL_M, math.cos(r.theta), math.sin(r.theta), r.v / p.v_max, r.w / p.w_max,
              (GOAL_X - r.x) / LENGTH_M]
     vec = np.concatenate([robot, _slots(_obstacles(sim), N_OBSTACLES), _slots(_people(sim), N_PEOPLE)])
     return np.clip(vec, -1.0, 1.0).astype(np.float32)
@@ -56,7 +64,7 @@ def _obstacles(sim: NavSim) -> list[tuple[float, list[float]]]:
     for x0, y0, x1, y1 in squares:
         distance = math.hypot(max(x0 - rx, 0.0, rx - x1), max(y0 - ry, 0.0, ry - y1))
         if x1 >= rx - BEHIND_M and distance <= RANGE_M:
-            entry = [1.0, ((x0 + x1) / 2 - rx) / RANGE_M, ((y0 + y1) / 2 - ry) / WIDTH_M,
+            entry = [1.0, ((x0 + x1) / 2 - rx) / RANGE_M, ((y0 + y1) / 2 - ry) / LATERAL_M,
                      (x1 - x0) / 2 / SIZE_M, (y1 - y0) / 2 / SIZE_M]
             found.append((distance, entry))
     return found
@@ -70,7 +78,7 @@ def _people(sim: NavSim) -> list[tuple[float, list[float]]]:
         distance = math.hypot(person.x - rx, person.y - ry)
         in_corridor = 0.0 <= person.y <= WIDTH_M
         if in_corridor and person.x >= rx - BEHIND_M and distance <= RANGE_M:
-            entry = [1.0, (person.x - rx) / RANGE_M, (person.y - ry) / WIDTH_M, person.vx / SPEED_MPS,
+            entry = [1.0, (person.x - rx) / RANGE_M, (person.y - ry) / LATERAL_M, person.vx / SPEED_MPS,
                      person.vy / SPEED_MPS]
             found.append((distance, entry))
     return found
