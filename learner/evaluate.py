@@ -1,7 +1,7 @@
 """`pvp4real eval`: the paper's sub-task table of a policy on the fake robot.
 
     pvp4real eval --policy RUN_FOLDER|policy.weights|policy.zip|expert|random|straight [--task nav|follow]
-                  [--embodiment coco|go2] [--trials 20] [--json FILE]
+                  [--embodiment coco|go2] [--trials 20] [--json FILE] [--obs image|state] [--plot FILE]
     pvp4real eval --live --robot ID [--task follow] [--device gamepad] [--score person|world] [...]
 
 `--live` is a scored session on a robot running a frozen policy (`teleop/eval_live.py`; `--live --help`).
@@ -11,6 +11,9 @@ else its `policy.zip` (the SB3 model). The task comes from the run's `checkpoint
 input shape; `--task` is needed only for the built-in policies and must agree with a saved one. The table is
 `pvp4real demo`'s (a row per sub-task, the paper's PVP4Real column); `--json FILE` also writes {"task",
 "embodiment", "policy", "subtasks": {name: {"success_rate", "trials", "reasons": {reason: count}, ...}}}.
+A policy trained on nav's privileged state (`bench learning --obs state --save-models DIR`) is recognised by its
+input shape. `--plot FILE` (nav) also draws its static and dynamic trials from above: failures and two successes
+beside the expert's path from the same start, and both steerings along each (`common.sim.trial_plot`).
 """
 
 from __future__ import annotations
