@@ -90,6 +90,7 @@ class LearningBench:
     utd: str = option("1", "updates per env step (SB3's gradient_steps), or 'continuous': as many as fit in each "
                       "200 ms control period on this machine (at most 16)")
     tau: float = learner_option("tau")
+    bc_weight: float = learner_option("bc_weight")
     learning_rate: float = learner_option("learning_rate")
     policy_delay: int = option(1, "critic updates per actor update (PVP4Real's: 1)")
     share_features: bool = option(False, "one CNN for actor and critic (SB3's share_features_extractor; off: "
@@ -252,7 +253,8 @@ def learner_config(args: LearningBench, method: str = "pvp4real", seed: int = 0)
     """The learner's config of one run: its hyperparameters are the learner's, as the benchmark sets them."""
     cnn = "shared" if args.share_features else "auto"
     return LearnerConfig(task=args.task, variant=method, device=args.device, batch_size=args.batch_size, cnn=cnn,
-                         augment=args.augment, learning_rate=args.learning_rate, tau=args.tau, seed=seed)
+                         augment=args.augment, learning_rate=args.learning_rate, tau=args.tau,
+                         bc_weight=args.bc_weight, seed=seed)
 
 
 def algorithm_kwargs(args: LearningBench, method: str = "pvp4real", seed: int = 0) -> dict[str, Any]:
@@ -466,7 +468,7 @@ def parse(argv: list[str]) -> LearningBench:
 
 # Settings that make runs comparable: a resumed file must have been written with the same ones.
 RUN_KEYS = ("task", "embodiment", "steps", "batch_size", "trials", "eval_every", "curve_trials", "bc_epochs",
-            "bc_batch_size", "bc_lr", "utd", "tau", "policy_delay", "share_features",
+            "bc_batch_size", "bc_lr", "utd", "tau", "bc_weight", "policy_delay", "share_features",
             "learning_rate", "obs", "look", "augment")
 
 
@@ -485,7 +487,7 @@ def finished_runs(args: LearningBench) -> list[RunResult]:
         return []
     data = read_json(args.json)
     before, now = data.get("config", {}), dataclasses.asdict(args)
-    differ = [k for k in RUN_KEYS if before.get(k) != now.get(k)]
+    differ = [k for k in RUN_KEYS if before.get(k, now.get(k)) != now.get(k)]  # a key older files lack: its default
     if differ:
         raise UserError(f"--resume: {args.json} was written with other settings ({', '.join(differ)}); "
                         "use another --json file or the same settings")
