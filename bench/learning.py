@@ -75,6 +75,8 @@ class LearningBench:
                                    "images (DrQ: pad 4 by edge replication, random 84x84 crop per sample)")
     steps: int = option(2000, "env steps of training (and of expert data for BC)")
     seeds: int = option(3, "seeds of PVP4Real and offline BC")
+    first_seed: int = option(0, "the first seed (runs seeds first_seed .. first_seed + seeds - 1: a long benchmark "
+                             "split over processes)")
     methods: list[str] = option(list(DEFAULT_METHODS), f"methods to run, of {', '.join(METHODS)}")
     trials: int = option(20, "evaluation trials per sub-task (final policies)")
     eval_every: int = option(500, "steps between curve evaluations (0: none)")
@@ -92,6 +94,7 @@ class LearningBench:
                       "learner.settings), or 'continuous': as many as fit in each period on this machine now "
                       "(at most 16; not the same run on another load)")
     tau: float = learner_option("tau")
+    bc_weight: float = learner_option("bc_weight")
     learning_rate: float = learner_option("learning_rate")
     policy_delay: int = option(1, "critic updates per actor update (PVP4Real's: 1)")
     share_features: bool = option(False, "one CNN for actor and critic (SB3's share_features_extractor; off: "
@@ -100,6 +103,9 @@ class LearningBench:
     threads: int = option(1, "torch threads (1 is fastest for these nets on CPU)")
     json: str = json_option()
     png: str = option("", "curves PNG (empty: next to --json, or ./bench_learning.png)")
+    plot_trials: str = option("", "nav: folder for a PNG per final policy of its static and dynamic trials from "
+                              "above (failures, two successes, the expert's path, both steerings; empty: none)")
+    save_models: str = option("", "folder to save each final model in (METHOD_seedN.zip; empty: none)")
     resume: bool = option(False, "skip the runs --json FILE already holds (written after every run) and add the rest")
 
     def validate(self) -> None:
@@ -225,6 +231,7 @@ def run_online(method: str, seed: int, args: LearningBench) -> RunResult:
     if continuous is not None:
         print(f"  [{method} seed {seed}] continuous: {continuous.updates} updates over {continuous.steps} steps "
               f"(utd {continuous.updates / max(1, continuous.steps):.2f})", flush=True)
+    keep_model(model, method, seed, args)
     rows = evaluate_model(model, args.task, args.embodiment, args.trials, **sim_options(args))
     final = {name: row["success_rate"] for name, row in rows.items()}
     curve = [*recorder.curve, (args.steps, float(np.mean(list(final.values()))))]
@@ -232,11 +239,26 @@ def run_online(method: str, seed: int, args: LearningBench) -> RunResult:
     return RunResult(method, seed, final, rows, recorder.takeovers, curve, recorder.ends, wall)
 
 
+def keep_model(model: BaseAlgorithm, method: str, seed: int, args: LearningBench) -> None:
+    """`--save-models DIR`: the final model, for a later look (`pvp4real eval --policy FILE --plot PNG`)."""
+    if args.save_models:
+        Path(args.save_models).mkdir(parents=True, exist_ok=True)
+        model.save(str(Path(args.save_models) / f"{method}_seed{seed}.zip"))
+    if args.plot_trials and args.task == "nav":
+        from pvp4real.common.sim.trial_plot import plot_policy
+
+        png = Path(args.plot_trials) / f"{method}_seed{seed}_trials.png"
+        plot_policy(exported_policy(model), png, args.trials, args.obs, args.embodiment,
+                    title=f"{LABELS[method]}, seed {seed}, {args.steps} steps, {observed(args)}")
+        print(f"  [{method} seed {seed}] trials from above: {png}", flush=True)
+
+
 def learner_config(args: LearningBench, method: str = "pvp4real", seed: int = 0) -> LearnerConfig:
     """The learner's config of one run: its hyperparameters are the learner's, as the benchmark sets them."""
     cnn = "shared" if args.share_features else "auto"
     return LearnerConfig(task=args.task, variant=method, device=args.device, batch_size=args.batch_size, cnn=cnn,
-                         augment=args.augment, learning_rate=args.learning_rate, tau=args.tau, seed=seed)
+                         augment=args.augment, learning_rate=args.learning_rate, tau=args.tau,
+                         bc_weight=args.bc_weight, seed=seed)
 
 
 def algorithm_kwargs(args: LearningBench, method: str = "pvp4real", seed: int = 0) -> dict[str, Any]:
@@ -255,6 +277,7 @@ def run_offline_bc(seed: int, args: LearningBench) -> RunResult:
                        learning_rate=args.bc_lr, seed=seed, device=args.device, augment=args.augment)
     env.close()
     wall = time.perf_counter() - start
+    keep_model(model, "bc_offline", seed, args)
     fn = exported_policy(model)
     mse = float(np.mean([np.sum((fn(o) - a) ** 2) for o, a in zip(obs, actions, strict=True)]))
     print(f"  [bc_offline seed {seed}] train MSE {mse:.4f} (action variance {actions.var(0).sum():.4f})", flush=True)
@@ -451,7 +474,7 @@ def parse(argv: list[str]) -> LearningBench:
 
 # Settings that make runs comparable: a resumed file must have been written with the same ones.
 RUN_KEYS = ("task", "embodiment", "steps", "batch_size", "trials", "eval_every", "curve_trials", "bc_epochs",
-            "bc_batch_size", "bc_lr", "utd", "tau", "policy_delay", "share_features",
+            "bc_batch_size", "bc_lr", "utd", "tau", "bc_weight", "policy_delay", "share_features",
             "learning_rate", "obs", "look", "augment")
 
 
@@ -459,8 +482,9 @@ def plan(args: LearningBench) -> list[tuple[str, int]]:
     """(method, seed) of every run, seed by seed: PVP4Real and offline BC get `--seeds`, the other
     baselines `--baseline-seeds`."""
     main = ("pvp4real", "bc_offline")
-    return [(m, seed) for seed in range(args.seeds) for m in args.methods
-            if m in main or seed < args.baseline_seeds]
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    return [(m, seed) for seed in seeds for m in args.methods
+            if m in main or seed < args.first_seed + args.baseline_seeds]
 
 
 def finished_runs(args: LearningBench) -> list[RunResult]:
@@ -469,7 +493,7 @@ def finished_runs(args: LearningBench) -> list[RunResult]:
         return []
     data = read_json(args.json)
     before, now = data.get("config", {}), dataclasses.asdict(args)
-    differ = [k for k in RUN_KEYS if before.get(k) != now.get(k)]
+    differ = [k for k in RUN_KEYS if before.get(k, now.get(k)) != now.get(k)]  # a key older files lack: its default
     if differ:
         raise UserError(f"--resume: {args.json} was written with other settings ({', '.join(differ)}); "
                         "use another --json file or the same settings")

@@ -110,10 +110,12 @@ def _run_subtask(policy_fn: PolicyFn | str, task: str, embodiment: str, subtask:
     verdicts past that number are left out (its end still counts in the episodes' figures)."""
     sim = make_sim(task, embodiment, seed=eval_seed(task, subtask, 0), scenario=subtask, look=look, **overrides)
     stack = observer(task, obs_kind, sim)
+    if obs_kind == "state":
+        sim.camera = False  # the policy reads the state vector: frames would be drawn for nothing
     by_hazard = per_hazard(task, subtask)
     verdicts: list[tuple[float, str]] = []  # (score, how it ended) of each trial
     ends: collections.Counter[str] = collections.Counter()
-    steps = []
+    steps, outcomes, scores = [], [], []  # per episode, as `trial_plot.replay` replays them
     while len(verdicts) < trials:
         obs = stack.reset(sim.reset(seed=eval_seed(task, subtask, len(steps))))
         if hasattr(policy_fn, "reset"):
@@ -123,9 +125,12 @@ def _run_subtask(policy_fn: PolicyFn | str, task: str, embodiment: str, subtask:
             obs = stack.push(sim.step(action))
         ends[sim.outcome] += 1
         steps.append(sim.steps)
+        outcomes.append(sim.outcome)
+        scores.append(float(sim.score))
         verdicts += [(float(v == "success"), v) for v in sim.hazard_verdicts()] if by_hazard else \
             [(sim.score, sim.outcome)]
-    return trial_row(verdicts[:trials], ends, steps, "hazard" if by_hazard else "episode")
+    row = trial_row(verdicts[:trials], ends, steps, "hazard" if by_hazard else "episode")
+    return {**row, "outcomes": outcomes, "scores": scores}
 
 
 def trial_row(verdicts: list[tuple[float, str]], ends: dict[str, int], steps: list[int],
