@@ -276,7 +276,8 @@ BURN = "import time\nwhile True:\n    sum(i * i for i in range(10_000))\n"
 
 def test_the_robot_never_runs_far_ahead_of_ingestion_on_a_busy_machine(hub: str, tmp_path: Path) -> None:
     """Ingest never waits for training: with every core kept busy by other processes and a learner training
-    continuously (free-running, up to utd_max updates a Step) on big batches, the Steps made but not yet durable at the learner stay few (max reported)."""
+    continuously (free-running, up to utd_max updates a Step) on big batches, the Steps made but not yet
+    durable at the learner stay few (max reported)."""
     from tests.system_helpers import CLI
 
     run_dir, spool = tmp_path / "run", tmp_path / "spool"
