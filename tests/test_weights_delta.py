@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from pvp4real.bench import weights_wire
 from pvp4real.common import protocol as p
 from pvp4real.common import topics, transport
 from pvp4real.common.weights_delta import KEYFRAME_LEVELS, DeltaEncoder, NoBase, apply_delta
+from tests.system_helpers import wait_for
 
 WAIT_S = 20.0
 # the q8 form's 0.05 (tests/test_weights_wire.py) on a random policy, scaled by the keyframe grid's coarser step
@@ -176,15 +176,6 @@ def test_actions_after_many_deltas_stay_within_the_q8_tolerance(task: str) -> No
 # Over Zenoh: the learner's publisher and queryable, the actor's weights feed
 
 
-def _until(predicate: Callable[[], bool]) -> bool:
-    deadline = time.monotonic() + WAIT_S
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
-
-
 @dataclasses.dataclass
 class _Robot:
     policy: PolicyHolder
@@ -255,20 +246,21 @@ def test_over_zenoh_a_robot_gets_a_keyframe_then_deltas_and_a_late_one_joins_thr
     try:
         robots.append(_robot(sessions(connect=[hub]), cfg.policy, stop))
         assert transport.wait_matching(publisher.pub, WAIT_S)
-        assert _until(lambda: len(answered) == 1)  # its query, before any weights: from now on, the stream
+        # its query, before any weights: from now on, the stream
+        wait_for(lambda: len(answered) == 1, WAIT_S, "robot 0's query")
         first = train_and_publish()
-        assert _until(lambda: robots[0].policy.version == first)
+        wait_for(lambda: robots[0].policy.version == first, WAIT_S, "robot 0 on the first version")
         for _ in range(3):
             version = train_and_publish()
-            assert _until(lambda: robots[0].policy.version == version)  # noqa: B023
+            wait_for(lambda: robots[0].policy.version == version, WAIT_S, "robot 0 on the delta")  # noqa: B023
         assert robots[0].policy.stats.deltas == 3 and robots[0].policy.stats.without_base == 0
         robots.append(_robot(sessions(connect=[hub]), cfg.policy, stop))  # joins late: queries the full form
-        assert _until(lambda: robots[1].policy.version == version)
+        wait_for(lambda: robots[1].policy.version == version, WAIT_S, "the late robot on the full form")
         assert answered[-1] == version
         assert robots[1].policy.stats.deltas == 0 and robots[1].policy.held.keyframe == first
         newest = train_and_publish()
         for robot in robots:
-            assert _until(lambda: robot.policy.version == newest)  # noqa: B023
+            wait_for(lambda: robot.policy.version == newest, WAIT_S, "each robot on the newest delta")  # noqa: B023
         assert robots[1].policy.stats.deltas == 1 and robots[0].policy.stats.deltas == 4
         _assert_holds(publisher.deltas.last.codes, [r.policy.held for r in robots])
         assert robots[0].policy.policy_hash == robots[1].policy.policy_hash != ""

@@ -10,8 +10,6 @@ nav for 300: 0.0018, `pvp4real bench codec --nav-weights ... --follow-weights ..
 from __future__ import annotations
 
 import threading
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import msgpack
@@ -23,6 +21,7 @@ from pvp4real.common import protocol as p
 from pvp4real.common import topics, transport
 from pvp4real.learner.publication import DeliveryGate
 from tests.messages import examples
+from tests.system_helpers import wait_for
 
 WAIT_S = 10.0
 
@@ -194,15 +193,6 @@ def test_the_bitrate_bound_spaces_publications_by_their_bytes_and_copies() -> No
     assert gate.clear(3.2)
 
 
-def _until(predicate: Callable[[], bool]) -> bool:
-    deadline = time.monotonic() + WAIT_S
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
-
-
 def test_over_zenoh_the_robot_gets_the_newest_weights_never_a_backlog(sessions, hub, tmp_path: Path) -> None:
     from pvp4real.learner import PVP4Real
     from pvp4real.learner.baselines import make_env
@@ -230,25 +220,26 @@ def test_over_zenoh_the_robot_gets_the_newest_weights_never_a_backlog(sessions, 
     thread.start()
     try:
         assert transport.wait_matching(publisher.pub, WAIT_S) and transport.wait_matching(status, WAIT_S)
-        assert _until(lambda: watch.alive() == {"r0"})
+        wait_for(lambda: watch.alive() == {"r0"}, WAIT_S, "the robot's actor alive")
 
         def in_use(version: int) -> None:  # the robot's Status, as its actor sends it once the weights are in use
             status.put(p.encode(p.Status(robot="r0", weights_version=version)))
-            assert _until(lambda: getattr(publisher.gate.status.get("r0"), "weights_version", -1) == version)
+            wait_for(lambda: getattr(publisher.gate.status.get("r0"), "weights_version", -1) == version, WAIT_S,
+                     "the robot's Status naming the version")
 
         publisher.queue()
-        assert _until(lambda: len(got) == 1)
+        wait_for(lambda: len(got) == 1, WAIT_S, "the first weights")
         in_use(got[0])
         publisher.queue()
-        assert _until(lambda: len(got) == 2)  # the robot had the last: this one goes at once
+        wait_for(lambda: len(got) == 2, WAIT_S, "the second weights")  # the robot had the last: this one goes at once
         for _ in range(2):  # two more while the robot has not said it uses got[1]: held, the newer replacing
             held = publisher.held
             publisher.queue()
-            assert _until(lambda: publisher.held > held)  # noqa: B023
+            wait_for(lambda: publisher.held > held, WAIT_S, "the newest held back")  # noqa: B023
         assert got == [got[0], got[1]] and publisher.published_version == got[1]
         newest = publisher.queued_version
         in_use(got[1])
-        assert _until(lambda: len(got) == 3)
+        wait_for(lambda: len(got) == 3, WAIT_S, "the third weights")
         assert got[2] == newest  # the newest, not the one queued in between
     finally:
         stop.set()
