@@ -72,15 +72,23 @@ def test_no_engaged_takeover_from_a_stale_reading_reaches_the_robot(tmp_path: Pa
     assert stats["takeovers"].get("stale", 0) >= TRIALS // 2
 
 
-def _trial(rig: Rig, teleop: subprocess.Popen, inbox: TakeoverInbox, log: Path, k: int) -> tuple[bool, bool]:
-    """One trial: (the robot drove the frozen reading's action, the frozen reading went out engaged)."""
-    a_h = (round(0.3 + 0.004 * k, 3), -0.5)  # this trial's frozen action: never read fresh after
+def _engage_then_freeze(rig: Rig, teleop: subprocess.Popen, log: Path, k: int, freeze: str,
+                        a_h: tuple[float, float]) -> tuple[float, float]:
+    """Engages until the robot follows, then has the teleop freeze itself (`freeze`: "freeze-read" or
+    "freeze-send") at a reading of `a_h`: (when the engage began, the frozen reading's time)."""
     start = time.monotonic()
     _say(teleop, "engage 0.6 0.2")
     wait_for(lambda: rig.moving_as(0.6 * V_MAX, start), 60, "the robot to follow the teleop")
-    _say(teleop, f"{'freeze-read' if k % 2 == 0 else 'freeze-send'} {a_h[0]} {a_h[1]}")
+    _say(teleop, f"{freeze} {a_h[0]} {a_h[1]}")
     wait_for(lambda: _stopped(teleop.pid), 30, "the teleop to freeze")
     read_at = wait_for(lambda: len(_frozen_reads(log)) > k and _frozen_reads(log)[k], 10, "the reading time")
+    return start, read_at
+
+
+def _trial(rig: Rig, teleop: subprocess.Popen, inbox: TakeoverInbox, log: Path, k: int) -> tuple[bool, bool]:
+    """One trial: (the robot drove the frozen reading's action, the frozen reading went out engaged)."""
+    a_h = (round(0.3 + 0.004 * k, 3), -0.5)  # this trial's frozen action: never read fresh after
+    start, read_at = _engage_then_freeze(rig, teleop, log, k, "freeze-read" if k % 2 == 0 else "freeze-send", a_h)
     time.sleep(max(0.0, read_at + FROZEN_S - time.monotonic()))
     resumed = time.monotonic()
     os.kill(teleop.pid, signal.SIGCONT)
@@ -172,12 +180,7 @@ def _delayed_trial(rig: Rig, teleop: subprocess.Popen, inbox: TakeoverInbox, log
     """One trial: engaged, then frozen just before putting the engaged Takeover of a new reading; SIGCONT
     `resume_after_s` after that reading turned older than the deadline."""
     a_h = (round(0.3 + 0.002 * k, 3), -0.5)  # this trial's late action: never sent in time
-    start = time.monotonic()
-    _say(teleop, "engage 0.6 0.2")
-    wait_for(lambda: rig.moving_as(0.6 * V_MAX, start), 60, "the robot to follow the teleop")
-    _say(teleop, f"freeze-send {a_h[0]} {a_h[1]}")
-    wait_for(lambda: _stopped(teleop.pid), 30, "the teleop to freeze")
-    read_at = wait_for(lambda: len(_frozen_reads(log)) > k and _frozen_reads(log)[k], 10, "the reading time")
+    start, read_at = _engage_then_freeze(rig, teleop, log, k, "freeze-send", a_h)
     last_put = _lines(log, "last-put")[k]
     resume = read_at + DEADLINE_S + resume_after_s
     while time.monotonic() < resume:  # to the 0.1 ms: a sleep alone oversleeps by more
