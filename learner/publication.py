@@ -143,10 +143,11 @@ class DeliveryGate:
 
     def published(self, version: int, now: float, nbytes: int = 0) -> None:
         with self._lock:
+            alive = self.alive()
             if self.max_mbit > 0:
-                self.hold_until = now + 8 * nbytes * max(1, len(self.alive())) / (self.max_mbit * 1e6)
+                self.hold_until = now + 8 * nbytes * max(1, len(alive)) / (self.max_mbit * 1e6)
             self.waiting = {robot: st.weights_refused for robot, st in self.status.items()
-                            if robot in self.alive() and self.first <= st.weights_version <= self.version
+                            if robot in alive and self.first <= st.weights_version <= self.version
                             and self.first >= 0 and not st.frozen}
             self.waited += bool(self.waiting)
             self.first = version if self.first < 0 else self.first
